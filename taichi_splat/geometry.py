@@ -1,0 +1,427 @@
+"""Geometry stage: meshes in, splats out (METHOD.md section 2).
+
+Host-side setup only (numpy, float64): load or build a triangle mesh, sample
+blue-noise splat centres on it, give each a normal and tangent frame, and grow
+the radii until the surface is covered hole-free.
+"""
+from __future__ import annotations
+
+import dataclasses
+import os
+import warnings
+from pathlib import Path
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from .errors import InputError
+
+SHAPES = ("sphere", "box", "torus", "capsule", "blob")
+MESH_SUFFIXES = (".obj", ".stl", ".ply", ".off", ".glb", ".gltf")
+
+# Checked before anything is allocated: past these a request is refused.
+MAX_SPLATS = 4_000_000
+MAX_MESH_FACES = 5_000_000
+
+
+# --------------------------------------------------------------------------- meshes
+def make_shape(name: str, size: float = 1.0, seed: int = 0, subdivisions: int = 5) -> trimesh.Trimesh:
+    """A procedural shape centred at the origin; `size` is its radius/half-extent."""
+    if not (np.isfinite(size) and size > 0):
+        raise InputError(f"shape {name!r}: size must be a positive finite number, got {size!r}")
+    if name == "sphere":
+        return trimesh.creation.icosphere(subdivisions=subdivisions, radius=size)
+    if name == "box":
+        return trimesh.creation.box(extents=(2 * size, 2 * size, 2 * size))
+    if name == "torus":
+        return trimesh.creation.torus(major_radius=size, minor_radius=0.4 * size,
+                                      major_sections=96, minor_sections=48)
+    if name == "capsule":
+        # trimesh's capsule axis is z; lie it along x so it rests on the ground (y up).
+        mesh = trimesh.creation.capsule(height=2 * size, radius=0.5 * size, count=[48, 48])
+        mesh.apply_transform(trimesh.transformations.rotation_matrix(np.pi / 2, [0, 1, 0]))
+        return mesh
+    if name == "blob":
+        return _organ_blob(size, seed, subdivisions)
+    raise InputError(f"shape: unknown shape {name!r}; allowed: {', '.join(SHAPES)}")
+
+
+def _organ_blob(size: float, seed: int, subdivisions: int) -> trimesh.Trimesh:
+    """An organ-like smooth blob: an ellipsoid with seeded low-frequency bumps."""
+    rng = np.random.default_rng(seed)
+    mesh = trimesh.creation.icosphere(subdivisions=subdivisions, radius=1.0)
+    unit = mesh.vertices / np.linalg.norm(mesh.vertices, axis=1, keepdims=True)
+    bump = np.zeros(len(unit))
+    for _ in range(6):
+        direction = rng.normal(size=3)
+        direction /= np.linalg.norm(direction)
+        freq = rng.uniform(1.0, 2.5)
+        bump += rng.uniform(0.04, 0.09) * np.sin(freq * np.pi * unit @ direction + rng.uniform(0, 2 * np.pi))
+    axes = np.array([1.3, 0.7, 0.9]) * size
+    mesh.vertices = unit * (1.0 + bump)[:, None] * axes
+    return mesh
+
+
+def load_mesh(source: str | os.PathLike, *, size: float = 1.0, seed: int = 0) -> tuple[trimesh.Trimesh, str]:
+    """A mesh from a file trimesh reads, or a procedural shape by name.
+
+    Returns the mesh and a label naming where it came from (for messages).
+    Refuses empty, non-finite and degenerate meshes; warns on open ones.
+    """
+    text = str(source)
+    if text in SHAPES:
+        mesh = make_shape(text, size=size, seed=seed)
+        label = f"shape:{text}"
+    else:
+        path = Path(text)
+        if not path.exists():
+            raise InputError(
+                f"{text}: no such mesh file, and not a built-in shape ({', '.join(SHAPES)})")
+        if path.suffix.lower() not in MESH_SUFFIXES:
+            raise InputError(f"{text}: unsupported mesh format {path.suffix!r}; "
+                             f"allowed: {', '.join(MESH_SUFFIXES)}")
+        try:
+            loaded = trimesh.load(path, force="mesh", process=False)
+        except Exception as exc:  # trimesh raises many kinds on a broken file
+            raise InputError(f"{text}: cannot read mesh: {exc}") from None
+        if not isinstance(loaded, trimesh.Trimesh):
+            raise InputError(f"{text}: file holds no triangle mesh")
+        mesh = loaded
+        label = text
+    validate_mesh(mesh, label)
+    return mesh, label
+
+
+def validate_mesh(mesh: trimesh.Trimesh, label: str) -> None:
+    """Raise InputError naming `label` when the mesh cannot carry splats."""
+    if len(mesh.faces) == 0 or len(mesh.vertices) == 0:
+        raise InputError(f"{label}: mesh is empty (no faces)")
+    if len(mesh.faces) > MAX_MESH_FACES:
+        raise InputError(f"{label}: mesh has {len(mesh.faces)} faces, above the limit of {MAX_MESH_FACES}")
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise InputError(f"{label}: mesh has non-finite vertex coordinates (NaN or inf)")
+    if mesh.faces.max() >= len(mesh.vertices) or mesh.faces.min() < 0:
+        raise InputError(f"{label}: mesh faces index missing vertices")
+    area = float(mesh.area)
+    extent = float(np.max(mesh.bounds[1] - mesh.bounds[0]))
+    if not np.isfinite(area) or area <= 1e-12 * max(extent, 1e-30) ** 2 or extent <= 0:
+        raise InputError(f"{label}: mesh is degenerate (surface area {area:g})")
+    if not mesh.is_watertight:
+        warnings.warn(f"{label}: mesh is not watertight; it is simulated as an open shell", stacklevel=3)
+
+
+def describe_mesh(mesh: trimesh.Trimesh) -> dict:
+    lo, hi = mesh.bounds
+    return {"faces": int(len(mesh.faces)), "area": float(mesh.area),
+            "bounds_min": lo.tolist(), "bounds_max": hi.tolist(),
+            "watertight": bool(mesh.is_watertight)}
+
+
+# --------------------------------------------------------------------------- splats
+@dataclasses.dataclass
+class Splats:
+    """Host copy of a set of oriented disks (or ellipses, via scaled tangent axes)."""
+    positions: np.ndarray            # (N, 3) float32
+    normals: np.ndarray              # (N, 3) unit
+    tangent_u: np.ndarray            # (N, 3) unit, first tangent axis t1
+    tangent_v: np.ndarray            # (N, 3) unit, t2 = n x t1
+    radii: np.ndarray                # (N,)
+    colors: np.ndarray | None = None  # (N, 3) in [0, 1]
+    cluster_ids: np.ndarray | None = None  # (N,) int32, own cluster
+    spacing: float = 0.0             # target spacing d they were sampled at
+    coverage: float = float("nan")   # covered fraction measured when sized
+
+    def __post_init__(self):
+        n = len(self.positions)
+        for name in ("positions", "normals", "tangent_u", "tangent_v"):
+            arr = np.ascontiguousarray(getattr(self, name), dtype=np.float32)
+            if arr.shape != (n, 3):
+                raise InputError(f"splats: {name} must have shape ({n}, 3), got {arr.shape}")
+            setattr(self, name, arr)
+        self.radii = np.ascontiguousarray(self.radii, dtype=np.float32).reshape(n)
+        if self.colors is not None:
+            self.colors = np.ascontiguousarray(self.colors, dtype=np.float32).reshape(n, 3)
+        if self.cluster_ids is not None:
+            self.cluster_ids = np.ascontiguousarray(self.cluster_ids, dtype=np.int32).reshape(n)
+
+    def __len__(self) -> int:
+        return len(self.positions)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes of the per-splat arrays (what a Taichi field copy of them costs)."""
+        total = sum(getattr(self, k).nbytes for k in ("positions", "normals", "tangent_u", "tangent_v", "radii"))
+        total += 0 if self.colors is None else self.colors.nbytes
+        total += 0 if self.cluster_ids is None else self.cluster_ids.nbytes
+        return int(total)
+
+    @classmethod
+    def from_arrays(cls, positions, normals, radii, **kw) -> "Splats":
+        """Splats from centres, normals and radii; tangent frames are derived."""
+        normals = _normalise(np.asarray(normals, dtype=np.float64))
+        t1, t2 = tangent_frames(normals)
+        return cls(np.asarray(positions), normals, t1, t2, np.asarray(radii), **kw)
+
+    def transformed(self, matrix: np.ndarray) -> "Splats":
+        """A copy moved by a 4x4 similarity transform (rotation, uniform scale, translation)."""
+        m = np.asarray(matrix, dtype=np.float64)
+        lin = m[:3, :3]
+        scale = float(np.cbrt(abs(np.linalg.det(lin))))
+        rot = lin / scale
+        return dataclasses.replace(
+            self,
+            positions=self.positions @ lin.T + m[:3, 3],
+            normals=self.normals @ rot.T, tangent_u=self.tangent_u @ rot.T, tangent_v=self.tangent_v @ rot.T,
+            radii=self.radii * scale, spacing=self.spacing * scale)
+
+
+def _normalise(v: np.ndarray) -> np.ndarray:
+    return v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-30)
+
+
+def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Two unit tangents per normal, continuous away from the pole (y) axis."""
+    helper = np.where(np.abs(normals[:, 1:2]) < 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+    t1 = _normalise(np.cross(helper, normals))
+    t2 = np.cross(normals, t1)
+    return t1, t2
+
+
+def _surface_normals(mesh: trimesh.Trimesh, points: np.ndarray, faces: np.ndarray,
+                     crease_cos: float = np.cos(np.radians(30))) -> np.ndarray:
+    """Face normals, smoothed by interpolated vertex normals away from sharp creases."""
+    face_n = mesh.face_normals[faces]
+    tri = mesh.triangles[faces]
+    bary = trimesh.triangles.points_to_barycentric(tri, points)
+    vn = mesh.vertex_normals[mesh.faces[faces]]            # (n, 3 corners, 3)
+    smooth = _normalise(np.einsum("nc,ncd->nd", bary, vn))
+    corner_ok = np.all(np.einsum("ncd,nd->nc", vn, face_n) > crease_cos, axis=1)
+    return np.where(corner_ok[:, None], smooth, face_n)
+
+
+def poisson_disk_sample(mesh: trimesh.Trimesh, spacing: float, seed: int = 0,
+                        oversample: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+    """Blue-noise points on the surface with no two closer than `spacing`.
+
+    Dart throwing in a random order, computed in parallel rounds (Luby's maximal
+    independent set with fixed priorities gives exactly the sequential
+    dart-throwing result): a candidate is accepted when it outranks every live
+    candidate within `spacing`; the neighbours of accepted ones die.
+    """
+    area = float(mesh.area)
+    n_candidates = int(oversample * area / (spacing * spacing)) + 16
+    if n_candidates > 40 * MAX_SPLATS:
+        raise InputError(f"spacing {spacing:g} is too fine for a surface of area {area:g} "
+                         f"(about {int(0.7 * area / spacing**2)} splats; limit {MAX_SPLATS})")
+    points, faces = trimesh.sample.sample_surface(mesh, n_candidates, seed=seed)
+    rng = np.random.default_rng(seed + 1)
+    priority = rng.permutation(n_candidates)
+    pairs = cKDTree(points).query_pairs(spacing, output_type="ndarray")
+    state = np.zeros(n_candidates, np.int8)  # 0 live, 1 accepted, -1 dead
+    a, b = pairs[:, 0], pairs[:, 1]          # invariant: only pairs of two live candidates
+    while (state == 0).any():
+        beaten = np.zeros(n_candidates, bool)
+        a_wins = priority[a] > priority[b]
+        beaten[b[a_wins]] = True
+        beaten[a[~a_wins]] = True
+        state[(state == 0) & ~beaten] = 1
+        # Winners are never neighbours of each other, so their live neighbours die.
+        state[b[state[a] == 1]] = -1
+        state[a[state[b] == 1]] = -1
+        keep = (state[a] == 0) & (state[b] == 0)
+        a, b = a[keep], b[keep]
+    chosen = np.flatnonzero(state == 1)
+    chosen = chosen[np.argsort(priority[chosen])[::-1]]  # stable, seed-determined order
+    return points[chosen], faces[chosen]
+
+
+def spacing_for_count(area: float, count: int) -> float:
+    """Spacing at which saturated dart throwing gives about `count` samples."""
+    return float(np.sqrt(0.70 * area / count))
+
+
+def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count: int | None = None,
+                  coverage: float = 0.999, seed: int = 0, knn: int = 6, kappa: float = 0.55,
+                  color=(0.85, 0.45, 0.40), label: str = "mesh") -> Splats:
+    """Splats on `mesh` at a target spacing or count, sized to cover it hole-free."""
+    if (spacing is None) == (count is None):
+        raise InputError(f"{label}: give exactly one of spacing and count")
+    area = float(mesh.area)
+    if count is not None:
+        if not (isinstance(count, (int, np.integer)) and 8 <= count <= MAX_SPLATS):
+            raise InputError(f"{label}: count must be an integer in [8, {MAX_SPLATS}], got {count!r}")
+        spacing = spacing_for_count(area, count)
+    if not (np.isfinite(spacing) and spacing > 0):
+        raise InputError(f"{label}: spacing must be a positive finite number, got {spacing!r}")
+    if 0.70 * area / spacing**2 > MAX_SPLATS:
+        raise InputError(f"{label}: spacing {spacing:g} gives about {int(0.7 * area / spacing**2)} splats "
+                         f"on area {area:g}, above the limit of {MAX_SPLATS}")
+    if not (0.0 < coverage <= 1.0):
+        raise InputError(f"{label}: coverage must be in (0, 1], got {coverage!r}")
+    points, faces = poisson_disk_sample(mesh, spacing, seed=seed)
+    if count is not None and len(points) > 0:
+        # One correction: saturation density varies a little with curvature.
+        spacing *= float(np.sqrt(len(points) / count))
+        points, faces = poisson_disk_sample(mesh, spacing, seed=seed)
+    if len(points) < 4:
+        raise InputError(f"{label}: spacing {spacing:g} is too coarse: only {len(points)} splats fit")
+    normals = _surface_normals(mesh, points, faces)
+    t1, t2 = tangent_frames(normals)
+    k = min(knn, len(points) - 1)
+    dist, _ = cKDTree(points).query(points, k=k + 1, workers=-1)
+    radii = kappa * dist[:, k]
+    splats = Splats(points, normals, t1, t2, radii,
+                    colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing)
+    grow_radii_to_cover(splats, mesh, target=coverage, seed=seed)
+    return splats
+
+
+# --------------------------------------------------------------------------- coverage
+def surface_test_points(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    points, faces = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return points, mesh.face_normals[faces]
+
+
+def _covering(splats: Splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
+              k: int = 8, plane_tol: float = 0.5, normal_cos: float = 0.3):
+    """Per test point: covered?, and the nearest splat that could cover it with its in-plane distance."""
+    k = min(k, len(splats))
+    _, idx = tree.query(points, k=k, workers=-1)
+    idx = idx.reshape(len(points), k)
+    offset = points[:, None, :] - splats.positions[idx]
+    n = splats.normals[idx]
+    height = np.einsum("pkd,pkd->pk", offset, n)
+    inplane_sq = np.maximum(np.einsum("pkd,pkd->pk", offset, offset) - height**2, 0.0)
+    radius = splats.radii[idx]
+    facing = np.einsum("pkd,pd->pk", n, normals) > normal_cos
+    near_plane = np.abs(height) <= plane_tol * np.maximum(radius, np.sqrt(inplane_sq))
+    candidate = facing & near_plane
+    covered = np.any(candidate & (inplane_sq <= radius**2), axis=1)
+    # Grow candidate: the compatible splat with the smallest in-plane distance.
+    cost = np.where(candidate, inplane_sq, np.inf)
+    best = np.argmin(cost, axis=1)
+    rows = np.arange(len(points))
+    best_idx = idx[rows, best]
+    best_dist = np.sqrt(inplane_sq[rows, best])
+    has_candidate = np.isfinite(cost[rows, best])
+    return covered, best_idx, best_dist, has_candidate
+
+
+def coverage_fraction(splats: Splats, mesh: trimesh.Trimesh, n_samples: int = 200_000, seed: int = 12345) -> float:
+    """Fraction of random surface points lying inside some splat disk (METHOD.md 2.3)."""
+    points, normals = surface_test_points(mesh, n_samples, seed)
+    covered, *_ = _covering(splats, cKDTree(splats.positions), points, normals)
+    return float(covered.mean())
+
+
+def grow_radii_to_cover(splats: Splats, mesh: trimesh.Trimesh, target: float = 0.999, seed: int = 0,
+                        max_rounds: int = 40, growth: float = 1.05) -> float:
+    """Grow the radii of splats nearest to uncovered points until `target` is met.
+
+    Each round draws fresh surface points, so coverage is not fitted to one sample.
+    Stores and returns the coverage measured on an independent final sample.
+    """
+    tree = cKDTree(splats.positions)
+    n_test = int(np.clip(10 * len(splats), 50_000, 300_000))
+    for round_ in range(max_rounds):
+        points, normals = surface_test_points(mesh, n_test, seed + 1000 + round_)
+        covered, best_idx, best_dist, has_candidate = _covering(splats, tree, points, normals)
+        if covered.mean() >= min(1.0, target + 0.5 * (1 - target)):
+            break  # a margin above target, so an independent sample also meets it
+        miss = ~covered & has_candidate
+        np.maximum.at(splats.radii, best_idx[miss], (best_dist[miss] * growth).astype(np.float32))
+        lost = ~covered & ~has_candidate
+        if lost.any():  # no compatible splat near: grow the nearest one a little
+            _, nearest = tree.query(points[lost])
+            splats.radii[nearest] *= growth
+    splats.coverage = coverage_fraction(splats, mesh, n_samples=n_test, seed=seed + 99_991)
+    return splats.coverage
+
+
+# --------------------------------------------------------------------------- PLY
+_PLY_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "<f4"), ("nz", "<f4"),
+               ("radius", "<f4"), ("ux", "<f4"), ("uy", "<f4"), ("uz", "<f4"),
+               ("vx", "<f4"), ("vy", "<f4"), ("vz", "<f4"),
+               ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("cluster", "<i4")]
+_PLY_TYPES = {"<f4": "float", "u1": "uchar", "<i4": "int"}
+
+
+def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, np.ndarray] | None = None) -> None:
+    """Binary PLY, one vertex per splat; written to a temporary name, then renamed.
+
+    `extra` adds int32 vertex properties (e.g. object ids). Tangent axes are stored
+    scaled by nothing: u, v are unit vectors, the ellipse semi-axes are radius * |u|.
+    """
+    extra = extra or {}
+    fields = _PLY_FIELDS + [(name, "<i4") for name in extra]
+    data = np.zeros(len(splats), np.dtype(fields))
+    for i, c in enumerate("xyz"):
+        data[c] = splats.positions[:, i]
+        data["n" + c] = splats.normals[:, i]
+        data["u" + c] = splats.tangent_u[:, i]
+        data["v" + c] = splats.tangent_v[:, i]
+    data["radius"] = splats.radii
+    colors = splats.colors if splats.colors is not None else np.full((len(splats), 3), 0.8, np.float32)
+    rgb = np.clip(np.rint(colors * 255), 0, 255).astype(np.uint8)
+    data["red"], data["green"], data["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
+    data["cluster"] = splats.cluster_ids if splats.cluster_ids is not None else -1
+    for name, arr in extra.items():
+        data[name] = arr
+    header = ["ply", "format binary_little_endian 1.0",
+              f"comment taichi_splat spacing {splats.spacing!r} coverage {splats.coverage!r}",
+              f"element vertex {len(splats)}"]
+    header += [f"property {_PLY_TYPES[t]} {name}" for name, t in fields]
+    header.append("end_header")
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.partial")
+    with open(tmp, "wb") as fh:
+        fh.write(("\n".join(header) + "\n").encode("ascii"))
+        fh.write(data.tobytes())
+    os.replace(tmp, path)
+
+
+def read_splats_ply(path: str | os.PathLike) -> tuple[Splats, dict[str, np.ndarray]]:
+    """Splats from a PLY written by write_splats_ply (parsed by trimesh's PLY reader).
+
+    Returns the splats and any extra int properties (e.g. object ids).
+    """
+    try:
+        cloud = trimesh.load(path, process=False)
+        raw = cloud.metadata["_ply_raw"]["vertex"]["data"]
+    except Exception as exc:
+        raise InputError(f"{path}: cannot read splat PLY: {exc}") from None
+    names = raw.dtype.names
+    missing = [c for c in ("x", "y", "z", "nx", "ny", "nz", "radius") if c not in names]
+    if missing:
+        raise InputError(f"{path}: splat PLY lacks vertex properties {missing}")
+    col = lambda *cs: np.stack([raw[c] for c in cs], axis=1)  # noqa: E731
+    normals = col("nx", "ny", "nz")
+    if "ux" in names:
+        tu, tv = col("ux", "uy", "uz"), col("vx", "vy", "vz")
+    else:
+        tu, tv = tangent_frames(_normalise(normals.astype(np.float64)))
+    colors = col("red", "green", "blue").astype(np.float32) / 255 if "red" in names else None
+    spacing, coverage = 0.0, float("nan")
+    for line in _ply_comments(path):
+        parts = line.split()
+        if len(parts) >= 5 and parts[0] == "taichi_splat":
+            spacing, coverage = float(parts[2]), float(parts[4])
+    splats = Splats(col("x", "y", "z"), normals, tu, tv, raw["radius"], colors=colors,
+                    cluster_ids=raw["cluster"] if "cluster" in names else None,
+                    spacing=spacing, coverage=coverage)
+    known = {n for n, _ in _PLY_FIELDS}
+    extra = {n: np.asarray(raw[n]) for n in names if n not in known}
+    return splats, extra
+
+
+def _ply_comments(path) -> list[str]:
+    out = []
+    with open(path, "rb") as fh:
+        for raw_line in fh:
+            line = raw_line.decode("ascii", "replace").strip()
+            if line == "end_header":
+                break
+            if line.startswith("comment "):
+                out.append(line[len("comment "):])
+    return out
