@@ -829,9 +829,11 @@ def sphere_silhouette(camera: Camera, width: int, height: int, center, radius: f
     return (dist2 <= radius * radius) & (tproj > 0)
 
 
-def mesh_silhouette(vertices: np.ndarray, faces: np.ndarray, camera: Camera, width: int, height: int, chunk: int = 4096) -> np.ndarray:
+def mesh_silhouette(vertices: np.ndarray, faces: np.ndarray, camera: Camera, width: int, height: int, chunk: int | None = None) -> np.ndarray:
     """Silhouette (H, W) of a triangle mesh by Moller-Trumbore ray casting of
     every pixel-centre ray, in numpy (no acceleration structure needed)."""
+    if chunk is None:  # keep the (rays x faces x 3) temporaries near 50 MB
+        chunk = int(max(16, 2_000_000 // max(1, len(faces))))
     o, d = camera.pixel_rays(width, height)
     d = d.reshape(-1, 3)
     org = camera.position
