@@ -35,9 +35,11 @@ def sphere_splats(n: int, radius: float = 1.0, center=(0.0, 0.0, 0.0), kappa: fl
     return tuple(a.astype(np.float32) for a in (c, t1 * r, t2 * r, nrm))
 
 
-def mesh_splats(mesh, n: int, kappa: float = 1.3, k: int = 6, seed: int = 0):
+def mesh_splats(mesh, n: int, kappa: float = 1.5, k: int = 1, seed: int = 0):
     """Splats on a trimesh mesh: evenly sampled points, face normals, radius =
-    kappa * mean distance to the k nearest neighbours."""
+    kappa * mean distance to the k nearest neighbours (default: 1.5 x the
+    nearest-neighbour distance, hole-free on sample_surface_even's spacing while
+    keeping the overhang at sharp edges small)."""
     import trimesh
     from scipy.spatial import cKDTree
 

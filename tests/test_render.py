@@ -1,0 +1,297 @@
+"""Quality tests of the surface-splat rasteriser (METHOD.md section 7)."""
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from scipy import ndimage
+
+from taichi_splat import runtime
+from taichi_splat.bench_render import mesh_splats, sphere_splats
+from taichi_splat.render import (
+    Camera,
+    Light,
+    PointRenderer,
+    Shading,
+    SplatRenderer,
+    coverage_mask,
+    hole_fraction,
+    iou,
+    mesh_silhouette,
+    sphere_silhouette,
+)
+
+BLUE = np.array([0.3, 0.55, 0.85], np.float32)
+RED = np.array([0.85, 0.25, 0.2], np.float32)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _taichi():
+    runtime.ensure_init()
+
+
+def _const(color, n):
+    return np.tile(np.asarray(color, np.float32), (n, 1))
+
+
+def _render(r, cam, splats, color=BLUE, interior=RED, lights=None):
+    c, u, v, nr = splats
+    n = len(c)
+    r.render(cam, c, u, v, nr, _const(color, n), _const(interior, n), n=n, lights=lights)
+    return r
+
+
+# -- cached renderers (compilation dominates the runtime on CPU) --------------------
+_RENDERERS = {}
+
+
+def splat_renderer(w, h, cap=40_000, ss=1, ground_y=None):
+    key = ("s", w, h, cap, ss, ground_y)
+    if key not in _RENDERERS:
+        _RENDERERS[key] = SplatRenderer(w, h, cap, supersample=ss, shading=Shading(ground_y=ground_y))
+    return _RENDERERS[key]
+
+
+SPHERE_CAM = Camera((0.3, 0.6, 3.2), (0.0, 0.0, 0.0), fov_y=45.0)
+
+
+def test_sphere_matches_analytic_silhouette():
+    r = splat_renderer(256, 256)
+    _render(r, SPHERE_CAM, sphere_splats(20_000))
+    mask = coverage_mask(r)
+    sil = sphere_silhouette(SPHERE_CAM, 256, 256, (0, 0, 0), 1.0)
+    assert iou(mask, sil) >= 0.98
+    inner = ndimage.binary_erosion(sil)
+    assert int((inner & ~mask).sum()) == 0, "uncovered pixels inside the silhouette"
+    # every covered pixel names a real splat
+    ids = r.ids_numpy()
+    assert ids.max() < 20_000 and (ids[mask] >= 0).all()
+
+
+def _check_mesh(mesh, n, cam, size=128, min_iou=0.97):
+    splats = mesh_splats(mesh, n)
+    r = splat_renderer(size, size)
+    _render(r, cam, splats)
+    mask = coverage_mask(r)
+    sil = mesh_silhouette(mesh.vertices, mesh.faces, cam, size, size)
+    assert sil.sum() > 0.05 * size * size
+    score = iou(mask, sil)
+    assert score >= min_iou, score
+    inner = ndimage.binary_erosion(sil, iterations=1)
+    assert hole_fraction(mask, inner) < 1e-3
+    return r, mask, sil
+
+
+def test_torus_matches_ray_cast_silhouette():
+    mesh = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=48, minor_sections=24)
+    cam = Camera((0.0, 2.2, 2.6), (0.0, 0.0, 0.0), fov_y=50.0)
+    _, mask, sil = _check_mesh(mesh, 15_000, cam)
+    # the hole of the torus stays open
+    h, w = sil.shape
+    assert not mask[h // 2, w // 2] and not sil[h // 2, w // 2]
+
+
+def test_nonconvex_l_shape_matches_ray_cast_silhouette():
+    a = trimesh.creation.box(extents=(2.0, 0.8, 0.8))
+    a.apply_translation((0.0, -0.4, 0.0))
+    b = trimesh.creation.box(extents=(0.8, 1.6, 0.8))
+    b.apply_translation((-0.6, 0.8, 0.0))
+    mesh = trimesh.util.concatenate([a, b])
+    cam = Camera((1.2, 1.0, 4.0), (0.0, 0.2, 0.0), fov_y=45.0)
+    # sharp edges: splats overhang them by up to their radius, so they must be
+    # small against a pixel for the silhouettes to agree to 3%
+    _check_mesh(mesh, 40_000, cam, size=160)
+
+
+def test_mesh_silhouette_agrees_with_trimesh_rays():
+    pytest.importorskip("rtree")  # trimesh's ray casting needs it
+    mesh = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=24, minor_sections=12)
+    cam = Camera((0.0, 2.2, 2.6), (0.0, 0.0, 0.0), fov_y=50.0)
+    o, d = cam.pixel_rays(48, 48)
+    ref = mesh.ray.intersects_any(o.reshape(-1, 3), d.reshape(-1, 3)).reshape(48, 48)
+    ours = mesh_silhouette(mesh.vertices, mesh.faces, cam, 48, 48)
+    assert (ref != ours).sum() <= 2
+
+
+def test_nearer_object_hides_farther():
+    near = sphere_splats(6000, radius=0.5, center=(0.0, 0.0, 0.8))
+    far = sphere_splats(6000, radius=1.0, center=(0.0, 0.0, -1.0))
+    both = tuple(np.concatenate([a, b]) for a, b in zip(near, far))
+    colors = np.concatenate([_const((1.0, 0.0, 0.0), 6000), _const((0.0, 0.0, 1.0), 6000)])
+    cam = Camera((0.0, 0.0, 4.0), (0.0, 0.0, 0.0), fov_y=45.0)
+    r = splat_renderer(128, 128)
+    # draw in both orders: the result must not depend on it
+    for order in (slice(None), slice(None, None, -1)):
+        c, u, v, nr = (a[order] for a in both)
+        r.render(cam, c, u, v, nr, colors[order], _const(RED, 12000), n=12000)
+        img = r.to_numpy().astype(int)
+        centre = img[64, 64]
+        assert centre[0] > centre[2] + 40, centre  # red sphere in front
+        px, py, _ = cam.project(np.array([[0.0, 0.8, -1.0]]), 128, 128)
+        side = img[int(py[0]), int(px[0])]
+        assert side[2] > side[0] + 40, side  # only the blue one there
+
+
+def test_back_faces_show_interior_colour():
+    c, u, v, nr = sphere_splats(20_000)
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
+    keep = c[:, 2] < 0.2  # drop the cap facing the camera: we look inside
+    cut = tuple(a[keep] for a in (c, u, v, nr))
+    r = splat_renderer(128, 128)
+    _render(r, cam, cut, color=(0.1, 0.2, 0.9), interior=(0.9, 0.8, 0.1))
+    img = r.to_numpy().astype(int)
+    inside = img[54:74, 54:74].reshape(-1, 3)
+    assert (inside[:, 0] > inside[:, 2] + 60).all()  # yellow interior, not blue
+    assert (inside[:, 1] > inside[:, 2] + 40).all()
+    # the same sphere whole is blue there
+    _render(r, cam, (c, u, v, nr), color=(0.1, 0.2, 0.9), interior=(0.9, 0.8, 0.1))
+    whole = r.to_numpy().astype(int)[54:74, 54:74].reshape(-1, 3)
+    assert (whole[:, 2] > whole[:, 0] + 60).all()
+
+
+def test_lit_side_is_brighter():
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
+    r = splat_renderer(128, 128)
+    _render(r, cam, sphere_splats(12_000), color=(0.7, 0.7, 0.7), lights=[Light((1.0, 0.0, 0.3), (1.0, 1.0, 1.0))])
+    lum = r.to_numpy().astype(float).mean(axis=2)
+    mask = coverage_mask(r)
+    right = lum[:, 64:][mask[:, 64:]].mean()
+    left = lum[:, :64][mask[:, :64]].mean()
+    assert right > left + 40, (right, left)
+    # smooth shading: no speckle between neighbouring object pixels
+    inner = ndimage.binary_erosion(mask, iterations=3)
+    jump = np.abs(np.diff(lum, axis=1))[inner[:, 1:] & inner[:, :-1]]
+    assert np.percentile(jump, 99) < 12
+
+
+def test_stretched_object_has_no_holes():
+    c, u, v, nr = sphere_splats(12_000)
+    s = np.array([2.5, 1.0, 1.0], np.float32)
+    c, u, v = c * s, u * s, v * s  # F = diag(s): axes F t, normals F^-T n
+    nr = nr / s
+    nr /= np.linalg.norm(nr, axis=1, keepdims=True)
+    cam = Camera((0.0, 0.5, 6.5), (0.0, 0.0, 0.0), fov_y=50.0)
+    r = splat_renderer(160, 120)
+    _render(r, cam, (c, u, v, nr))
+    mask = coverage_mask(r)
+    o, d = cam.pixel_rays(160, 120)  # analytic ellipsoid silhouette: scale space back
+    o2, d2 = o / s, d / s
+    a = (d2 * d2).sum(-1)
+    b = 2 * (o2 * d2).sum(-1)
+    cc = (o2 * o2).sum(-1) - 1.0
+    sil = b * b - 4 * a * cc >= 0
+    assert iou(mask, sil) >= 0.97
+    assert int((ndimage.binary_erosion(sil) & ~mask).sum()) == 0
+
+
+def test_points_leave_holes_splats_do_not():
+    n = 8000
+    splats = sphere_splats(n)
+    cam = SPHERE_CAM
+    sil = sphere_silhouette(cam, 128, 128, (0, 0, 0), 1.0)
+    r = splat_renderer(128, 128)
+    _render(r, cam, splats)
+    p = PointRenderer(128, 128, n)
+    c, u, v, nr = splats
+    p.render(cam, c, nr, _const(BLUE, n), _const(RED, n))
+    h_splat = hole_fraction(coverage_mask(r), sil)
+    h_point = hole_fraction(coverage_mask(p), sil)
+    assert h_splat < 1e-3
+    assert h_point > 0.05
+    assert p.to_numpy().shape == (128, 128, 3)
+
+
+def test_zero_radius_splats_are_skipped():
+    c, u, v, nr = sphere_splats(4000)
+    u, v = u.copy(), v.copy()
+    dropped = np.arange(4000) % 2 == 0
+    u[dropped] = 0.0
+    v[dropped] = 0.0
+    r = splat_renderer(96, 96, cap=4000)
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0))
+    _render(r, cam, (c, u, v, nr))
+    ids = r.ids_numpy()
+    assert ids.max() >= 0
+    assert not np.isin(ids[ids >= 0], np.nonzero(dropped)[0]).any()
+    u[:] = 0.0
+    _render(r, cam, (c, u, v, nr))
+    assert not coverage_mask(r).any()
+    assert (r.to_numpy() == r.to_numpy()[0, 0]).all()  # background only
+
+
+def test_deterministic_and_field_inputs_match_numpy():
+    import taichi as ti
+
+    n = 5000
+    c, u, v, nr = sphere_splats(n)
+    r = splat_renderer(96, 96, cap=8000)
+    cam = Camera((0.4, 0.3, 3.0), (0.0, 0.0, 0.0))
+    _render(r, cam, (c, u, v, nr))
+    a, ida = r.to_numpy(), r.ids_numpy()
+    fields = []
+    for arr in (c, u, v, nr, _const(BLUE, n), _const(RED, n)):
+        f = ti.Vector.field(3, ti.f32, shape=8000)
+        buf = np.zeros((8000, 3), np.float32)
+        buf[:n] = arr
+        f.from_numpy(buf)
+        fields.append(f)
+    r.render(cam, *fields, n=n)
+    assert (r.to_numpy() == a).all() and (r.ids_numpy() == ida).all()
+    r.render(cam, *fields, n=n)
+    assert (r.to_numpy() == a).all()
+
+
+def test_pick_returns_splat_under_cursor():
+    c, u, v, nr = sphere_splats(5000)
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0))
+    r = splat_renderer(96, 96, cap=8000)
+    _render(r, cam, (c, u, v, nr))
+    pid, world = r.pick(0.5, 0.5)
+    assert pid >= 0
+    assert np.linalg.norm(world - np.array([0.0, 0.0, 1.0])) < 0.05
+    assert np.linalg.norm(c[pid] - world) < 2.0 * np.linalg.norm(u[pid])
+    assert r.pick(0.01, 0.01)[0] == -1
+
+
+def test_ground_checker_and_occlusion():
+    r = splat_renderer(128, 96, ground_y=-1.0)
+    cam = Camera((0.0, 0.8, 3.5), (0.0, -0.2, 0.0), fov_y=50.0)
+    _render(r, cam, sphere_splats(8000))
+    img = r.to_numpy().astype(int)
+    mask = coverage_mask(r)
+    bottom = img[-12:][~mask[-12:]]
+    assert len(np.unique(bottom // 16, axis=0)) >= 2  # two checker colours
+    bg = np.array(Shading().background) * 255
+    assert np.abs(img[2, 2] - bg).max() <= 2  # sky is background
+    assert mask[48, 64]
+
+
+def test_supersampling_keeps_coverage():
+    r1 = splat_renderer(96, 96, cap=8000)
+    r2 = splat_renderer(96, 96, cap=8000, ss=2)
+    s = sphere_splats(6000)
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0))
+    m1 = coverage_mask(_render(r1, cam, s))
+    m2 = coverage_mask(_render(r2, cam, s))
+    assert r2.to_numpy().shape == (96, 96, 3)
+    assert iou(m1, m2) > 0.97
+
+
+def test_camera_helpers():
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0))
+    d0 = cam.distance
+    cam.orbit(90.0, 0.0)
+    assert math.isclose(cam.distance, d0, rel_tol=1e-9)
+    assert abs(cam.position[2]) < 1e-9 and abs(abs(cam.position[0]) - 3.0) < 1e-9
+    cam.orbit(0.0, 200.0)  # clamped below the pole
+    f, r, up = cam.basis()
+    assert up[1] > 0 and np.isfinite(cam.position).all()
+    cam.zoom(2.0)
+    assert math.isclose(cam.distance, d0 / 2.0, rel_tol=1e-9)
+    lo, hi = np.array([-1.0, 0.0, -0.5]), np.array([2.0, 1.5, 0.5])
+    fr = Camera.framing(lo, hi, aspect=4 / 3)
+    corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
+    px, py, z = fr.project(corners, 640, 480)
+    assert (z > 0).all() and (px > 0).all() and (px < 640).all() and (py > 0).all() and (py < 480).all()
+    with pytest.raises(ValueError):
+        Camera((0, 0, 0), (0, 0, 0))
