@@ -1,0 +1,286 @@
+"""Frame sinks: PNG sequences and MP4 files, written so a crash never leaves a
+half-written file under a final name; plus a small progress reporter.
+
+Every sink takes frames as uint8 (H, W, 3) arrays (row 0 the top), as
+``SplatRenderer.to_numpy()`` returns, and is a context manager.
+"""
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FrameSink", "PngSequenceSink", "Mp4Sink", "MultiSink", "Progress", "even_size"]
+
+
+def _as_frame(frame) -> np.ndarray:
+    a = np.asarray(frame)
+    if a.ndim == 2:
+        a = np.repeat(a[:, :, None], 3, axis=2)
+    if a.ndim != 3 or a.shape[2] not in (3, 4):
+        raise ValueError(f"a frame must be (H, W, 3) or (H, W, 4), got shape {a.shape}")
+    if a.dtype != np.uint8:
+        if np.issubdtype(a.dtype, np.floating):
+            a = (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+        else:
+            a = np.clip(a, 0, 255).astype(np.uint8)
+    return a[:, :, :3]
+
+
+def even_size(width: int, height: int) -> tuple[int, int]:
+    """The even size (rounded up) that yuv420p video needs."""
+    return width + (width & 1), height + (height & 1)
+
+
+class FrameSink:
+    """Base: ``write(frame)``, ``close()``, ``abort()``; a context manager that
+    closes on success and aborts on an exception."""
+
+    frames_written = 0
+
+    def write(self, frame) -> None:  # pragma: no cover - interface
+        raise NotImplementedError
+
+    def close(self) -> None:
+        pass
+
+    def abort(self) -> None:
+        self.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abort()
+        return False
+
+
+class PngSequenceSink(FrameSink):
+    """Writes ``<dir>/<prefix>00000.png``, ``...00001.png``, ... Each file goes
+    to a temporary name first and is moved into place with os.replace, so an
+    interrupted run leaves every earlier frame intact and no partial PNG."""
+
+    def __init__(self, directory, prefix: str = "frame_", start: int = 0, digits: int = 5):
+        self.dir = Path(directory)
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.prefix = prefix
+        self.index = int(start)
+        self.digits = int(digits)
+        self.frames_written = 0
+        self.paths: list[Path] = []
+
+    def path_for(self, index: int) -> Path:
+        return self.dir / f"{self.prefix}{index:0{self.digits}d}.png"
+
+    def write(self, frame) -> None:
+        import imageio.v3 as iio
+
+        a = _as_frame(frame)
+        final = self.path_for(self.index)
+        fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".partial.png", dir=self.dir)
+        os.close(fd)
+        try:
+            iio.imwrite(tmp, a, extension=".png")
+            os.replace(tmp, final)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        self.paths.append(final)
+        self.index += 1
+        self.frames_written += 1
+
+
+class Mp4Sink(FrameSink):
+    """H.264 MP4 through imageio's ffmpeg plugin (libx264, yuv420p).
+
+    ``size`` is the (width, height) of the frames given; odd sizes are padded
+    to even by repeating the last column/row (``odd='pad'``) or cropped
+    (``odd='crop'``). ``quality`` is imageio's 0..10 scale (10 best). The video
+    is written to ``.<name>.partial.mp4`` beside the target and renamed on a
+    successful close; on an exception inside the ``with`` block (or
+    ``abort()``) the partial file is deleted and nothing appears under the
+    final name.
+    """
+
+    def __init__(self, path, fps: float = 30.0, size=None, quality: float = 8.0, odd: str = "pad", codec: str = "libx264"):
+        self.path = Path(path)
+        if self.path.suffix.lower() != ".mp4":
+            raise ValueError(f"Mp4Sink path must end in .mp4: {self.path}")
+        if odd not in ("pad", "crop"):
+            raise ValueError("odd must be 'pad' or 'crop'")
+        if fps <= 0:
+            raise ValueError("fps must be positive")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.fps = float(fps)
+        self.quality = quality
+        self.odd = odd
+        self.codec = codec
+        self.size = tuple(size) if size is not None else None
+        self.tmp_path = self.path.with_name(f".{self.path.stem}.partial.mp4")
+        self._writer = None
+        self._closed = False
+        self.frames_written = 0
+
+    @property
+    def out_size(self) -> tuple[int, int] | None:
+        """(width, height) of the encoded video."""
+        if self.size is None:
+            return None
+        w, h = self.size
+        if self.odd == "pad":
+            return even_size(w, h)
+        return max(2, w - (w & 1)), max(2, h - (h & 1))
+
+    def _fit(self, a: np.ndarray) -> np.ndarray:
+        h, w = a.shape[:2]
+        if self.size is None:
+            self.size = (w, h)
+        if (w, h) != tuple(self.size):
+            raise ValueError(f"frame size {w}x{h} differs from the sink's {self.size[0]}x{self.size[1]}")
+        ow, oh = self.out_size
+        if self.odd == "crop":
+            return np.ascontiguousarray(a[:oh, :ow])
+        if (ow, oh) != (w, h):
+            a = np.pad(a, ((0, oh - h), (0, ow - w), (0, 0)), mode="edge")
+        return np.ascontiguousarray(a)
+
+    def _open(self):
+        import imageio.v2 as iio2
+
+        if self.tmp_path.exists():
+            self.tmp_path.unlink()
+        self._writer = iio2.get_writer(
+            str(self.tmp_path),
+            format="FFMPEG",
+            mode="I",
+            fps=self.fps,
+            codec=self.codec,
+            quality=self.quality,
+            pixelformat="yuv420p",
+            macro_block_size=1,  # we make sizes even ourselves; no silent resizing
+            ffmpeg_log_level="error",
+        )
+
+    def write(self, frame) -> None:
+        if self._closed:
+            raise RuntimeError("write to a closed Mp4Sink")
+        a = self._fit(_as_frame(frame))
+        if self._writer is None:
+            self._open()
+        self._writer.append_data(a)
+        self.frames_written += 1
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._writer is None:  # no frames: no file
+            return
+        try:
+            self._writer.close()
+        except BaseException:
+            self._remove_tmp()
+            raise
+        self._writer = None
+        os.replace(self.tmp_path, self.path)
+
+    def abort(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._writer is not None:
+            try:
+                self._writer.close()
+            except Exception:
+                pass
+            self._writer = None
+        self._remove_tmp()
+
+    def _remove_tmp(self) -> None:
+        try:
+            self.tmp_path.unlink()
+        except FileNotFoundError:
+            pass
+
+
+class MultiSink(FrameSink):
+    """Fans every frame out to several sinks (e.g. PNGs and an MP4)."""
+
+    def __init__(self, *sinks: FrameSink):
+        self.sinks = [s for s in sinks if s is not None]
+        self.frames_written = 0
+
+    def write(self, frame) -> None:
+        a = _as_frame(frame)
+        for s in self.sinks:
+            s.write(a)
+        self.frames_written += 1
+
+    def close(self) -> None:
+        err = None
+        for s in self.sinks:
+            try:
+                s.close()
+            except BaseException as e:  # close the rest, then re-raise
+                err = err or e
+        if err is not None:
+            raise err
+
+    def abort(self) -> None:
+        for s in self.sinks:
+            try:
+                s.abort()
+            except Exception:
+                pass
+
+
+class Progress:
+    """Frames done / total, frames per second and ETA on stderr, at most
+    ``max_rate`` lines per second (and always the last one); ``quiet`` silences it."""
+
+    def __init__(self, total: int | None = None, label: str = "frames", quiet: bool = False, max_rate: float = 2.0, stream=None, clock=time.monotonic):
+        self.total = total
+        self.label = label
+        self.quiet = quiet
+        self.min_interval = 1.0 / max_rate if max_rate > 0 else 0.0
+        self.stream = stream if stream is not None else sys.stderr
+        self.clock = clock
+        self.start = clock()
+        self.done = 0
+        self._last = None
+        self.lines = 0
+
+    def update(self, n: int = 1) -> None:
+        self.done += n
+        now = self.clock()
+        final = self.total is not None and self.done >= self.total
+        if self._last is None or final or now - self._last >= self.min_interval:
+            self._last = now
+            self._emit(now)
+
+    def line(self, now: float | None = None) -> str:
+        now = self.clock() if now is None else now
+        el = max(now - self.start, 1e-9)
+        fps = self.done / el
+        if self.total:
+            pct = 100.0 * self.done / self.total
+            eta = (self.total - self.done) / fps if fps > 0 else float("inf")
+            eta_s = "?" if not np.isfinite(eta) else f"{eta:.1f}s"
+            return f"{self.label} {self.done}/{self.total} ({pct:.0f}%)  {fps:.1f} fps  ETA {eta_s}"
+        return f"{self.label} {self.done}  {fps:.1f} fps"
+
+    def _emit(self, now: float) -> None:
+        if self.quiet:
+            return
+        print(self.line(now), file=self.stream, flush=True)
+        self.lines += 1
+
+    def finish(self) -> None:
+        if self._last is None or (self.total is None or self.done < self.total):
+            self._emit(self.clock())
