@@ -1,0 +1,140 @@
+"""GGUI viewer, offscreen (Mesa software Vulkan); skipped where GGUI cannot start."""
+import numpy as np
+import pytest
+
+from taichi_splat import runtime
+from taichi_splat.bench_render import sphere_splats
+from taichi_splat.render import Camera, SplatRenderer
+from taichi_splat.viewer import SimLike, Viewer, ViewerUnavailable, require_vulkan, vulkan_available
+
+
+class FakeSim:
+    """The viewer Protocol over a static sphere of splats; records calls."""
+
+    def __init__(self, n=3000):
+        import taichi as ti
+
+        arrays = list(sphere_splats(n))
+        arrays.append(np.tile(np.array([0.3, 0.55, 0.85], np.float32), (n, 1)))
+        arrays.append(np.tile(np.array([0.85, 0.25, 0.2], np.float32), (n, 1)))
+        self.fields = []
+        for a in arrays:
+            f = ti.Vector.field(3, ti.f32, shape=n)
+            f.from_numpy(a)
+            self.fields.append(f)
+        self.centers = arrays[0]
+        self.num_splats = n
+        self.calls = []
+
+    def step(self):
+        self.calls.append(("step",))
+
+    def reset(self):
+        self.calls.append(("reset",))
+
+    def render_fields(self):
+        return (*self.fields, self.num_splats)
+
+    def grab_begin(self, splat_id, world_point):
+        self.calls.append(("grab_begin", splat_id, np.array(world_point)))
+
+    def grab_move(self, world_point):
+        self.calls.append(("grab_move", np.array(world_point)))
+
+    def grab_end(self):
+        self.calls.append(("grab_end",))
+
+    def set_fracture(self, enabled):
+        self.calls.append(("set_fracture", enabled))
+
+    def cut_plane(self, point, normal):
+        self.calls.append(("cut_plane", np.array(point), np.array(normal)))
+
+
+@pytest.fixture(scope="module")
+def viewer():
+    runtime.ensure_init()
+    if not vulkan_available():
+        pytest.skip("GGUI/Vulkan unavailable (no offscreen ti.ui window could be created)")
+    sim = FakeSim()
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
+    v = Viewer(sim, SplatRenderer(96, 72, sim.num_splats), cam, show_window=False)
+    yield v
+    v.close()
+
+
+def test_fake_sim_satisfies_protocol():
+    runtime.ensure_init()
+    assert isinstance(FakeSim(10), SimLike)
+
+
+def test_unavailable_message_names_headless_path(monkeypatch):
+    import taichi_splat.viewer as vw
+
+    monkeypatch.setattr(vw, "vulkan_available", lambda arch=None: False)
+    monkeypatch.setattr(vw, "unavailable_reason", lambda arch=None: "no driver")
+    with pytest.raises(ViewerUnavailable, match="taichi-splat render"):
+        require_vulkan()
+
+
+def test_frames_and_snapshot(viewer):
+    assert viewer.run(max_frames=3) == 3
+    assert sum(1 for c in viewer.sim.calls if c[0] == "step") >= 3
+    snap = viewer.snapshot()
+    assert snap.shape == (72, 96, 3) and snap.dtype == np.uint8
+    corner = snap[70, 94].astype(int)  # background (the overlay sits top-left)
+    centre = snap[36, 48].astype(int)
+    assert np.abs(centre - corner).sum() > 60
+    # the window shows the renderer's image
+    img = viewer.renderer.to_numpy().astype(int)
+    assert np.abs(snap[30:42, 40:56].astype(int) - img[30:42, 40:56]).max() <= 3
+
+
+def test_left_drag_grabs_splat_under_cursor(viewer):
+    viewer.frame()
+    viewer.sim.calls.clear()
+    viewer.handle_drag(0.5, 0.5, 0.6, 0.55, button="left", steps=3)
+    names = [c[0] for c in viewer.sim.calls]
+    assert names == ["grab_begin", "grab_move", "grab_move", "grab_move", "grab_end"]
+    _, pid, world = viewer.sim.calls[0]
+    assert 0 <= pid < viewer.sim.num_splats
+    assert np.linalg.norm(world - np.array([0.0, 0.0, 1.0])) < 0.1
+    assert np.linalg.norm(viewer.sim.centers[pid] - world) < 0.1
+    last = viewer.sim.calls[-2][1]
+    f = viewer.camera.basis()[0]
+    # moved right and up, in the plane facing the camera through the grab point
+    assert last[0] > world[0] + 0.05 and last[1] > world[1]
+    assert abs(np.dot(last - world, f)) < 1e-6
+
+
+def test_drag_on_background_grabs_nothing(viewer):
+    viewer.sim.calls.clear()
+    viewer.handle_drag(0.02, 0.02, 0.3, 0.3)
+    assert viewer.sim.calls == []
+
+
+def test_right_drag_orbits_and_keys(viewer):
+    d0 = viewer.camera.distance
+    p0 = viewer.camera.position.copy()
+    viewer.handle_drag(0.5, 0.5, 0.7, 0.5, button="right")
+    assert np.linalg.norm(viewer.camera.position - p0) > 0.1
+    assert abs(viewer.camera.distance - d0) < 1e-9
+    viewer.handle_key("=")
+    assert viewer.camera.distance < d0
+    viewer.sim.calls.clear()
+    viewer.handle_key(" ")
+    assert viewer.paused
+    viewer.frame()
+    assert not any(c[0] == "step" for c in viewer.sim.calls)
+    viewer.handle_key("n")
+    viewer.frame()
+    assert sum(c[0] == "step" for c in viewer.sim.calls) == 1
+    viewer.handle_key(" ")
+    viewer.handle_key("r")
+    viewer.handle_key("f")
+    viewer.handle_key("c")
+    names = [c[0] for c in viewer.sim.calls]
+    assert "reset" in names and ("set_fracture", False) in viewer.sim.calls
+    cut = [c for c in viewer.sim.calls if c[0] == "cut_plane"][0]
+    assert np.allclose(cut[1], viewer.camera.target)
+    assert np.allclose(cut[2], viewer.camera.basis()[1])
