@@ -36,6 +36,7 @@ from . import runtime
 __all__ = [
     "Camera",
     "Light",
+    "Shading",
     "DEFAULT_LIGHTS",
     "SplatRenderer",
     "PointRenderer",

@@ -186,6 +186,7 @@ class Viewer:
         self._last_t = None
         self._drag = None  # ('orbit', u, v) | ('grab', depth) while a button is held
         self._last_cursor = None
+        self._last_buffer = None
         self.window = ti.ui.Window(title, (renderer.width, renderer.height), show_window=self.show_window, vsync=False, fps_limit=fps_limit)
         self.canvas = self.window.get_canvas()
         self.gui = self.window.get_gui() if overlay else None
@@ -292,7 +293,9 @@ class Viewer:
         self.renderer.render(self.camera, c, u, v, nr, col, icol, n=int(n))
         self.canvas.set_image(self.renderer.image)
         if self.gui is not None:
-            with self.gui.sub_window("stats", 0.01, 0.01, 0.34, 0.13) as g:
+            wf = min(1.0, 250.0 / self.renderer.width)  # about 250 x 66 pixels
+            hf = min(1.0, 66.0 / self.renderer.height)
+            with self.gui.sub_window("stats", 0.0, 0.0, wf, hf) as g:
                 g.text(f"{self.fps:5.1f} fps   {int(getattr(self.sim, 'num_splats', n))} splats")
                 state = "paused" if self.paused else "running"
                 g.text(f"{state}   fracture {'on' if self.fracture else 'off'}")
@@ -313,6 +316,10 @@ class Viewer:
         self.frames += 1
         if self.show_window:
             self.window.show()
+        else:
+            # offscreen there is no show() (it crashes); reading the image back
+            # is what renders the frame (and lets imgui lay its windows out)
+            self._last_buffer = self.window.get_image_buffer_as_numpy()
 
     @property
     def running(self) -> bool:
@@ -330,7 +337,8 @@ class Viewer:
 
     def snapshot(self) -> np.ndarray:
         """The window content as uint8 (H, W, 3), row 0 the top."""
-        a = self.window.get_image_buffer_as_numpy()  # (W, H, 4) floats, y up
+        a = self._last_buffer if self._last_buffer is not None else self.window.get_image_buffer_as_numpy()
+        # (W, H, 4) floats, y up
         rgb = np.asarray(a)[:, :, :3].transpose(1, 0, 2)[::-1]
         return (np.clip(rgb, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
 

@@ -58,7 +58,7 @@ def viewer():
         pytest.skip("GGUI/Vulkan unavailable (no offscreen ti.ui window could be created)")
     sim = FakeSim()
     cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
-    v = Viewer(sim, SplatRenderer(96, 72, sim.num_splats), cam, show_window=False)
+    v = Viewer(sim, SplatRenderer(200, 150, sim.num_splats), cam, show_window=False)
     yield v
     v.close()
 
@@ -81,13 +81,15 @@ def test_frames_and_snapshot(viewer):
     assert viewer.run(max_frames=3) == 3
     assert sum(1 for c in viewer.sim.calls if c[0] == "step") >= 3
     snap = viewer.snapshot()
-    assert snap.shape == (72, 96, 3) and snap.dtype == np.uint8
-    corner = snap[70, 94].astype(int)  # background (the overlay sits top-left)
-    centre = snap[36, 48].astype(int)
+    assert snap.shape == (150, 200, 3) and snap.dtype == np.uint8
+    corner = snap[148, 198].astype(int)  # background (the overlay sits top-left)
+    centre = snap[85, 100].astype(int)
     assert np.abs(centre - corner).sum() > 60
-    # the window shows the renderer's image
+    # the window shows the renderer's image below the overlay ...
     img = viewer.renderer.to_numpy().astype(int)
-    assert np.abs(snap[30:42, 40:56].astype(int) - img[30:42, 40:56]).max() <= 3
+    assert np.abs(snap[75:100, 80:120].astype(int) - img[75:100, 80:120]).max() <= 3
+    # ... and the stats overlay on top of it
+    assert np.abs(snap[5:60, 5:190].astype(int) - img[5:60, 5:190]).max() > 60
 
 
 def test_left_drag_grabs_splat_under_cursor(viewer):
