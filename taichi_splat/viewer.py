@@ -187,6 +187,7 @@ class Viewer:
         self._drag = None  # ('orbit', u, v) | ('grab', depth) while a button is held
         self._last_cursor = None
         self._last_buffer = None
+        self._buttons = (False, False)
         self.window = ti.ui.Window(title, (renderer.width, renderer.height), show_window=self.show_window, vsync=False, fps_limit=fps_limit)
         self.canvas = self.window.get_canvas()
         self.gui = self.window.get_gui() if overlay else None
@@ -267,22 +268,28 @@ class Viewer:
             self.window.running = False
 
     def _poll_window(self) -> None:
-        """Translate real window events (only when the window is shown)."""
+        """Translate real window input (only when the window is shown).
+
+        ti.ui's Python events carry a key but not whether it was a press or a
+        release, and asking for one kind drops the other, so keys come from the
+        press events and mouse buttons from their held state, frame to frame."""
         ti = self.ti
         w = self.window
         u, v = w.get_cursor_pos()
-        for e in w.get_events():
-            if e.type == ti.ui.PRESS:
-                if e.key == ti.ui.LMB:
-                    self.pointer_down(u, v, "left", alt=w.is_pressed(ti.ui.ALT))
-                elif e.key == ti.ui.RMB:
-                    self.pointer_down(u, v, "right")
-                else:
-                    self.handle_key(e.key)
-            elif e.type == ti.ui.RELEASE and e.key in (ti.ui.LMB, ti.ui.RMB):
-                self.pointer_up("left" if e.key == ti.ui.LMB else "right")
-        if self._drag is not None and (u, v) != self._last_cursor:
+        lmb, rmb = w.is_pressed(ti.ui.LMB), w.is_pressed(ti.ui.RMB)
+        for e in w.get_events(ti.ui.PRESS):
+            if e.key not in (ti.ui.LMB, ti.ui.RMB, ti.ui.MMB):
+                self.handle_key(e.key)
+        was_l, was_r = self._buttons
+        if lmb and not was_l and self._drag is None:
+            self.pointer_down(u, v, "left", alt=w.is_pressed(ti.ui.ALT))
+        elif rmb and not was_r and self._drag is None:
+            self.pointer_down(u, v, "right")
+        elif self._drag is not None and not (lmb or rmb):
+            self.pointer_up()
+        elif self._drag is not None and (u, v) != self._last_cursor:
             self.pointer_move(u, v)
+        self._buttons = (lmb, rmb)
         self._last_cursor = (u, v)
 
     # -- loop ------------------------------------------------------------------
