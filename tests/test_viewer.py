@@ -140,3 +140,59 @@ def test_right_drag_orbits_and_keys(viewer):
     cut = [c for c in viewer.sim.calls if c[0] == "cut_plane"][0]
     assert np.allclose(cut[1], viewer.camera.target)
     assert np.allclose(cut[2], viewer.camera.basis()[1])
+
+
+class _FakeEvent:
+    def __init__(self, key):
+        self.key = key
+
+
+class _ScriptedWindow:
+    """Stands in for a shown ti.ui.Window: scripted cursor, buttons, key presses."""
+
+    running = True
+
+    def __init__(self, script):
+        self.script = list(script)
+        self.now = {"pos": (0.5, 0.5), "held": set(), "keys": []}
+
+    def advance(self):
+        if self.script:
+            self.now = self.script.pop(0)
+
+    def get_cursor_pos(self):
+        return self.now["pos"]
+
+    def is_pressed(self, *keys):
+        return any(k in self.now["held"] for k in keys)
+
+    def get_events(self, tag=None):
+        return [_FakeEvent(k) for k in self.now["keys"]]
+
+    def show(self):
+        pass
+
+
+def test_window_input_translation(viewer):
+    import taichi as ti
+
+    viewer.frame()  # fresh ids for picking
+    script = [
+        {"pos": (0.5, 0.5), "held": {ti.ui.LMB}, "keys": [ti.ui.LMB]},
+        {"pos": (0.55, 0.5), "held": {ti.ui.LMB}, "keys": []},
+        {"pos": (0.6, 0.5), "held": {ti.ui.LMB}, "keys": []},
+        {"pos": (0.6, 0.5), "held": set(), "keys": ["f"]},
+    ]
+    real = viewer.window
+    fake = _ScriptedWindow(script)
+    viewer.sim.calls.clear()
+    viewer.window, viewer.show_window = fake, True
+    try:
+        viewer.fracture = True
+        for _ in range(4):
+            fake.advance()
+            viewer._poll_window()
+    finally:
+        viewer.window, viewer.show_window = real, False
+    names = [c[0] for c in viewer.sim.calls]
+    assert names == ["grab_begin", "grab_move", "grab_move", "set_fracture", "grab_end"]
