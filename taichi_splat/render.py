@@ -46,6 +46,7 @@ __all__ = [
     "sphere_silhouette",
     "mesh_silhouette",
     "tangent_frame",
+    "splat_axes_from_deformation",
 ]
 
 MAX_LIGHTS = 8
@@ -246,7 +247,7 @@ class Shading:
     ground_y: float | None = None
     checker_size: float = 0.25
     ground_colors: tuple = ((0.78, 0.78, 0.80), (0.55, 0.56, 0.60))
-    ground_fade: float = 12.0  # distance (in checker tiles x 10) where the ground fades to background
+    ground_fade: float = 30.0  # view distance (world units) over which the ground fades into the background
     default_interior: Sequence[float] = (0.85, 0.25, 0.2)
 
 
@@ -321,7 +322,7 @@ class _RasterTarget:
                     0.0 if sh.ground_y is None else 1.0,
                     gy,
                     sh.checker_size,
-                    sh.ground_fade * 10.0 * sh.checker_size,
+                    sh.ground_fade,
                 ],
                 np.float32,
             )
@@ -868,3 +869,37 @@ def tangent_frame(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
     t2 = np.cross(n, t1)
     return t1, t2
+
+
+@ti.kernel
+def splat_axes_from_deformation(
+    F: ti.template(),
+    t1: ti.template(),
+    t2: ti.template(),
+    radius: ti.template(),
+    normal0: ti.template(),
+    axes_u: ti.template(),
+    axes_v: ti.template(),
+    normals: ti.template(),
+    n: ti.i32,
+):
+    """Renderer inputs from a deformed state (METHOD.md section 5):
+    axes_u = F t1 r, axes_v = F t2 r and normals = normalize(F^-T n0), the
+    latter computed as the cofactor form (F t1) x (F t2), oriented like n0.
+    F: ti.Matrix.field(3, 3); t1, t2, normal0, outputs: ti.Vector.field(3);
+    radius: ti.field(f32). A splat with radius 0 (dropped) gets zero axes."""
+    for i in range(n):
+        r = radius[i]
+        u = F[i] @ t1[i]
+        v = F[i] @ t2[i]
+        nn = u.cross(v)
+        if t1[i].cross(t2[i]).dot(normal0[i]) < 0.0:
+            nn = -nn
+        if r > 0.0 and nn.norm_sqr() > 0.0:
+            axes_u[i] = u * r
+            axes_v[i] = v * r
+            normals[i] = nn.normalized()
+        else:
+            axes_u[i] = ti.math.vec3(0.0)
+            axes_v[i] = ti.math.vec3(0.0)
+            normals[i] = normal0[i]

@@ -28,6 +28,7 @@ import functools
 import os
 import subprocess
 import sys
+import tempfile
 import time
 from typing import Protocol, runtime_checkable
 
@@ -107,13 +108,15 @@ print("GGUI-OK")
 @functools.lru_cache(maxsize=None)
 def _probe(arch: str, timeout: float) -> tuple[bool, str]:
     try:
-        p = subprocess.run(
-            [sys.executable, "-c", _PROBE, arch],
-            capture_output=True,
-            text=True,
-            timeout=timeout,
-            env={**os.environ, "TI_LOG_LEVEL": "error"},
-        )
+        with tempfile.TemporaryDirectory() as tmp:  # imgui writes ./imgui.ini
+            p = subprocess.run(
+                [sys.executable, "-c", _PROBE, arch],
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+                cwd=tmp,
+                env={**os.environ, "TI_LOG_LEVEL": "error"},
+            )
     except subprocess.TimeoutExpired:
         return False, f"probe timed out after {timeout:.0f}s"
     except OSError as e:

@@ -295,3 +295,38 @@ def test_camera_helpers():
     assert (z > 0).all() and (px > 0).all() and (px < 640).all() and (py > 0).all() and (py < 480).all()
     with pytest.raises(ValueError):
         Camera((0, 0, 0), (0, 0, 0))
+
+
+def test_splat_axes_from_deformation():
+    import taichi as ti
+
+    from taichi_splat.render import splat_axes_from_deformation
+
+    n = 3
+    rng = np.random.default_rng(1)
+    nrm = rng.normal(size=(n, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    from taichi_splat.render import tangent_frame
+
+    t1, t2 = tangent_frame(nrm)
+    Fs = np.stack([np.diag([2.5, 1.0, 1.0]), np.eye(3) + 0.3 * rng.normal(size=(3, 3)), np.eye(3)])
+    rad = np.array([0.1, 0.2, 0.0])
+    fF = ti.Matrix.field(3, 3, ti.f32, shape=n)
+    fF.from_numpy(Fs.astype(np.float32))
+
+    def vec(a):
+        f = ti.Vector.field(3, ti.f32, shape=n)
+        f.from_numpy(np.asarray(a, np.float32))
+        return f
+
+    ft1, ft2, fn0 = vec(t1), vec(t2), vec(nrm)
+    fr = ti.field(ti.f32, shape=n)
+    fr.from_numpy(rad.astype(np.float32))
+    out = [ti.Vector.field(3, ti.f32, shape=n) for _ in range(3)]
+    splat_axes_from_deformation(fF, ft1, ft2, fr, fn0, *out, n)
+    u, v, nn = (o.to_numpy() for o in out)
+    for i in range(2):
+        assert np.allclose(u[i], Fs[i] @ t1[i] * rad[i], atol=1e-5)
+        ref = np.linalg.inv(Fs[i]).T @ nrm[i]
+        assert np.allclose(nn[i], ref / np.linalg.norm(ref), atol=1e-4)
+    assert not u[2].any() and not v[2].any()

@@ -1,4 +1,6 @@
 """GGUI viewer, offscreen (Mesa software Vulkan); skipped where GGUI cannot start."""
+import os
+
 import numpy as np
 import pytest
 
@@ -52,15 +54,21 @@ class FakeSim:
 
 
 @pytest.fixture(scope="module")
-def viewer():
+def viewer(tmp_path_factory):
     runtime.ensure_init()
     if not vulkan_available():
         pytest.skip("GGUI/Vulkan unavailable (no offscreen ti.ui window could be created)")
-    sim = FakeSim()
-    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
-    v = Viewer(sim, SplatRenderer(200, 150, sim.num_splats), cam, show_window=False)
-    yield v
-    v.close()
+    # imgui saves its window layout to ./imgui.ini: keep it out of the tree
+    old = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("ggui"))
+    try:
+        sim = FakeSim()
+        cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
+        v = Viewer(sim, SplatRenderer(200, 150, sim.num_splats), cam, show_window=False)
+        yield v
+        v.close()
+    finally:
+        os.chdir(old)
 
 
 def test_fake_sim_satisfies_protocol():
