@@ -521,6 +521,8 @@ class SplatRenderer(_RasterTarget):
                 if a.shape[0] < n:
                     raise ValueError(f"field of shape {a.shape} holds fewer than n={n} splats")
             return arrays
+        if n > self.capacity:
+            raise ValueError(f"n={n} exceeds the renderer capacity {self.capacity}")
         fields = self._input_fields()
         out = []
         for a, f in zip(arrays, fields):
@@ -543,7 +545,7 @@ class SplatRenderer(_RasterTarget):
         if n is None:
             n = centers.shape[0]
         n = int(n)
-        if n > self.capacity:
+        if n > self.capacity and not isinstance(centers, ti.Field):
             raise ValueError(f"n={n} exceeds the renderer capacity {self.capacity}")
         if interior_colors is None:
             interior_colors = np.asarray(self.shading.default_interior, np.float32)
@@ -752,6 +754,10 @@ class PointRenderer(_RasterTarget):
         self._points_resolve(*fields)
         self._downsample()
         return self
+
+    def render_like_splats(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None):
+        """SplatRenderer.render's signature; the axes are ignored."""
+        return self.render(camera, centers, normals, colors, interior_colors, n=n, lights=lights)
 
     @ti.func
     def _point_pixel(self, p: ti.math.vec3):
