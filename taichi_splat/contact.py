@@ -1,0 +1,316 @@
+"""Contact stage: ground, static obstacles, kinematic tools, pins, grabbing, and
+collisions between pieces through cluster-sphere proxies (METHOD.md section 6)."""
+import dataclasses
+
+import numpy as np
+import taichi as ti
+
+from .errors import InputError
+
+MAX_OBSTACLES = 32
+MAX_PROBES = 8
+
+
+@dataclasses.dataclass
+class Plane:
+    point: tuple = (0.0, 0.0, 0.0)
+    normal: tuple = (0.0, 1.0, 0.0)
+
+
+@dataclasses.dataclass
+class Sphere:
+    centre: tuple = (0.0, 0.0, 0.0)
+    radius: float = 1.0
+
+
+@dataclasses.dataclass
+class Box:
+    """Axis-aligned box."""
+    centre: tuple = (0.0, 0.0, 0.0)
+    half_extents: tuple = (0.5, 0.5, 0.5)
+
+
+@dataclasses.dataclass
+class Probe:
+    """A kinematic sphere moving through keyframes (time, position), linearly interpolated."""
+    radius: float
+    keyframes: list  # [(t, (x, y, z)), ...] sorted by t
+
+    def position(self, t: float) -> np.ndarray:
+        times = np.array([k[0] for k in self.keyframes], np.float64)
+        pos = np.array([k[1] for k in self.keyframes], np.float64)
+        return np.array([np.interp(t, times, pos[:, d]) for d in range(3)])
+
+
+@dataclasses.dataclass
+class Grabber:
+    """Attach the splats within `radius` of `point` at time `start`, move them along
+    `keyframes` (time, position of the handle), release at `end`."""
+    point: tuple
+    radius: float
+    start: float
+    end: float
+    keyframes: list
+
+
+@dataclasses.dataclass
+class Cut:
+    """Cut along a plane (or a disk of `radius` on it, 0 = infinite) at `time`."""
+    time: float
+    point: tuple
+    normal: tuple
+    radius: float = 0.0
+
+
+@ti.data_oriented
+class Environment:
+    """Everything that is not an object: ground, obstacles, tools."""
+
+    def __init__(self, *, ground: float | None = 0.0, planes=(), spheres=(), boxes=(), probes=(),
+                 grabbers=(), cuts=(), piece_collisions: bool = True):
+        for name, items in (("planes", planes), ("spheres", spheres), ("boxes", boxes)):
+            if len(items) > MAX_OBSTACLES:
+                raise InputError(f"environment.{name}: at most {MAX_OBSTACLES}, got {len(items)}")
+        if len(probes) > MAX_PROBES:
+            raise InputError(f"tools.probes: at most {MAX_PROBES}, got {len(probes)}")
+        self.ground = ground
+        self.planes, self.spheres, self.boxes = list(planes), list(spheres), list(boxes)
+        if ground is not None:
+            self.planes.insert(0, Plane((0.0, float(ground), 0.0), (0.0, 1.0, 0.0)))
+        self.probes, self.grabbers, self.cuts = list(probes), list(grabbers), list(cuts)
+        self.piece_collisions = piece_collisions
+        # Obstacles.
+        self.plane_point = ti.Vector.field(3, ti.f32, MAX_OBSTACLES)
+        self.plane_normal = ti.Vector.field(3, ti.f32, MAX_OBSTACLES)
+        self.sphere_data = ti.Vector.field(4, ti.f32, MAX_OBSTACLES)
+        self.box_centre = ti.Vector.field(3, ti.f32, MAX_OBSTACLES)
+        self.box_half = ti.Vector.field(3, ti.f32, MAX_OBSTACLES)
+        self.n_planes, self.n_spheres, self.n_boxes = len(self.planes), len(self.spheres), len(self.boxes)
+        # Kinematic probes: position, velocity (set per substep), radius.
+        self.probe_pos = ti.Vector.field(3, ti.f32, MAX_PROBES)
+        self.probe_vel = ti.Vector.field(3, ti.f32, MAX_PROBES)
+        self.probe_radius = ti.field(ti.f32, MAX_PROBES)
+        self.handle = ti.Vector.field(3, ti.f32, ())
+        self.handle_vel = ti.Vector.field(3, ti.f32, ())
+        self.grab_count = ti.field(ti.i32, ())
+        self._grab_active = False
+        self._scripted_grab = None
+        self._upload_obstacles()
+
+    def _upload_obstacles(self):
+        pp = np.zeros((MAX_OBSTACLES, 3), np.float32)
+        pn = np.zeros((MAX_OBSTACLES, 3), np.float32)
+        for i, p in enumerate(self.planes):
+            nrm = np.asarray(p.normal, np.float64)
+            if not np.linalg.norm(nrm) > 0:
+                raise InputError(f"environment.planes[{i}].normal must be non-zero")
+            pp[i], pn[i] = p.point, nrm / np.linalg.norm(nrm)
+        self.plane_point.from_numpy(pp)
+        self.plane_normal.from_numpy(pn)
+        sd = np.zeros((MAX_OBSTACLES, 4), np.float32)
+        for i, sph in enumerate(self.spheres):
+            sd[i] = (*sph.centre, sph.radius)
+        self.sphere_data.from_numpy(sd)
+        bc = np.zeros((MAX_OBSTACLES, 3), np.float32)
+        bh = np.zeros((MAX_OBSTACLES, 3), np.float32)
+        for i, b in enumerate(self.boxes):
+            bc[i], bh[i] = b.centre, b.half_extents
+        self.box_centre.from_numpy(bc)
+        self.box_half.from_numpy(bh)
+
+    def attach(self, model, state):
+        """Bind to a model/state (called by Simulation) and allocate per-splat tool data."""
+        self.model, self.state = model, state
+        n = model.n
+        self.grab_offset = ti.Vector.field(3, ti.f32, n)
+        self.grabbed = ti.field(ti.i32, n)
+        self.dropped = ti.field(ti.i32, n)
+        self.reset()
+
+    def reset(self):
+        self.grabbed.fill(0)
+        self.dropped.fill(0)
+        self.grab_count[None] = 0
+        self._grab_active = False
+        self._scripted_grab = None
+        self.n_probes = len(self.probes)
+        self.probe_radius.from_numpy(np.array([p.radius for p in self.probes] + [0.0] * (MAX_PROBES - len(self.probes)),
+                                              np.float32))
+        self._probe_prev = [p.position(0.0) for p in self.probes]
+
+    def field_bytes(self):
+        from .model import _field_bytes
+        return _field_bytes(self)
+
+    # ------------------------------------------------------------------ tools from the host
+    def update_tools(self, t: float, h: float):
+        """Move probes and scripted grabbers to their positions at time t + h."""
+        if self.probes:
+            pos = np.zeros((MAX_PROBES, 3), np.float32)
+            vel = np.zeros((MAX_PROBES, 3), np.float32)
+            for i, p in enumerate(self.probes):
+                pos[i] = p.position(t + h)
+                vel[i] = (pos[i] - p.position(t)) / h
+            self.probe_pos.from_numpy(pos)
+            self.probe_vel.from_numpy(vel)
+        for g in self.grabbers:
+            if g.start <= t < g.end and self._scripted_grab is not g:
+                self.grab(np.asarray(g.point, np.float32), g.radius, -1)
+                self._scripted_grab = g
+            if self._scripted_grab is g:
+                if t >= g.end:
+                    self.release_grab()
+                    self._scripted_grab = None
+                else:
+                    self.move_grab(Probe(0.0, g.keyframes).position(t + h))
+
+    def grab(self, centre, radius: float, obj: int) -> int:
+        """Attach splats within radius of centre (of object obj, or any if obj < 0)."""
+        self.handle[None] = ti.Vector(np.asarray(centre, np.float32))
+        self.handle_vel[None] = ti.Vector([0.0, 0.0, 0.0])
+        self._handle_target = np.asarray(centre, np.float32)
+        self.grab_count[None] = 0
+        self._attach_grab(float(radius), int(obj))
+        self._grab_active = True
+        return int(self.grab_count[None])
+
+    def move_grab(self, point):
+        """Where the handle should be; it moves there at the next substep."""
+        if self._grab_active:
+            self._handle_target = np.asarray(point, np.float32)
+
+    def release_grab(self):
+        self.grabbed.fill(0)
+        self._grab_active = False
+
+    def drop_splats(self, ids: np.ndarray):
+        d = self.dropped.to_numpy()
+        d[ids] = 1
+        self.dropped.from_numpy(d)
+
+    @ti.kernel
+    def _attach_grab(self, radius: ti.f32, obj: ti.i32):
+        for i in range(self.model.n):
+            offset = self.state.position[i] - self.handle[None]
+            if offset.norm() <= radius and (obj < 0 or self.model.object_id[i] == obj):
+                self.grabbed[i] = 1
+                self.grab_offset[i] = offset
+                self.grab_count[None] += 1
+
+    # ------------------------------------------------------------------ per substep
+    def resolve(self, h: float):
+        if self._grab_active:
+            old = self.handle[None].to_numpy()
+            self.handle_vel[None] = ti.Vector((self._handle_target - old) / h)
+            self.handle[None] = ti.Vector(self._handle_target)
+        self.resolve_splats(h, self.n_planes, self.n_spheres, self.n_boxes, self.n_probes)
+        if self.piece_collisions and self.state.n_pieces > 1:
+            self.push_apart_pieces()
+            self.apply_piece_push(h)
+
+    @ti.func
+    def _bounce(self, v, n, vel_surface, restitution, friction):
+        """Velocity after contact with a surface of normal n moving at vel_surface."""
+        rel = v - vel_surface
+        vn = rel.dot(n)
+        if vn < 0:
+            vt = rel - vn * n
+            vt_norm = vt.norm()
+            keep = 0.0
+            if vt_norm > 1.0e-12:
+                keep = ti.max(0.0, 1.0 - friction * (1.0 + restitution) * (-vn) / vt_norm)
+            rel = vt * keep - restitution * vn * n
+        return rel + vel_surface
+
+    @ti.kernel
+    def resolve_splats(self, h: ti.f32, n_planes: ti.i32, n_spheres: ti.i32, n_boxes: ti.i32, n_probes: ti.i32):
+        for i in range(self.model.n):
+            o = self.model.object_id[i]
+            e, mu = self.model.obj_restitution[o], self.model.obj_friction[o]
+            x, v = self.state.position[i], self.state.velocity[i]
+            zero = ti.Vector([0.0, 0.0, 0.0])
+            for p in range(n_planes):
+                d = (x - self.plane_point[p]).dot(self.plane_normal[p])
+                if d < 0:
+                    x -= d * self.plane_normal[p]
+                    v = self._bounce(v, self.plane_normal[p], zero, e, mu)
+            for k in range(n_spheres):
+                c = ti.Vector([self.sphere_data[k][0], self.sphere_data[k][1], self.sphere_data[k][2]])
+                r = self.sphere_data[k][3]
+                off = x - c
+                dist = off.norm()
+                if dist < r:
+                    nrm = off / ti.max(dist, 1.0e-12) if dist > 1.0e-12 else ti.Vector([0.0, 1.0, 0.0])
+                    x = c + nrm * r
+                    v = self._bounce(v, nrm, zero, e, mu)
+            for b in range(n_boxes):
+                local = x - self.box_centre[b]
+                half = self.box_half[b]
+                inside = ti.abs(local[0]) < half[0] and ti.abs(local[1]) < half[1] and ti.abs(local[2]) < half[2]
+                if inside:
+                    # Leave through the nearest face.
+                    axis = 0
+                    depth = half[0] - ti.abs(local[0])
+                    for a in ti.static(range(1, 3)):
+                        da = half[a] - ti.abs(local[a])
+                        if da < depth:
+                            depth, axis = da, a
+                    nrm = ti.Vector([0.0, 0.0, 0.0])
+                    nrm[axis] = 1.0 if local[axis] >= 0 else -1.0
+                    x += depth * nrm
+                    v = self._bounce(v, nrm, zero, e, mu)
+            for k in range(n_probes):
+                off = x - self.probe_pos[k]
+                r = self.probe_radius[k]
+                dist = off.norm()
+                if dist < r:
+                    nrm = off / ti.max(dist, 1.0e-12) if dist > 1.0e-12 else ti.Vector([0.0, 1.0, 0.0])
+                    x = self.probe_pos[k] + nrm * r
+                    v = self._bounce(v, nrm, self.probe_vel[k], 0.0, mu)
+            if self.state.pinned[i]:
+                x = self.state.pin_target[i]
+                v = zero
+            if self.grabbed[i]:
+                target = self.handle[None] + self.grab_offset[i]
+                x = target
+                v = self.handle_vel[None]
+            if self.dropped[i]:
+                v = zero
+            self.state.position[i], self.state.velocity[i] = x, v
+
+    @ti.kernel
+    def push_apart_pieces(self):
+        """Cluster-sphere proxies of different pieces that overlap push apart (Jones et al. 2016)."""
+        for c in range(self.model.k):
+            self.state.cluster_push[c] = ti.Vector([0.0, 0.0, 0.0])
+        for a, b in ti.ndrange(self.model.k, self.model.k):
+            if a < b and self.state.piece[a] != self.state.piece[b] and self.state.cluster_offset[a + 1] > self.state.cluster_offset[a] \
+                    and self.state.cluster_offset[b + 1] > self.state.cluster_offset[b]:
+                d = self.state.cm[b] - self.state.cm[a]
+                dist = d.norm()
+                reach = self.state.proxy_radius[a] + self.state.proxy_radius[b]
+                if dist < reach and dist > 1.0e-9:
+                    n = d / dist
+                    push = 0.5 * (reach - dist) * n
+                    self.state.cluster_push[a] -= push
+                    self.state.cluster_push[b] += push
+
+    @ti.kernel
+    def apply_piece_push(self, h: ti.f32):
+        for i in range(self.model.n):
+            push = ti.Vector([0.0, 0.0, 0.0])
+            wsum = 0.0
+            for jj in range(self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]):
+                j = self.state.splat_mem[jj]
+                if self.state.mem_active[j]:
+                    push += self.state.mem_weight[j] * self.state.cluster_push[self.state.mem_cluster[j]]
+                    wsum += self.state.mem_weight[j]
+            if wsum > 0 and push.norm() > 0:
+                push /= wsum
+                n = push / push.norm()
+                v = self.state.velocity[i]
+                vn = v.dot(n)
+                if vn < 0:
+                    v -= vn * n
+                self.state.position[i] += push
+                self.state.velocity[i] = v

@@ -1,0 +1,299 @@
+"""Model stage: what the objects are (rest data, clusters, material).
+
+Everything here is built once on the host in float64 and uploaded to Taichi
+fields; the per-step code only reads it. Rest data that changes with fracture
+or cutting (cluster centres of mass, A_qq inverses) is recomputed by
+`cluster_rest_data` and lives in the State.
+"""
+import dataclasses
+
+import numpy as np
+import taichi as ti
+
+from . import runtime
+from .clustering import Clustering, cluster_splats
+from .errors import InputError
+from .geometry import Splats
+
+MODES = {"rigid": 0, "linear": 1, "quadratic": 2}
+PRIMITIVES = {"splats": 0, "points": 1}
+
+
+@dataclasses.dataclass
+class Material:
+    """Per-object simulation parameters (METHOD.md sections 4 and 6)."""
+    mode: str = "linear"            # rigid | linear | quadratic
+    alpha: float = 0.5              # stiffness: fraction of the way to the goal per step
+    beta: float = 0.5               # deformable share of the goal (linear/quadratic)
+    damping: float = 0.5            # global velocity damping rate, 1/s
+    density: float = 1.0            # mass per unit surface area
+    plastic: bool = False
+    yield_: float = 0.05            # c_yield
+    creep: float = 5.0              # c_creep, 1/s
+    max_plastic: float = 0.6        # c_max
+    fracture: float = 0.0           # eps_frac; 0 disables fracture
+    moments: bool = True            # disk second moments in A_pq / A_qq (splats only)
+    thickness: float = 0.0          # shell thickness for the moment; 0 means the splat spacing
+    centred_quadratic: bool = True  # centre the quadratic terms (conserves momentum)
+    volume_preserve: bool = True    # divide A by cbrt(det A)
+    friction: float = 0.5
+    restitution: float = 0.2
+
+    def validate(self, where: str = "material") -> None:
+        if self.mode not in MODES:
+            raise InputError(f"{where}.mode: unknown mode {self.mode!r}; allowed: {', '.join(MODES)}")
+        checks = {"alpha": (0.0, 1.0, False), "beta": (0.0, 1.0, True), "damping": (0.0, 1e4, True),
+                  "density": (0.0, 1e12, False), "yield_": (0.0, 1e3, True), "creep": (0.0, 1e6, True),
+                  "max_plastic": (0.0, 1e3, True), "fracture": (0.0, 1e6, True), "thickness": (0.0, 1e6, True),
+                  "friction": (0.0, 10.0, True), "restitution": (0.0, 1.0, True)}
+        for name, (lo, hi, lo_ok) in checks.items():
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) \
+                    or value > hi or value < lo or (value == lo and not lo_ok):
+                bound = "[" if lo_ok else "("
+                raise InputError(f"{where}.{name.rstrip('_')}: {value!r} is out of range; "
+                                 f"allowed: {bound}{lo:g}, {hi:g}]")
+
+
+@dataclasses.dataclass
+class Body:
+    """One object: its splats (already placed in the world), clusters and material."""
+    splats: Splats
+    clustering: Clustering
+    material: Material = dataclasses.field(default_factory=Material)
+    primitive: str = "splats"              # splats | points (classical shape matching)
+    name: str = "object"
+    color: tuple = (0.85, 0.45, 0.40)
+    interior_color: tuple = (0.75, 0.15, 0.15)
+    pinned: np.ndarray | None = None       # (N,) bool
+    velocity: tuple = (0.0, 0.0, 0.0)      # initial velocity
+    area: float = 0.0                      # surface area, for masses
+
+    @classmethod
+    def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 0.5, seed: int = 0,
+                    area: float | None = None, **kw) -> "Body":
+        """Cluster `splats` into K clusters and wrap them as a body."""
+        clustering = cluster_splats(splats.positions, clusters, overlap=overlap, seed=seed)
+        splats.cluster_ids = clustering.assignment
+        if area is None:
+            area = float(np.pi * np.sum(splats.radii.astype(np.float64) ** 2) / 2.0)
+        return cls(splats, clustering, area=area, **kw)
+
+    @classmethod
+    def from_arrays(cls, positions, normals=None, radii=None, offsets=None, members=None, *,
+                    clusters: int | None = None, **kw) -> "Body":
+        """A body from numpy arrays: positions (N,3), normals (N,3), radii (N,), and
+        either CSR memberships (offsets (K+1,), members (M,)) or a cluster count."""
+        positions = np.asarray(positions, np.float64)
+        n = len(positions)
+        normals = np.tile([0.0, 1.0, 0.0], (n, 1)) if normals is None else normals
+        radii = np.zeros(n) if radii is None else radii
+        splats = Splats.from_arrays(positions, normals, radii)
+        if offsets is None:
+            return cls.from_splats(splats, clusters or max(1, n // 50), **kw)
+        offsets, members = np.asarray(offsets, np.int64), np.asarray(members, np.int32)
+        if offsets[0] != 0 or offsets[-1] != len(members) or np.any(np.diff(offsets) < 0):
+            raise InputError("memberships: offsets must start at 0, rise, and end at len(members)")
+        if len(members) and (members.min() < 0 or members.max() >= n):
+            raise InputError(f"memberships: member indices must lie in [0, {n})")
+        if np.any(np.bincount(members, minlength=n) == 0):
+            raise InputError("memberships: every splat must belong to at least one cluster")
+        cluster_of = np.repeat(np.arange(len(offsets) - 1), np.diff(offsets))
+        centres = np.stack([np.bincount(cluster_of, positions[members, d], len(offsets) - 1)
+                            for d in range(3)], 1) / np.maximum(np.diff(offsets), 1)[:, None]
+        own = np.zeros(n, np.int32)
+        own[members[::-1]] = cluster_of[::-1]
+        clustering = Clustering(centres, own, offsets, members, float("nan"), 0)
+        area = kw.pop("area", float(n))
+        return cls(splats, clustering, area=area, **kw)
+
+
+def stable_inverse(m: np.ndarray, rel_tol: float = 1e-7) -> np.ndarray:
+    """Inverse of symmetric positive semi-definite matrices (..., d, d); the
+    pseudo-inverse where an eigenvalue is below rel_tol of the largest."""
+    w, v = np.linalg.eigh(m)
+    cutoff = rel_tol * np.maximum(w[..., -1:], 1e-300)
+    inv_w = np.where(w > cutoff, 1.0 / np.where(w > cutoff, w, 1.0), 0.0)
+    return np.einsum("...ij,...j,...kj->...ik", v, inv_w, v)
+
+
+def quadratic_terms(q: np.ndarray) -> np.ndarray:
+    """[qx^2, qy^2, qz^2, qx qy, qy qz, qz qx] for (..., 3)."""
+    x, y, z = q[..., 0], q[..., 1], q[..., 2]
+    return np.stack([x * x, y * y, z * z, x * y, y * z, z * x], axis=-1)
+
+
+def cluster_rest_data(rest_pos, mass, moment, mem_splat, mem_cluster, k, *, moments_on, centred):
+    """Rest quantities of every cluster from its (weighted) memberships, float64.
+
+    Membership weights are 1 / (number of clusters of the splat), so that cluster
+    sums partition each splat's mass and the averaged goals conserve momentum.
+    `moments_on` and `centred` are per-cluster bool arrays. Returns a dict of arrays.
+    """
+    n = len(rest_pos)
+    count = np.bincount(mem_splat, minlength=n).astype(np.float64)
+    weight = 1.0 / np.maximum(count[mem_splat], 1.0)
+    wm = weight * mass[mem_splat]
+    cmass = np.bincount(mem_cluster, wm, minlength=k)
+    safe = np.maximum(cmass, 1e-300)
+    cm = np.stack([np.bincount(mem_cluster, wm * rest_pos[mem_splat, d], k) for d in range(3)], 1) / safe[:, None]
+    q = rest_pos[mem_splat] - cm[mem_cluster]
+    quad = quadratic_terms(q)
+    mu = np.stack([np.bincount(mem_cluster, wm * quad[:, d], k) for d in range(6)], 1) / safe[:, None]
+    mu *= centred[:, None]
+    qt = np.concatenate([q, quad - mu[mem_cluster]], axis=1)
+    aqq9 = np.zeros((k, 9, 9))
+    np.add.at(aqq9, mem_cluster, wm[:, None, None] * qt[:, :, None] * qt[:, None, :])
+    mom = np.zeros((k, 3, 3))
+    np.add.at(mom, mem_cluster, weight[:, None, None] * moment[mem_splat])
+    aqq9[:, :3, :3] += mom * moments_on[:, None, None]
+    aqq3 = aqq9[:, :3, :3]
+    proxy = np.sqrt(np.bincount(mem_cluster, wm * np.einsum("md,md->m", q, q), k) / safe)
+    return {"weight": weight, "mass": cmass, "cm": cm, "quad_mean": mu,
+            "aqq_inv": stable_inverse(aqq3), "aqq9_inv": stable_inverse(aqq9), "proxy_radius": proxy}
+
+
+@ti.data_oriented
+class Model:
+    """All bodies of a simulation concatenated into flat Taichi fields.
+
+    Splat i belongs to object `object_id[i]`; cluster c to `cluster_object[c]`.
+    Immutable during simulation.
+    """
+
+    def __init__(self, bodies: list[Body]):
+        runtime.ensure_init()
+        if not bodies:
+            raise InputError("scene: no objects to simulate")
+        self.bodies = bodies
+        for i, b in enumerate(bodies):
+            b.material.validate(f"objects[{i}].material")
+            if b.primitive not in PRIMITIVES:
+                raise InputError(f"objects[{i}].primitive: unknown {b.primitive!r}; allowed: {', '.join(PRIMITIVES)}")
+        sizes = [len(b.splats) for b in bodies]
+        ks = [b.clustering.k for b in bodies]
+        self.splat_start = np.concatenate([[0], np.cumsum(sizes)]).astype(np.int64)
+        self.cluster_start = np.concatenate([[0], np.cumsum(ks)]).astype(np.int64)
+        self.n, self.k, self.n_objects = int(self.splat_start[-1]), int(self.cluster_start[-1]), len(bodies)
+
+        cat = lambda f: np.concatenate([f(b) for b in bodies]).astype(np.float64)  # noqa: E731
+        self.host_rest_position = cat(lambda b: b.splats.positions)
+        self.host_normal = cat(lambda b: b.splats.normals)
+        self.host_tangent_u = cat(lambda b: b.splats.tangent_u)
+        self.host_tangent_v = cat(lambda b: b.splats.tangent_v)
+        self.host_radius = cat(lambda b: b.splats.radii)
+        self.host_object = np.repeat(np.arange(self.n_objects), sizes).astype(np.int32)
+        self.host_cluster_object = np.repeat(np.arange(self.n_objects), ks).astype(np.int32)
+        self.host_mass = cat(lambda b: np.full(len(b.splats), b.material.density * max(b.area, 1e-12) / len(b.splats)))
+        self.host_velocity = cat(lambda b: np.tile(np.asarray(b.velocity, np.float64), (len(b.splats), 1)))
+        self.host_pinned = np.concatenate([np.zeros(len(b.splats), bool) if b.pinned is None
+                                           else np.asarray(b.pinned, bool).reshape(len(b.splats))
+                                           for b in bodies])
+        self.host_color = cat(lambda b: b.splats.colors if b.splats.colors is not None
+                              else np.tile(np.asarray(b.color, np.float64), (len(b.splats), 1)))
+        self.host_moment = self._splat_moments()
+        # Initial memberships, sorted by cluster (global splat and cluster indices).
+        mem_splat, mem_cluster = [], []
+        for b, s0, c0 in zip(bodies, self.splat_start, self.cluster_start):
+            cl = b.clustering
+            mem_splat.append(cl.members.astype(np.int64) + s0)
+            mem_cluster.append(np.repeat(np.arange(cl.k), np.diff(cl.offsets)) + c0)
+        self.host_mem_splat = np.concatenate(mem_splat)
+        self.host_mem_cluster = np.concatenate(mem_cluster)
+        self.m = len(self.host_mem_splat)
+        self.membership_capacity = self.m + self.n  # room for re-attaching orphans after cuts
+
+        obj = self.host_cluster_object
+        mats = [b.material for b in bodies]
+        self.cluster_moments_on = np.array([mats[o].moments and bodies[o].primitive == "splats" for o in obj])
+        self.cluster_centred = np.array([mats[o].centred_quadratic for o in obj])
+
+        # Per-splat rest data.
+        n = self.n
+        self.rest_position = ti.Vector.field(3, ti.f32, n)
+        self.rest_normal = ti.Vector.field(3, ti.f32, n)
+        self.rest_tangent_u = ti.Vector.field(3, ti.f32, n)
+        self.rest_tangent_v = ti.Vector.field(3, ti.f32, n)
+        self.radius = ti.field(ti.f32, n)
+        self.mass = ti.field(ti.f32, n)
+        self.moment = ti.Matrix.field(3, 3, ti.f32, n)
+        self.object_id = ti.field(ti.i32, n)
+        self.color = ti.Vector.field(3, ti.f32, n)
+        self.cluster_object = ti.field(ti.i32, self.k)
+        # Per-object material.
+        no = self.n_objects
+        self.obj_mode = ti.field(ti.i32, no)
+        self.obj_points = ti.field(ti.i32, no)
+        self.obj_alpha = ti.field(ti.f32, no)
+        self.obj_beta = ti.field(ti.f32, no)
+        self.obj_damping = ti.field(ti.f32, no)
+        self.obj_plastic = ti.field(ti.i32, no)
+        self.obj_yield = ti.field(ti.f32, no)
+        self.obj_creep = ti.field(ti.f32, no)
+        self.obj_max_plastic = ti.field(ti.f32, no)
+        self.obj_fracture = ti.field(ti.f32, no)
+        self.obj_moments = ti.field(ti.i32, no)
+        self.obj_volume = ti.field(ti.i32, no)
+        self.obj_friction = ti.field(ti.f32, no)
+        self.obj_restitution = ti.field(ti.f32, no)
+        self.obj_interior = ti.Vector.field(3, ti.f32, no)
+        self._upload()
+
+    def _splat_moments(self) -> np.ndarray:
+        """m_i R_i^0 diag(r^2/4, r^2/4, t^2/12) R_i^0T: a disk's second moment."""
+        thick = np.concatenate([np.full(len(b.splats), b.material.thickness or b.splats.spacing or 0.0)
+                                for b in self.bodies])
+        r2 = self.host_radius ** 2 / 4.0
+        t2 = thick ** 2 / 12.0
+        outer = lambda a: a[:, :, None] * a[:, None, :]  # noqa: E731
+        return self.host_mass[:, None, None] * (r2[:, None, None] * (outer(self.host_tangent_u) + outer(self.host_tangent_v))
+                                                + t2[:, None, None] * outer(self.host_normal))
+
+    def _upload(self) -> None:
+        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
+        self.rest_position.from_numpy(f32(self.host_rest_position))
+        self.rest_normal.from_numpy(f32(self.host_normal))
+        self.rest_tangent_u.from_numpy(f32(self.host_tangent_u))
+        self.rest_tangent_v.from_numpy(f32(self.host_tangent_v))
+        self.radius.from_numpy(f32(self.host_radius))
+        self.mass.from_numpy(f32(self.host_mass))
+        self.moment.from_numpy(f32(self.host_moment))
+        self.object_id.from_numpy(self.host_object)
+        self.color.from_numpy(f32(self.host_color))
+        self.cluster_object.from_numpy(self.host_cluster_object)
+        mats = [b.material for b in self.bodies]
+        put = lambda field, values, dt=np.float32: field.from_numpy(np.asarray(values, dt))  # noqa: E731
+        put(self.obj_mode, [MODES[m.mode] for m in mats], np.int32)
+        put(self.obj_points, [PRIMITIVES[b.primitive] for b in self.bodies], np.int32)
+        put(self.obj_alpha, [m.alpha for m in mats])
+        put(self.obj_beta, [m.beta for m in mats])
+        put(self.obj_damping, [m.damping for m in mats])
+        put(self.obj_plastic, [int(m.plastic and m.mode != "rigid") for m in mats], np.int32)
+        put(self.obj_yield, [m.yield_ for m in mats])
+        put(self.obj_creep, [m.creep for m in mats])
+        put(self.obj_max_plastic, [m.max_plastic for m in mats])
+        put(self.obj_fracture, [m.fracture for m in mats])
+        put(self.obj_moments, [int(m.moments and b.primitive == "splats") for m, b in zip(mats, self.bodies)], np.int32)
+        put(self.obj_volume, [int(m.volume_preserve) for m in mats], np.int32)
+        put(self.obj_friction, [m.friction for m in mats])
+        put(self.obj_restitution, [m.restitution for m in mats])
+        put(self.obj_interior, [b.interior_color for b in self.bodies])
+
+    def rest_data(self, mem_splat: np.ndarray, mem_cluster: np.ndarray) -> dict:
+        return cluster_rest_data(self.host_rest_position, self.host_mass, self.host_moment, mem_splat, mem_cluster,
+                                 self.k, moments_on=self.cluster_moments_on, centred=self.cluster_centred)
+
+    def field_bytes(self) -> dict[str, int]:
+        """Bytes of every Taichi field the model owns."""
+        return _field_bytes(self)
+
+
+def _field_bytes(obj) -> dict[str, int]:
+    out = {}
+    for name, value in vars(obj).items():
+        if isinstance(value, (ti.Field, ti.MatrixField)) or type(value).__name__ in ("ScalarField", "MatrixField"):
+            shape = value.shape
+            count = int(np.prod(shape)) if shape else 1
+            n_el = getattr(value, "n", 1) * getattr(value, "m", 1)
+            out[name] = count * n_el * 4  # every field here is 32-bit
+    return out

@@ -1,0 +1,483 @@
+"""Solver stage: one step maps the state to the next (METHOD.md sections 4 to 6).
+
+Per substep, all objects at once:
+  1. `match_clusters`  one thread per cluster: centre of mass, A_pq (+ disk moments),
+     rotation (warm-started Mueller 2016 extraction), goal matrix, plastic flow;
+  2. `integrate_splats` one thread per splat: averaged goal over its clusters,
+     fracture test, velocity/position update, splat frame (ellipse axes, normal);
+  3. contact (contact.py): obstacles, probes, pins, grabbers, piece proxies.
+Topology changes (fracture, cuts) set a flag; the host then rebuilds the
+memberships and their rest data before the next substep.
+"""
+import numpy as np
+import taichi as ti
+
+from . import runtime
+from .contact import Environment
+from .errors import InputError
+from .model import MODES, Body, Model
+from .state import State
+
+vec6 = ti.types.vector(6, ti.f32)
+vec9 = ti.types.vector(9, ti.f32)
+mat3 = ti.types.matrix(3, 3, ti.f32)
+mat6x3 = ti.types.matrix(6, 3, ti.f32)
+mat9 = ti.types.matrix(9, 9, ti.f32)
+
+ROTATION_ITERATIONS = 6        # per cluster per substep, warm-started
+SPLAT_ROTATION_ITERATIONS = 2  # per splat per substep, warm-started
+
+
+# ---------------------------------------------------------------------- math helpers
+@ti.func
+def quat_to_matrix(q):
+    w, x, y, z = q[0], q[1], q[2], q[3]
+    return mat3([[1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+                 [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+                 [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)]])
+
+
+@ti.func
+def quat_mul(a, b):
+    return ti.Vector([a[0] * b[0] - a[1] * b[1] - a[2] * b[2] - a[3] * b[3],
+                      a[0] * b[1] + a[1] * b[0] + a[2] * b[3] - a[3] * b[2],
+                      a[0] * b[2] - a[1] * b[3] + a[2] * b[0] + a[3] * b[1],
+                      a[0] * b[3] + a[1] * b[2] - a[2] * b[1] + a[3] * b[0]])
+
+
+@ti.func
+def extract_rotation(a, q, iterations: ti.template()):
+    """Rotation of `a` as a unit quaternion, refined from `q` (Mueller et al. 2016).
+
+    Always a proper rotation (det +1), finite for degenerate and inverted `a`."""
+    for _ in ti.static(range(iterations)):
+        r = quat_to_matrix(q)
+        omega = ti.Vector([0.0, 0.0, 0.0])
+        dots = 0.0
+        for k in ti.static(range(3)):
+            rk = ti.Vector([r[0, k], r[1, k], r[2, k]])
+            ak = ti.Vector([a[0, k], a[1, k], a[2, k]])
+            omega += rk.cross(ak)
+            dots += rk.dot(ak)
+        omega /= ti.abs(dots) + 1.0e-9
+        angle = omega.norm()
+        if angle > 1.0e-9:
+            axis = omega / angle
+            half = 0.5 * ti.min(angle, 3.14159265)
+            dq = ti.Vector([ti.cos(half), axis[0] * ti.sin(half), axis[1] * ti.sin(half), axis[2] * ti.sin(half)])
+            q = quat_mul(dq, q)
+            q /= q.norm() + 1.0e-30
+    return q
+
+
+@ti.func
+def quadratic_terms(q):
+    return vec6([q[0] * q[0], q[1] * q[1], q[2] * q[2], q[0] * q[1], q[1] * q[2], q[2] * q[0]])
+
+
+@ti.func
+def quadratic_jacobian(q):
+    """d quadratic_terms / dq (6x3)."""
+    return mat6x3([[2 * q[0], 0, 0], [0, 2 * q[1], 0], [0, 0, 2 * q[2]],
+                   [q[1], q[0], 0], [0, q[2], q[1]], [q[2], 0, q[0]]])
+
+
+@ti.func
+def lifted(q, mean):
+    """q~ = [q, quadratic terms of q minus their cluster mean]."""
+    quad = quadratic_terms(q) - mean
+    return vec9([q[0], q[1], q[2], quad[0], quad[1], quad[2], quad[3], quad[4], quad[5]])
+
+
+@ti.func
+def quadratic_transform(s):
+    """T(S) (9x9) with lifted(S q) = T(S) lifted(q) for uncentred terms; T(S1 S2) = T(S1) T(S2)."""
+    t = mat9(0.0)
+    for a in ti.static(range(3)):
+        for b in ti.static(range(3)):
+            t[a, b] = s[a, b]
+    pairs = ti.static(((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0)))
+    for row in ti.static(range(6)):
+        a, b = ti.static(pairs[row])
+        for col in ti.static(range(6)):
+            j, k = ti.static(pairs[col])
+            if ti.static(j == k):
+                t[3 + row, 3 + col] = s[a, j] * s[b, j]
+            else:
+                t[3 + row, 3 + col] = s[a, j] * s[b, k] + s[a, k] * s[b, j]
+    return t
+
+
+@ti.func
+def quad_block_times(t, v):
+    """The 6x6 quadratic block of T applied to a 6-vector."""
+    out = vec6(0.0)
+    for r in ti.static(range(6)):
+        for c in ti.static(range(6)):
+            out[r] += t[3 + r, 3 + c] * v[c]
+    return out
+
+
+@ti.func
+def safe_inverse3(a):
+    out = mat3([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    if ti.abs(a.determinant()) > 1.0e-12:
+        out = a.inverse()
+    return out
+
+
+# ---------------------------------------------------------------------- solver
+@ti.data_oriented
+class Solver:
+    """Kernels of one substep over a model/state pair."""
+
+    def __init__(self, model: Model, state: State, env: Environment):
+        self.model, self.state, self.env = model, state, env
+        self.mem_goal = ti.Vector.field(3, ti.f32, model.membership_capacity)
+
+    @ti.kernel
+    def match_clusters(self, h: ti.f32):
+        for c in range(self.model.k):
+            o = self.model.cluster_object[c]
+            start, end = self.state.cluster_offset[c], self.state.cluster_offset[c + 1]
+            msum = 0.0
+            xsum = ti.Vector([0.0, 0.0, 0.0])
+            for j in range(start, end):
+                if self.state.mem_active[j]:
+                    i = self.state.mem_splat[j]
+                    wm = self.state.mem_weight[j] * self.model.mass[i]
+                    msum += wm
+                    xsum += wm * self.state.position[i]
+            if msum > 0:
+                cm = xsum / msum
+                plastic = self.model.obj_plastic[o]
+                sp = self.state.plastic[c]
+                sp_inv_t = mat3([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+                t_sp = quadratic_transform(sp)
+                mean_now = self.state.quad_mean[c]
+                if plastic:
+                    mean_now = quad_block_times(t_sp, self.state.quad_mean[c])
+                apq9 = ti.Matrix.zero(ti.f32, 3, 9)
+                moment = mat3(0.0)
+                for j in range(start, end):
+                    if self.state.mem_active[j]:
+                        i = self.state.mem_splat[j]
+                        w = self.state.mem_weight[j]
+                        q = self.model.rest_position[i] - self.state.rest_cm[c]
+                        if plastic:
+                            q = sp @ q
+                        apq9 += (w * self.model.mass[i]) * (self.state.position[i] - cm).outer_product(lifted(q, mean_now))
+                        if self.model.obj_moments[o]:
+                            moment += w * quat_to_matrix(self.state.rotation[i]) @ self.model.moment[i]
+                if plastic:
+                    moment = moment @ sp.transpose()
+                apq = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)]) + moment
+                qr = extract_rotation(apq, self.state.cluster_rotation[c], ROTATION_ITERATIONS)
+                rot = quat_to_matrix(qr)
+                aqq_inv = self.state.aqq_inv[c]
+                if plastic:
+                    sp_inv = safe_inverse3(sp)
+                    sp_inv_t = sp_inv.transpose()
+                    aqq_inv = sp_inv_t @ aqq_inv @ sp_inv
+                a_lin = apq @ aqq_inv
+                det = a_lin.determinant()
+                if self.model.obj_volume[o] and det > 1.0e-12:
+                    a_lin /= ti.pow(det, 1.0 / 3.0)
+                mode = self.model.obj_mode[o]
+                beta = self.model.obj_beta[o]
+                goal = ti.Matrix.zero(ti.f32, 3, 9)
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(3)):
+                        goal[r, k] = rot[r, k]
+                if mode == 1:
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(3)):
+                            goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot[r, k]
+                elif mode == 2:
+                    aqq9 = self.state.aqq9_inv[c]
+                    if plastic:
+                        t_inv = quadratic_transform(safe_inverse3(sp))
+                        aqq9 = t_inv.transpose() @ aqq9 @ t_inv
+                    # Moments enter A~_pq's linear block, as they did A~_qq's.
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(3)):
+                            apq9[r, k] += moment[r, k]
+                    a9 = apq9 @ aqq9
+                    det9 = ti.Matrix([[a9[r, k] for k in range(3)] for r in range(3)]).determinant()
+                    scale = 1.0
+                    if self.model.obj_volume[o] and det9 > 1.0e-12:
+                        scale = 1.0 / ti.pow(det9, 1.0 / 3.0)
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(9)):
+                            lin = scale if k < 3 else 1.0
+                            rigid = rot[r, k] if k < 3 else 0.0
+                            goal[r, k] = beta * lin * a9[r, k] + (1 - beta) * rigid
+                if plastic:
+                    strain = rot.transpose() @ a_lin - ti.Matrix.identity(ti.f32, 3)
+                    if strain.norm() > self.model.obj_yield[o]:
+                        sp = (ti.Matrix.identity(ti.f32, 3) + h * self.model.obj_creep[o] * strain) @ sp
+                    flow = sp - ti.Matrix.identity(ti.f32, 3)
+                    flow_norm = flow.norm()
+                    if flow_norm > self.model.obj_max_plastic[o]:
+                        sp = ti.Matrix.identity(ti.f32, 3) + self.model.obj_max_plastic[o] * flow / flow_norm
+                    det_sp = sp.determinant()
+                    if det_sp > 1.0e-6:
+                        sp /= ti.pow(det_sp, 1.0 / 3.0)
+                    else:
+                        sp = ti.Matrix.identity(ti.f32, 3)
+                    self.state.plastic[c] = sp
+                self.state.cm[c] = cm
+                self.state.cluster_rotation[c] = qr
+                self.state.goal_matrix[c] = goal
+                self.state.quad_mean_now[c] = mean_now
+
+    @ti.kernel
+    def integrate_splats(self, h: ti.f32, gravity: ti.types.vector(3, ti.f32), fracture_on: ti.i32):
+        for i in range(self.model.n):
+            o = self.model.object_id[i]
+            x = self.state.position[i]
+            gsum = ti.Vector([0.0, 0.0, 0.0])
+            fsum = mat3(0.0)
+            wsum = 0.0
+            points = self.model.obj_points[o]
+            start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
+            for jj in range(start, end):
+                j = self.state.splat_mem[jj]
+                if self.state.mem_active[j]:
+                    c = self.state.mem_cluster[j]
+                    w = self.state.mem_weight[j]
+                    q = self.model.rest_position[i] - self.state.rest_cm[c]
+                    sp = self.state.plastic[c]
+                    if self.model.obj_plastic[o]:
+                        q = sp @ q
+                    goal_m = self.state.goal_matrix[c]
+                    g = goal_m @ lifted(q, self.state.quad_mean_now[c]) + self.state.cm[c]
+                    self.mem_goal[j] = g
+                    gsum += w * g
+                    wsum += w
+                    if not points:
+                        jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
+                        quad_part = ti.Matrix([[goal_m[r, 3 + k] for k in range(6)] for r in range(3)])
+                        jac += quad_part @ quadratic_jacobian(q)
+                        if self.model.obj_plastic[o]:
+                            jac = jac @ sp
+                        fsum += w * jac
+            goal = x
+            if wsum > 0:
+                goal = gsum / wsum
+            if fracture_on and self.model.obj_fracture[o] > 0:
+                self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
+            v = self.state.velocity[i] + self.model.obj_alpha[o] * (goal - x) / h + h * gravity
+            v *= ti.max(0.0, 1.0 - self.model.obj_damping[o] * h)
+            self.state.velocity[i] = v
+            self.state.position[i] = x + h * v
+            if not points and wsum > 0:
+                f = fsum / wsum
+                qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS)
+                self.state.rotation[i] = qr
+                r = self.model.radius[i]
+                self.state.axis_u[i] = f @ (self.model.rest_tangent_u[i] * r)
+                self.state.axis_v[i] = f @ (self.model.rest_tangent_v[i] * r)
+                n = quat_to_matrix(qr) @ self.model.rest_normal[i]
+                if ti.abs(f.determinant()) > 1.0e-8:
+                    n = f.inverse().transpose() @ self.model.rest_normal[i]
+                self.state.normal[i] = n / (n.norm() + 1.0e-12)
+
+    @ti.func
+    def tear_worst_membership(self, i, start, end, x, eps):
+        """Tear splat i from the cluster whose goal is farther from it, when two of
+        its clusters disagree by more than eps times their mean proxy radius."""
+        active = 0
+        for jj in range(start, end):
+            active += self.state.mem_active[self.state.splat_mem[jj]]
+        worst = -1
+        worst_d = 0.0
+        if active > 1:
+            for a in range(start, end):
+                ja = self.state.splat_mem[a]
+                if self.state.mem_active[ja]:
+                    for b in range(a + 1, end):
+                        jb = self.state.splat_mem[b]
+                        if self.state.mem_active[jb]:
+                            gap = (self.mem_goal[ja] - self.mem_goal[jb]).norm()
+                            limit = eps * 0.5 * (self.state.proxy_radius[self.state.mem_cluster[ja]] + self.state.proxy_radius[self.state.mem_cluster[jb]])
+                            if gap > limit and gap > worst_d:
+                                worst_d = gap
+                                worst = ja
+                                if (self.mem_goal[jb] - x).norm() > (self.mem_goal[ja] - x).norm():
+                                    worst = jb
+        if worst >= 0:
+            self.state.mem_active[worst] = 0
+            self.state.topology_dirty[None] = 1
+
+    @ti.kernel
+    def cut_memberships(self, point: ti.types.vector(3, ti.f32), normal: ti.types.vector(3, ti.f32),
+                        radius: ti.f32) -> ti.i32:
+        """Remove memberships whose splat and cluster centre lie on opposite sides
+        of the plane; with radius > 0, only where the crossing is within radius of point."""
+        removed = 0
+        for j in range(self.model.membership_capacity):
+            if j < self.state.cluster_offset[self.model.k] and self.state.mem_active[j]:
+                x = self.state.position[self.state.mem_splat[j]]
+                c = self.state.cm[self.state.mem_cluster[j]]
+                dx = (x - point).dot(normal)
+                dc = (c - point).dot(normal)
+                if dx * dc < 0:
+                    t = dx / (dx - dc)
+                    crossing = x + t * (c - x)
+                    if radius <= 0 or (crossing - point).norm() <= radius:
+                        self.state.mem_active[j] = 0
+                        removed += 1
+        if removed > 0:
+            self.state.topology_dirty[None] = 1
+        return removed
+
+
+class Simulation:
+    """Bodies + environment + solver: the public simulation object."""
+
+    def __init__(self, bodies: list[Body], env: Environment | None = None, *, dt: float = 1 / 60,
+                 substeps: int = 4, gravity=(0.0, -9.81, 0.0), orphans: str = "reattach"):
+        runtime.ensure_init()
+        if not (np.isfinite(dt) and 0 < dt <= 1.0):
+            raise InputError(f"dt: {dt!r} is out of range; allowed: (0, 1]")
+        if not (isinstance(substeps, (int, np.integer)) and 1 <= substeps <= 1000):
+            raise InputError(f"substeps: {substeps!r} is out of range; allowed: integers 1..1000")
+        if orphans not in ("reattach", "drop", "free"):
+            raise InputError(f"orphans: {orphans!r}; allowed: reattach, drop, free")
+        self.model = Model(bodies)
+        self.state = State(self.model)
+        self.env = env or Environment()
+        self.env.attach(self.model, self.state)
+        self.solver = Solver(self.model, self.state, self.env)
+        self.dt, self.substeps = float(dt), int(substeps)
+        self.gravity = np.asarray(gravity, np.float32)
+        self.orphans = orphans
+        self.fracture_enabled = True
+        self.time = 0.0
+        self.steps = 0
+        self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
+
+    # ------------------------------------------------------------------ stepping
+    @property
+    def num_splats(self) -> int:
+        return self.model.n
+
+    @property
+    def n_pieces(self) -> int:
+        return self.state.n_pieces
+
+    def step(self, n: int = 1) -> None:
+        """Advance n frames of length dt, each in `substeps` substeps."""
+        h = self.dt / self.substeps
+        for _ in range(n):
+            for _ in range(self.substeps):
+                self._substep(h)
+            self.steps += 1
+
+    def _substep(self, h: float) -> None:
+        while self._pending_cuts and self._pending_cuts[0].time <= self.time + 1e-9:
+            cut = self._pending_cuts.pop(0)
+            self.cut_plane(cut.point, cut.normal, cut.radius)
+        self.env.update_tools(self.time, h)
+        self.solver.match_clusters(h)
+        self.solver.integrate_splats(h, ti.Vector(self.gravity), int(self.fracture_enabled))
+        self.env.resolve(h)
+        self.time += h
+        if self.state.topology_dirty[None]:
+            self.refresh_topology()
+
+    def reset(self) -> None:
+        self.state.reset()
+        self.env.reset()
+        self.time, self.steps = 0.0, 0
+        self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
+
+    # ------------------------------------------------------------------ topology
+    def cut_plane(self, point, normal, radius: float = 0.0) -> int:
+        """Cut now along a plane (or a disk of `radius` on it). Returns memberships removed."""
+        normal = np.asarray(normal, np.float32)
+        norm = float(np.linalg.norm(normal))
+        if not norm > 0:
+            raise InputError("cut.normal must be a non-zero vector")
+        removed = self.solver.cut_memberships(ti.Vector(np.asarray(point, np.float32)),
+                                              ti.Vector(normal / norm), float(radius))
+        if removed:
+            self._last_cut = (np.asarray(point, np.float64), normal / norm)
+            self.refresh_topology()
+        return int(removed)
+
+    def set_fracture(self, enabled: bool) -> None:
+        self.fracture_enabled = bool(enabled)
+
+    def refresh_topology(self) -> None:
+        """Rebuild memberships after fracture or cuts; handle splats left in no cluster."""
+        mem_splat, mem_cluster = self.state.active_memberships()
+        n, k = self.model.n, self.model.k
+        orphan = np.bincount(mem_splat, minlength=n) == 0
+        if orphan.any():
+            mem_splat, mem_cluster = self._place_orphans(np.flatnonzero(orphan), mem_splat, mem_cluster)
+        self.state.upload_memberships(mem_splat, mem_cluster)
+        if self.orphans == "drop" and orphan.any():
+            self.env.drop_splats(np.flatnonzero(np.bincount(mem_splat, minlength=n) == 0))
+
+    def _place_orphans(self, orphans, mem_splat, mem_cluster):
+        """Re-attach orphans to the nearest live cluster of their object on their
+        side of the last cut (policy 'reattach'); otherwise leave them free."""
+        if self.orphans != "reattach":
+            return mem_splat, mem_cluster
+        x = self.state.position.to_numpy().astype(np.float64)
+        cm = self.state.cm.to_numpy().astype(np.float64)
+        live = np.bincount(mem_cluster, minlength=self.model.k) > 0
+        obj_s, obj_c = self.model.host_object, self.model.host_cluster_object
+        side_ok = np.ones((len(orphans), self.model.k), bool)
+        if getattr(self, "_last_cut", None) is not None:
+            p, nrm = self._last_cut
+            side_ok = np.sign((x[orphans] - p) @ nrm)[:, None] == np.sign((cm - p) @ nrm)[None, :]
+        d = np.linalg.norm(x[orphans, None, :] - cm[None, :, :], axis=2)
+        d[~(live[None, :] & side_ok & (obj_c[None, :] == obj_s[orphans, None]))] = np.inf
+        best = np.argmin(d, axis=1)
+        ok = np.isfinite(d[np.arange(len(orphans)), best])
+        return (np.concatenate([mem_splat, orphans[ok]]), np.concatenate([mem_cluster, best[ok]]))
+
+    # ------------------------------------------------------------------ tools
+    def grab_begin(self, splat_id: int, world_point=None, radius: float | None = None) -> int:
+        """Attach the splats near splat `splat_id` (within radius) to a handle."""
+        x = self.state.position.to_numpy()
+        if not (0 <= splat_id < self.model.n):
+            raise InputError(f"grab: splat id {splat_id} out of range [0, {self.model.n})")
+        centre = x[splat_id] if world_point is None else np.asarray(world_point, np.float32)
+        if radius is None:
+            radius = 3.0 * float(np.median(self.model.host_radius[self.model.host_radius > 0])
+                                 if (self.model.host_radius > 0).any() else 0.05)
+        obj = self.model.host_object[splat_id]
+        return self.env.grab(centre, radius, obj)
+
+    def grab_move(self, world_point) -> None:
+        self.env.move_grab(np.asarray(world_point, np.float32))
+
+    def grab_end(self) -> None:
+        self.env.release_grab()
+
+    # ------------------------------------------------------------------ read back
+    def positions(self) -> np.ndarray:
+        return self.state.positions()
+
+    def render_fields(self):
+        return (self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
+                self.model.color, self.state.interior_color, self.model.n)
+
+    def momentum(self) -> np.ndarray:
+        return (self.model.host_mass[:, None] * self.state.velocities().astype(np.float64)).sum(0)
+
+    def field_bytes(self) -> dict[str, int]:
+        out = {f"model.{k}": v for k, v in self.model.field_bytes().items()}
+        out.update({f"state.{k}": v for k, v in self.state.field_bytes().items()})
+        out.update({f"env.{k}": v for k, v in self.env.field_bytes().items()})
+        return out
+
+    def memory_bytes(self) -> int:
+        return int(sum(self.field_bytes().values()))
+
+
+__all__ = ["Simulation", "Solver", "MODES"]
