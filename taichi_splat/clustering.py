@@ -205,7 +205,7 @@ def _reseed_empty(kern: KMeansKernels, counts: np.ndarray) -> None:
 
 
 def overlapping_memberships(points: np.ndarray, centres: np.ndarray, assignment: np.ndarray,
-                            overlap: float = 0.5, max_memberships: int = 6) -> tuple[np.ndarray, np.ndarray]:
+                            overlap: float = 2.0, max_memberships: int = 6) -> tuple[np.ndarray, np.ndarray]:
     """CSR (offsets, members) of clusters: a splat joins its own cluster and every
     cluster whose centre lies within (1 + overlap) * d_own of it (at most
     `max_memberships`, nearest first)."""
@@ -226,7 +226,7 @@ def overlapping_memberships(points: np.ndarray, centres: np.ndarray, assignment:
     return offsets, members
 
 
-def cluster_splats(points: np.ndarray, k: int, *, overlap: float = 0.5, seed: int = 0,
+def cluster_splats(points: np.ndarray, k: int, *, overlap: float = 2.0, seed: int = 0,
                    max_iterations: int = 100, max_memberships: int = 6) -> Clustering:
     centres, assignment, inertia, iterations = kmeans(points, k, seed=seed, max_iterations=max_iterations)
     offsets, members = overlapping_memberships(np.asarray(points, np.float64), centres.astype(np.float64),

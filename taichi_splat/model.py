@@ -70,7 +70,7 @@ class Body:
     area: float = 0.0                      # surface area, for masses
 
     @classmethod
-    def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 0.5, seed: int = 0,
+    def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 2.0, seed: int = 0,
                     area: float | None = None, **kw) -> "Body":
         """Cluster `splats` into K clusters and wrap them as a body."""
         clustering = cluster_splats(splats.positions, clusters, overlap=overlap, seed=seed)

@@ -90,32 +90,35 @@ def lifted(q, mean):
 
 
 @ti.func
-def quadratic_transform(s):
-    """T(S) (9x9) with lifted(S q) = T(S) lifted(q) for uncentred terms; T(S1 S2) = T(S1) T(S2)."""
-    t = mat9(0.0)
-    for a in ti.static(range(3)):
-        for b in ti.static(range(3)):
-            t[a, b] = s[a, b]
-    pairs = ti.static(((0, 0), (1, 1), (2, 2), (0, 1), (1, 2), (2, 0)))
-    for row in ti.static(range(6)):
-        a, b = ti.static(pairs[row])
-        for col in ti.static(range(6)):
-            j, k = ti.static(pairs[col])
-            if ti.static(j == k):
-                t[3 + row, 3 + col] = s[a, j] * s[b, j]
-            else:
-                t[3 + row, 3 + col] = s[a, j] * s[b, k] + s[a, k] * s[b, j]
-    return t
+def matmul_3x9_9x9(a, b):
+    """3x9 times 9x9 as loops, not unrolled (keeps compile time low)."""
+    out = ti.Matrix.zero(ti.f32, 3, 9)
+    for r in range(3):
+        for k in range(9):
+            acc = 0.0
+            for j in range(9):
+                acc += a[r, j] * b[j, k]
+            out[r, k] = acc
+    return out
 
 
 @ti.func
-def quad_block_times(t, v):
-    """The 6x6 quadratic block of T applied to a 6-vector."""
-    out = vec6(0.0)
-    for r in ti.static(range(6)):
-        for c in ti.static(range(6)):
-            out[r] += t[3 + r, 3 + c] * v[c]
-    return out
+def plastic_flow(strain_s, sp, h, c_yield, c_creep, c_max):
+    """Mueller 2005 sec. 4.4: S_p <- (I + h c_creep (S - I)) S_p past the yield, capped, det 1."""
+    eye = ti.Matrix.identity(ti.f32, 3)
+    strain = strain_s - eye
+    if strain.norm() > c_yield:
+        sp = (eye + h * c_creep * strain) @ sp
+    flow = sp - eye
+    flow_norm = flow.norm()
+    if flow_norm > c_max:
+        sp = eye + c_max * flow / flow_norm
+    det_sp = sp.determinant()
+    if det_sp > 1.0e-6:
+        sp /= ti.pow(det_sp, 1.0 / 3.0)
+    else:
+        sp = eye
+    return sp
 
 
 @ti.func
@@ -137,9 +140,19 @@ class Solver:
 
     @ti.kernel
     def match_clusters(self, h: ti.f32):
+        """Shape matching of every cluster (one thread per cluster).
+
+        With plastic state S_p the rest offsets are q = S_p q0. Since then
+        A_pq = A_pq0 S_p^T and A_qq^-1 = S_p^-T A_qq0^-1 S_p^-1 (also for the
+        quadratic basis, whose lift of S_p q0 is a linear map of the lift of q0),
+        A = A0 S_p^-1 and A q = A0 q0: the sums run over the unchanging rest
+        offsets q0, and S_p enters only through the rigid part R q = R S_p q0.
+        The goal matrix stored acts on the rest lift q~0.
+        """
         for c in range(self.model.k):
             o = self.model.cluster_object[c]
             start, end = self.state.cluster_offset[c], self.state.cluster_offset[c + 1]
+            ref = self.state.cm[c]  # sums relative to last centre: less float32 cancellation
             msum = 0.0
             xsum = ti.Vector([0.0, 0.0, 0.0])
             for j in range(start, end):
@@ -147,39 +160,35 @@ class Solver:
                     i = self.state.mem_splat[j]
                     wm = self.state.mem_weight[j] * self.model.mass[i]
                     msum += wm
-                    xsum += wm * self.state.position[i]
+                    xsum += wm * (self.state.position[i] - ref)
             if msum > 0:
-                cm = xsum / msum
-                plastic = self.model.obj_plastic[o]
-                sp = self.state.plastic[c]
-                sp_inv_t = mat3([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
-                t_sp = quadratic_transform(sp)
-                mean_now = self.state.quad_mean[c]
-                if plastic:
-                    mean_now = quad_block_times(t_sp, self.state.quad_mean[c])
+                cm = ref + xsum / msum
+                quadratic = self.model.obj_mode[o] == 2
                 apq9 = ti.Matrix.zero(ti.f32, 3, 9)
                 moment = mat3(0.0)
                 for j in range(start, end):
                     if self.state.mem_active[j]:
                         i = self.state.mem_splat[j]
                         w = self.state.mem_weight[j]
-                        q = self.model.rest_position[i] - self.state.rest_cm[c]
-                        if plastic:
-                            q = sp @ q
-                        apq9 += (w * self.model.mass[i]) * (self.state.position[i] - cm).outer_product(lifted(q, mean_now))
+                        q0 = self.model.rest_position[i] - self.state.rest_cm[c]
+                        p = (w * self.model.mass[i]) * (self.state.position[i] - cm)
+                        if quadratic:
+                            apq9 += p.outer_product(lifted(q0, self.state.quad_mean[c]))
+                        else:
+                            for r in ti.static(range(3)):
+                                for k in ti.static(range(3)):
+                                    apq9[r, k] += p[r] * q0[k]
                         if self.model.obj_moments[o]:
                             moment += w * quat_to_matrix(self.state.rotation[i]) @ self.model.moment[i]
-                if plastic:
-                    moment = moment @ sp.transpose()
-                apq = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)]) + moment
-                qr = extract_rotation(apq, self.state.cluster_rotation[c], ROTATION_ITERATIONS)
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(3)):
+                        apq9[r, k] += moment[r, k]
+                apq0 = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)])
+                sp = self.state.plastic[c]
+                qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], ROTATION_ITERATIONS)
                 rot = quat_to_matrix(qr)
-                aqq_inv = self.state.aqq_inv[c]
-                if plastic:
-                    sp_inv = safe_inverse3(sp)
-                    sp_inv_t = sp_inv.transpose()
-                    aqq_inv = sp_inv_t @ aqq_inv @ sp_inv
-                a_lin = apq @ aqq_inv
+                rot_sp = rot @ sp
+                a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
                 det = a_lin.determinant()
                 if self.model.obj_volume[o] and det > 1.0e-12:
                     a_lin /= ti.pow(det, 1.0 / 3.0)
@@ -188,51 +197,34 @@ class Solver:
                 goal = ti.Matrix.zero(ti.f32, 3, 9)
                 for r in ti.static(range(3)):
                     for k in ti.static(range(3)):
-                        goal[r, k] = rot[r, k]
+                        goal[r, k] = rot_sp[r, k]
                 if mode == 1:
                     for r in ti.static(range(3)):
                         for k in ti.static(range(3)):
-                            goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot[r, k]
+                            goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot_sp[r, k]
                 elif mode == 2:
-                    aqq9 = self.state.aqq9_inv[c]
-                    if plastic:
-                        t_inv = quadratic_transform(safe_inverse3(sp))
-                        aqq9 = t_inv.transpose() @ aqq9 @ t_inv
-                    # Moments enter A~_pq's linear block, as they did A~_qq's.
-                    for r in ti.static(range(3)):
-                        for k in ti.static(range(3)):
-                            apq9[r, k] += moment[r, k]
-                    a9 = apq9 @ aqq9
+                    a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
                     det9 = ti.Matrix([[a9[r, k] for k in range(3)] for r in range(3)]).determinant()
                     scale = 1.0
                     if self.model.obj_volume[o] and det9 > 1.0e-12:
                         scale = 1.0 / ti.pow(det9, 1.0 / 3.0)
                     for r in ti.static(range(3)):
                         for k in ti.static(range(9)):
-                            lin = scale if k < 3 else 1.0
-                            rigid = rot[r, k] if k < 3 else 0.0
-                            goal[r, k] = beta * lin * a9[r, k] + (1 - beta) * rigid
-                if plastic:
-                    strain = rot.transpose() @ a_lin - ti.Matrix.identity(ti.f32, 3)
-                    if strain.norm() > self.model.obj_yield[o]:
-                        sp = (ti.Matrix.identity(ti.f32, 3) + h * self.model.obj_creep[o] * strain) @ sp
-                    flow = sp - ti.Matrix.identity(ti.f32, 3)
-                    flow_norm = flow.norm()
-                    if flow_norm > self.model.obj_max_plastic[o]:
-                        sp = ti.Matrix.identity(ti.f32, 3) + self.model.obj_max_plastic[o] * flow / flow_norm
-                    det_sp = sp.determinant()
-                    if det_sp > 1.0e-6:
-                        sp /= ti.pow(det_sp, 1.0 / 3.0)
-                    else:
-                        sp = ti.Matrix.identity(ti.f32, 3)
-                    self.state.plastic[c] = sp
+                            if ti.static(k < 3):
+                                goal[r, k] = beta * scale * a9[r, k] + (1 - beta) * rot_sp[r, k]
+                            else:
+                                goal[r, k] = beta * a9[r, k]
+                if self.model.obj_plastic[o]:
+                    self.state.plastic[c] = plastic_flow(rot.transpose() @ a_lin @ safe_inverse3(sp), sp, h,
+                                                         self.model.obj_yield[o], self.model.obj_creep[o],
+                                                         self.model.obj_max_plastic[o])
                 self.state.cm[c] = cm
                 self.state.cluster_rotation[c] = qr
                 self.state.goal_matrix[c] = goal
-                self.state.quad_mean_now[c] = mean_now
 
     @ti.kernel
     def integrate_splats(self, h: ti.f32, gravity: ti.types.vector(3, ti.f32), fracture_on: ti.i32):
+        """Averaged goal of every splat, fracture test, integration, splat frame."""
         for i in range(self.model.n):
             o = self.model.object_id[i]
             x = self.state.position[i]
@@ -240,28 +232,26 @@ class Solver:
             fsum = mat3(0.0)
             wsum = 0.0
             points = self.model.obj_points[o]
+            quadratic = self.model.obj_mode[o] == 2
             start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
             for jj in range(start, end):
                 j = self.state.splat_mem[jj]
                 if self.state.mem_active[j]:
                     c = self.state.mem_cluster[j]
                     w = self.state.mem_weight[j]
-                    q = self.model.rest_position[i] - self.state.rest_cm[c]
-                    sp = self.state.plastic[c]
-                    if self.model.obj_plastic[o]:
-                        q = sp @ q
+                    q0 = self.model.rest_position[i] - self.state.rest_cm[c]
                     goal_m = self.state.goal_matrix[c]
-                    g = goal_m @ lifted(q, self.state.quad_mean_now[c]) + self.state.cm[c]
+                    jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
+                    g = jac @ q0 + self.state.cm[c]
+                    if quadratic:
+                        quad_part = ti.Matrix([[goal_m[r, 3 + k] for k in range(6)] for r in range(3)])
+                        g += quad_part @ (quadratic_terms(q0) - self.state.quad_mean[c])
+                        if not points:
+                            jac += quad_part @ quadratic_jacobian(q0)
                     self.mem_goal[j] = g
                     gsum += w * g
                     wsum += w
-                    if not points:
-                        jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
-                        quad_part = ti.Matrix([[goal_m[r, 3 + k] for k in range(6)] for r in range(3)])
-                        jac += quad_part @ quadratic_jacobian(q)
-                        if self.model.obj_plastic[o]:
-                            jac = jac @ sp
-                        fsum += w * jac
+                    fsum += w * jac
             goal = x
             if wsum > 0:
                 goal = gsum / wsum
@@ -272,16 +262,22 @@ class Solver:
             self.state.velocity[i] = v
             self.state.position[i] = x + h * v
             if not points and wsum > 0:
-                f = fsum / wsum
-                qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS)
-                self.state.rotation[i] = qr
-                r = self.model.radius[i]
-                self.state.axis_u[i] = f @ (self.model.rest_tangent_u[i] * r)
-                self.state.axis_v[i] = f @ (self.model.rest_tangent_v[i] * r)
-                n = quat_to_matrix(qr) @ self.model.rest_normal[i]
-                if ti.abs(f.determinant()) > 1.0e-8:
-                    n = f.inverse().transpose() @ self.model.rest_normal[i]
-                self.state.normal[i] = n / (n.norm() + 1.0e-12)
+                self.update_splat_frame(i, fsum / wsum)
+
+    @ti.func
+    def update_splat_frame(self, i, f):
+        """Ellipse axes F t r, normal F^-T n0, frame rotation = rotation of F (METHOD.md 5)."""
+        qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS)
+        self.state.rotation[i] = qr
+        r = self.model.radius[i]
+        u = f @ (self.model.rest_tangent_u[i] * r)
+        v = f @ (self.model.rest_tangent_v[i] * r)
+        self.state.axis_u[i] = u
+        self.state.axis_v[i] = v
+        n = u.cross(v)  # cofactor: F^-T n0 up to a positive factor when det F > 0
+        if f.determinant() <= 0 or n.norm() < 1.0e-12:
+            n = quat_to_matrix(qr) @ self.model.rest_normal[i]
+        self.state.normal[i] = n / (n.norm() + 1.0e-12)
 
     @ti.func
     def tear_worst_membership(self, i, start, end, x, eps):
