@@ -5,6 +5,7 @@ import dataclasses
 import numpy as np
 import taichi as ti
 
+from . import runtime
 from .errors import InputError
 
 MAX_OBSTACLES = 32
@@ -73,6 +74,7 @@ class Environment:
                 raise InputError(f"environment.{name}: at most {MAX_OBSTACLES}, got {len(items)}")
         if len(probes) > MAX_PROBES:
             raise InputError(f"tools.probes: at most {MAX_PROBES}, got {len(probes)}")
+        runtime.ensure_init()
         self.ground = ground
         self.planes, self.spheres, self.boxes = list(planes), list(spheres), list(boxes)
         if ground is not None:

@@ -25,6 +25,7 @@ mat6x3 = ti.types.matrix(6, 3, ti.f32)
 mat9 = ti.types.matrix(9, 9, ti.f32)
 
 ROTATION_ITERATIONS = 6        # per cluster per substep, warm-started
+CONVERGE_ITERATIONS = 40       # first substep after a reset or a state/topology change
 SPLAT_ROTATION_ITERATIONS = 2  # per splat per substep, warm-started
 
 
@@ -46,11 +47,11 @@ def quat_mul(a, b):
 
 
 @ti.func
-def extract_rotation(a, q, iterations: ti.template()):
+def extract_rotation(a, q, iterations):
     """Rotation of `a` as a unit quaternion, refined from `q` (Mueller et al. 2016).
 
     Always a proper rotation (det +1), finite for degenerate and inverted `a`."""
-    for _ in ti.static(range(iterations)):
+    for _ in range(iterations):
         r = quat_to_matrix(q)
         omega = ti.Vector([0.0, 0.0, 0.0])
         dots = 0.0
@@ -139,7 +140,7 @@ class Solver:
         self.mem_goal = ti.Vector.field(3, ti.f32, model.membership_capacity)
 
     @ti.kernel
-    def match_clusters(self, h: ti.f32):
+    def match_clusters(self, h: ti.f32, iterations: ti.i32):
         """Shape matching of every cluster (one thread per cluster).
 
         With plastic state S_p the rest offsets are q = S_p q0. Since then
@@ -185,7 +186,7 @@ class Solver:
                         apq9[r, k] += moment[r, k]
                 apq0 = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)])
                 sp = self.state.plastic[c]
-                qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], ROTATION_ITERATIONS)
+                qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations)
                 rot = quat_to_matrix(qr)
                 rot_sp = rot @ sp
                 a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
@@ -353,6 +354,7 @@ class Simulation:
         self.time = 0.0
         self.steps = 0
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
+        self._converge = True  # next substep iterates the rotations to convergence
 
     # ------------------------------------------------------------------ stepping
     @property
@@ -376,7 +378,8 @@ class Simulation:
             cut = self._pending_cuts.pop(0)
             self.cut_plane(cut.point, cut.normal, cut.radius)
         self.env.update_tools(self.time, h)
-        self.solver.match_clusters(h)
+        self.solver.match_clusters(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS)
+        self._converge = False
         self.solver.integrate_splats(h, ti.Vector(self.gravity), int(self.fracture_enabled))
         self.env.resolve(h)
         self.time += h
@@ -388,6 +391,12 @@ class Simulation:
         self.env.reset()
         self.time, self.steps = 0.0, 0
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
+        self._converge = True
+
+    def converge_rotations(self) -> None:
+        """Iterate the cluster rotations to convergence at the next substep (after the
+        state was set from outside, when last step's rotations are no warm start)."""
+        self._converge = True
 
     # ------------------------------------------------------------------ topology
     def cut_plane(self, point, normal, radius: float = 0.0) -> int:
