@@ -236,6 +236,52 @@ def poisson_disk_sample(mesh: trimesh.Trimesh, spacing: float, seed: int = 0,
     return points[chosen], faces[chosen]
 
 
+_CELL_NEIGHBOURS = 10
+
+
+def cell_radii(points: np.ndarray, normals: np.ndarray, t1: np.ndarray, t2: np.ndarray,
+               neighbours: np.ndarray, start: np.ndarray, normal_cos: float = 0.3,
+               slack: float = 1.0, chunk: int = 8192) -> np.ndarray:
+    """Per splat, the farthest vertex of its Voronoi cell among its `neighbours`
+    in its tangent plane (times `slack`): a disk of that radius covers the cell.
+
+    Only neighbours facing the same way bound the cell. A cell that the
+    neighbours leave (nearly) unbounded, e.g. at an open border or a sharp
+    crease, gets 0 here and keeps its `start` radius; the sampled coverage
+    loop then grows it. Missing a true cell neighbour only enlarges the cell,
+    so the bound errs on the covering side.
+    """
+    n, m = neighbours.shape
+    out = np.zeros(n)
+    if m < 3:
+        return out
+    jj, kk = np.triu_indices(m + 4, 1)
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        off = points[neighbours[lo:hi]] - points[lo:hi, None, :]            # (c, m, 3)
+        a = np.stack([np.einsum("cmd,cd->cm", off, t1[lo:hi]),
+                      np.einsum("cmd,cd->cm", off, t2[lo:hi])], axis=-1)      # (c, m, 2)
+        facing = np.einsum("cmd,cd->cm", normals[neighbours[lo:hi]], normals[lo:hi]) > normal_cos
+        box = 3.0 * start[lo:hi, None, None] * np.array([[[2, 0], [-2, 0], [0, 2], [0, -2]]])
+        a = np.concatenate([np.where(facing[..., None], a, 0.0), box], axis=1)  # (c, m + 4, 2)
+        b = 0.5 * np.einsum("cmd,cmd->cm", a, a)                               # x . a <= b
+        active = np.concatenate([facing, np.ones((hi - lo, 4), bool)], axis=1)
+        aj, ak, bj, bk = a[:, jj], a[:, kk], b[:, jj], b[:, kk]
+        det = aj[..., 0] * ak[..., 1] - aj[..., 1] * ak[..., 0]
+        ok = active[:, jj] & active[:, kk] & (np.abs(det) > 1e-12 * b[:, jj] * b[:, kk] + 1e-300)
+        safe = np.where(ok, det, 1.0)
+        vx = (bj * ak[..., 1] - bk * aj[..., 1]) / safe
+        vy = (aj[..., 0] * bk - ak[..., 0] * bj) / safe
+        slackb = 1e-9 * b.max(axis=1, keepdims=True) + 1e-30
+        viol = (vx[..., None] * a[:, None, :, 0] + vy[..., None] * a[:, None, :, 1]
+                - b[:, None, :] > slackb[:, None, :]) & active[:, None, :]
+        ok &= ~viol.any(axis=2)
+        r = np.sqrt(np.max(np.where(ok, vx * vx + vy * vy, 0.0), axis=1))
+        # Vertices on the helper box mean the cell is not closed by real neighbours.
+        out[lo:hi] = np.where(r < 2.9 * start[lo:hi], slack * r, 0.0)
+    return out
+
+
 def spacing_for_count(area: float, count: int) -> float:
     """Spacing at which saturated dart throwing gives about `count` samples."""
     return float(np.sqrt(0.70 * area / count))
@@ -269,8 +315,12 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     normals = _surface_normals(mesh, points, faces)
     t1, t2 = tangent_frames(normals)
     k = min(knn, len(points) - 1)
-    dist, _ = cKDTree(points).query(points, k=k + 1, workers=-1)
+    m = min(max(k, _CELL_NEIGHBOURS), len(points) - 1)
+    dist, idx = cKDTree(points).query(points, k=m + 1, workers=-1)
     radii = kappa * dist[:, k]
+    # Start no smaller than each splat's local Voronoi cell needs (a planar
+    # covering bound), so that the sampled coverage loop below has little left to do.
+    radii = np.maximum(radii, cell_radii(points, normals, t1, t2, idx[:, 1:], radii))
     splats = Splats(points, normals, t1, t2, radii,
                     colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing)
     grow_radii_to_cover(splats, mesh, target=coverage, seed=seed)
@@ -319,24 +369,35 @@ def grow_radii_to_cover(splats: Splats, mesh: trimesh.Trimesh, target: float = 0
                         max_rounds: int = 40, growth: float = 1.05) -> float:
     """Grow the radii of splats nearest to uncovered points until `target` is met.
 
-    Each round draws fresh surface points, so coverage is not fitted to one sample.
-    Stores and returns the coverage measured on an independent final sample.
+    Each round draws fresh surface points, so coverage is not fitted to one
+    sample: a round whose sample already meets the target (with a margin) before
+    any growth is an independent measurement of the final radii, and its covered
+    fraction is what gets stored and returned. Radii only grow, so a point once
+    covered stays covered.
     """
+    if len(splats) == 0:
+        raise InputError("splats: cannot cover a surface with no splats")
     tree = cKDTree(splats.positions)
     n_test = int(np.clip(10 * len(splats), 50_000, 300_000))
+    goal = min(1.0, target + 0.5 * (1 - target))  # a margin, so other samples also meet the target
+    measured = float("nan")
     for round_ in range(max_rounds):
         points, normals = surface_test_points(mesh, n_test, seed + 1000 + round_)
         covered, best_idx, best_dist, has_candidate = _covering(splats, tree, points, normals)
-        if covered.mean() >= min(1.0, target + 0.5 * (1 - target)):
-            break  # a margin above target, so an independent sample also meets it
+        measured = float(covered.mean())
+        if measured >= goal:
+            break
         miss = ~covered & has_candidate
         np.maximum.at(splats.radii, best_idx[miss], (best_dist[miss] * growth).astype(np.float32))
         lost = ~covered & ~has_candidate
         if lost.any():  # no compatible splat near: grow the nearest one a little
             _, nearest = tree.query(points[lost])
-            splats.radii[nearest] *= growth
-    splats.coverage = coverage_fraction(splats, mesh, n_samples=n_test, seed=seed + 99_991)
-    return splats.coverage
+            splats.radii[np.unique(nearest)] *= growth
+    else:
+        # Rounds ran out while still growing: measure the final radii on a fresh sample.
+        measured = coverage_fraction(splats, mesh, n_samples=n_test, seed=seed + 99_991)
+    splats.coverage = measured
+    return measured
 
 
 # --------------------------------------------------------------------------- PLY
