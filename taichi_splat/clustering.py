@@ -31,8 +31,6 @@ class KMeansKernels:
         self.centres = ti.Vector.field(3, ti.f32, k)
         self.assign = ti.field(ti.i32, self.n)
         self.dist2 = ti.field(ti.f32, self.n)
-        self.sums = ti.Vector.field(3, ti.f64, k)
-        self.counts = ti.field(ti.i32, k)
         self.neighbours = ti.field(ti.i32, (k, self.lists))
         self.prune_radius = ti.field(ti.f32, k)
         self.changed = ti.field(ti.i32, ())
@@ -76,15 +74,17 @@ class KMeansKernels:
             self.prune_radius[a] = 0.5 * ti.sqrt(outside)
 
     @ti.kernel
-    def assign_points(self):
-        """Nearest centre of every point; counts how many assignments changed."""
+    def assign_points(self, full: ti.i32):
+        """Nearest centre of every point; counts how many assignments changed.
+
+        `full` skips the pruning (needed when centres jumped, e.g. after re-seeding)."""
         for i in self.points:
             x = self.points[i]
             old = self.assign[i]
             best = -1
             best_d = ti.f32(3.0e38)
             searched = False
-            if old >= 0:
+            if old >= 0 and full == 0:
                 d_old = (x - self.centres[old]).norm_sqr()
                 if ti.sqrt(d_old) <= self.prune_radius[old]:
                     best, best_d = old, d_old
@@ -104,29 +104,6 @@ class KMeansKernels:
             if best != old:
                 self.changed[None] += 1
             self.assign[i] = best
-
-    @ti.kernel
-    def accumulate_centroids(self):
-        for c in range(self.k):
-            self.sums[c] = ti.Vector([0.0, 0.0, 0.0], ti.f64)
-            self.counts[c] = 0
-        for i in self.points:
-            c = self.assign[i]
-            self.sums[c] += ti.cast(self.points[i], ti.f64)
-            self.counts[c] += 1
-
-    @ti.kernel
-    def move_centres(self):
-        for c in range(self.k):
-            if self.counts[c] > 0:
-                self.centres[c] = ti.cast(self.sums[c] / self.counts[c], ti.f32)
-
-    @ti.kernel
-    def inertia(self) -> ti.f64:
-        total = ti.f64(0.0)
-        for i in self.points:
-            total += ti.f64((self.points[i] - self.centres[self.assign[i]]).norm_sqr())
-        return total
 
 
 @dataclasses.dataclass
@@ -150,58 +127,115 @@ class Clustering:
     def memberships_per_splat(self, n: int) -> np.ndarray:
         return np.bincount(self.members, minlength=n)
 
-    def summary(self) -> dict:
-        sizes = self.sizes
-        return {"clusters": self.k, "memberships": int(len(self.members)), "iterations": self.iterations,
-                "inertia": self.inertia, "size_min": int(sizes.min()), "size_mean": float(sizes.mean()),
-                "size_max": int(sizes.max())}
+    @property
+    def own_sizes(self) -> np.ndarray:
+        """Splats whose own cluster each cluster is (without overlap)."""
+        return np.bincount(self.assignment, minlength=self.k)
+
+    def summary(self, per_cluster: bool = False) -> dict:
+        """Counts and cluster sizes (with overlap; `own_*` without). `per_cluster`
+        adds the full per-cluster lists `sizes` and `own_sizes`."""
+        sizes, own = self.sizes, self.own_sizes
+        out = {"clusters": self.k, "memberships": int(len(self.members)), "iterations": self.iterations,
+               "inertia": self.inertia, "size_min": int(sizes.min()), "size_mean": float(sizes.mean()),
+               "size_median": float(np.median(sizes)), "size_max": int(sizes.max()),
+               "own_size_min": int(own.min()), "own_size_max": int(own.max()),
+               "empty_clusters": int(np.sum(own == 0))}
+        if per_cluster:
+            out["sizes"] = sizes.tolist()
+            out["own_sizes"] = own.tolist()
+        return out
 
 
 def kmeans(points: np.ndarray, k: int, *, seed: int = 0, max_iterations: int = 100) -> tuple[np.ndarray, np.ndarray, float, int]:
-    """K-means++ then Lloyd in Taichi. Returns centres, assignment, inertia, iterations."""
-    points = np.asarray(points, dtype=np.float32)
+    """K-means++ then Lloyd in Taichi. Returns centres, assignment, inertia, iterations.
+
+    Bit-identical for a fixed seed: the assignment runs in Taichi (exact, per
+    point), while centroid sums, counts and the inertia are order-independent
+    host reductions. Every cluster is non-empty whenever the points hold at
+    least K distinct positions (an emptied cluster is re-seeded at the point
+    farthest from its centre, distinct from every centre).
+    """
+    points = np.ascontiguousarray(points, dtype=np.float32)
     n = len(points)
-    if not (isinstance(k, (int, np.integer)) and 1 <= k <= n):
+    if points.ndim != 2 or points.shape[1] != 3 or not np.all(np.isfinite(points)):
+        raise InputError(f"clusters: points must be a finite (N, 3) array, got shape {points.shape}")
+    if not (isinstance(k, (int, np.integer)) and not isinstance(k, bool) and 1 <= k <= n):
         raise InputError(f"clusters: K must be an integer in [1, {n}] (the splat count), got {k!r}")
-    kern = KMeansKernels(points, int(k))
+    if not (isinstance(max_iterations, (int, np.integer)) and max_iterations >= 1):
+        raise InputError(f"clusters: max_iterations must be an integer >= 1, got {max_iterations!r}")
+    k = int(k)
+    kern = KMeansKernels(points, k)
+    p64 = points.astype(np.float64)
     centres = np.empty((k, 3), np.float32)
     rng = np.random.default_rng(seed)
     centres[0] = points[rng.integers(n)]
     kern.dist2.fill(3.0e38)
     for c in range(1, k):
-        total = kern.update_min_dist(centres[c - 1])
+        kern.update_min_dist(centres[c - 1])
         d2 = kern.dist2.to_numpy().astype(np.float64)
-        if total <= 0:  # fewer distinct points than K: any point will do
+        cum = np.cumsum(d2)
+        if not cum[-1] > 0:  # fewer distinct points than K: any point will do
             centres[c] = points[rng.integers(n)]
             continue
-        pick = np.searchsorted(np.cumsum(d2), rng.random() * d2.sum())
+        pick = np.searchsorted(cum, rng.random() * cum[-1], side="right")
         centres[c] = points[min(pick, n - 1)]
-    kern.centres.from_numpy(centres)
-    iterations = 0
-    for iterations in range(1, max_iterations + 1):
-        kern.build_neighbour_lists()
+
+    def step(full: bool):
+        kern.centres.from_numpy(centres)
+        if not full:
+            kern.build_neighbour_lists()
         kern.changed[None] = 0
-        kern.assign_points()
-        kern.accumulate_centroids()
-        counts = kern.counts.to_numpy()
-        if (counts == 0).any():
-            _reseed_empty(kern, counts)
-            continue
-        kern.move_centres()
-        if kern.changed[None] == 0:
+        kern.assign_points(1 if full else 0)
+        assign = kern.assign.to_numpy()
+        counts = np.bincount(assign, minlength=k)
+        return assign, counts, int(kern.changed[None])
+
+    iterations = 0
+    assign = None
+    for iterations in range(1, max_iterations + 1):
+        assign, counts, changed = step(full=iterations == 1)
+        reseeded = False
+        for _ in range(8):  # re-seed emptied clusters, then reassign every point
+            empty = np.flatnonzero(counts == 0)
+            if len(empty) == 0 or not _reseed_empty(centres, p64, assign, empty, kern.dist2.to_numpy()):
+                break
+            reseeded = True
+            assign, counts, _ = step(full=True)
+        full_ones = counts > 0
+        for d in range(3):
+            sums = np.bincount(assign, weights=p64[:, d], minlength=k)
+            centres[full_ones, d] = (sums[full_ones] / counts[full_ones]).astype(np.float32)
+        if changed == 0 and not reseeded:
             break
-    return kern.centres.to_numpy(), kern.assign.to_numpy(), float(kern.inertia()), iterations
+    empty = int(np.sum(np.bincount(assign, minlength=k) == 0))
+    if empty:
+        distinct = len(np.unique(points, axis=0))
+        raise InputError(f"clusters: K={k} leaves {empty} clusters empty; the splats have only "
+                         f"{distinct} distinct positions")
+    inertia = float(np.sum((p64 - centres[assign].astype(np.float64)) ** 2))
+    return centres.copy(), assign.astype(np.int32), inertia, iterations
 
 
-def _reseed_empty(kern: KMeansKernels, counts: np.ndarray) -> None:
-    """Move each empty centre onto the point farthest from its own centre."""
-    kern.move_centres()
-    centres = kern.centres.to_numpy()
-    dist2 = kern.dist2.to_numpy()
-    for c, far in zip(np.flatnonzero(counts == 0), np.argsort(dist2)[::-1]):
-        centres[c] = kern.points[int(far)].to_numpy()
-    kern.centres.from_numpy(centres)
-    kern.assign.fill(-1)  # the pruning lists are stale for every point now
+def _reseed_empty(centres: np.ndarray, points: np.ndarray, assign: np.ndarray, empty: np.ndarray,
+                  dist2: np.ndarray) -> bool:
+    """Move each empty centre onto the point farthest from its own centre, taking
+    distinct positions that no centre occupies. Returns False when none is left."""
+    order = np.argsort(-dist2, kind="stable")
+    order = order[dist2[order] > 0]  # a point on its centre would duplicate that centre
+    taken = {tuple(c) for c in centres.astype(np.float32).tolist()}
+    chosen = []
+    for i in order:
+        key = tuple(points[i].astype(np.float32).tolist())
+        if key not in taken:
+            taken.add(key)
+            chosen.append(i)
+            if len(chosen) == len(empty):
+                break
+    if not chosen:
+        return False
+    centres[empty[:len(chosen)]] = points[chosen].astype(np.float32)
+    return True
 
 
 def overlapping_memberships(points: np.ndarray, centres: np.ndarray, assignment: np.ndarray,
@@ -211,12 +245,16 @@ def overlapping_memberships(points: np.ndarray, centres: np.ndarray, assignment:
     `max_memberships`, nearest first)."""
     if not (np.isfinite(overlap) and overlap >= 0):
         raise InputError(f"clusters.overlap must be a finite number >= 0, got {overlap!r}")
+    if not (isinstance(max_memberships, (int, np.integer)) and max_memberships >= 1):
+        raise InputError(f"clusters.max_memberships must be an integer >= 1, got {max_memberships!r}")
     k = len(centres)
-    m = min(max_memberships, k)
+    m = min(int(max_memberships), k)
     dist, idx = cKDTree(centres).query(points, k=m, workers=-1)
     dist, idx = dist.reshape(len(points), m), idx.reshape(len(points), m)
     d_own = np.linalg.norm(points - centres[assignment], axis=1)
     join = (dist <= (1.0 + overlap) * d_own[:, None] + 1e-12) & (idx != assignment[:, None])
+    # The own cluster counts towards the cap even when it is not among the m nearest.
+    join &= np.cumsum(join, axis=1) <= m - 1
     splat_ids = np.concatenate([np.arange(len(points)), np.nonzero(join)[0]])
     cluster_ids = np.concatenate([assignment, idx[join]])
     order = np.lexsort((splat_ids, cluster_ids))
