@@ -81,16 +81,33 @@ def load_mesh(source: str | os.PathLike, *, size: float = 1.0, seed: int = 0) ->
         if path.suffix.lower() not in MESH_SUFFIXES:
             raise InputError(f"{text}: unsupported mesh format {path.suffix!r}; "
                              f"allowed: {', '.join(MESH_SUFFIXES)}")
+        if not path.is_file():
+            raise InputError(f"{text}: not a regular file")
+        if path.stat().st_size == 0:
+            raise InputError(f"{text}: mesh file is empty (0 bytes)")
         try:
             loaded = trimesh.load(path, force="mesh", process=False)
         except Exception as exc:  # trimesh raises many kinds on a broken file
             raise InputError(f"{text}: cannot read mesh: {exc}") from None
         if not isinstance(loaded, trimesh.Trimesh):
             raise InputError(f"{text}: file holds no triangle mesh")
-        mesh = loaded
+        mesh = _welded(loaded, stl=path.suffix.lower() == ".stl")
         label = text
     validate_mesh(mesh, label)
     return mesh, label
+
+
+def _welded(mesh: trimesh.Trimesh, stl: bool) -> trimesh.Trimesh:
+    """Merge coincident vertices where the file split them (STL triangle soup,
+    seams): positions, units and faces are untouched, but the mesh becomes
+    watertight when it is, and vertex normals smooth across the seams."""
+    if len(mesh.faces) == 0 or not np.all(np.isfinite(mesh.vertices)):
+        return mesh  # validate_mesh reports these
+    if not stl and mesh.is_watertight:
+        return mesh  # keep the file's own vertex normals
+    welded = mesh.copy()
+    welded.merge_vertices(merge_tex=True, merge_norm=True)
+    return welded if stl or welded.is_watertight else mesh
 
 
 def validate_mesh(mesh: trimesh.Trimesh, label: str) -> None:
@@ -163,6 +180,10 @@ class Splats:
         t1, t2 = tangent_frames(normals)
         return cls(np.asarray(positions), normals, t1, t2, np.asarray(radii), **kw)
 
+    def to_fields(self) -> "SplatFields":
+        """The splats as Taichi fields (see SplatFields)."""
+        return SplatFields.from_splats(self)
+
     def transformed(self, matrix: np.ndarray) -> "Splats":
         """A copy moved by a 4x4 similarity transform (rotation, uniform scale, translation)."""
         m = np.asarray(matrix, dtype=np.float64)
@@ -174,6 +195,58 @@ class Splats:
             positions=self.positions @ lin.T + m[:3, 3],
             normals=self.normals @ rot.T, tangent_u=self.tangent_u @ rot.T, tangent_v=self.tangent_v @ rot.T,
             radii=self.radii * scale, spacing=self.spacing * scale)
+
+
+class SplatFields:
+    """Splats as Taichi fields (float32 vectors; cluster ids int32, -1 when unset).
+
+    `from_splats` / `to_splats` round-trip a Splats exactly (float32 values).
+    """
+
+    def __init__(self, n: int):
+        import taichi as ti
+
+        from . import runtime
+        runtime.ensure_init()
+        if not (isinstance(n, (int, np.integer)) and 1 <= n <= MAX_SPLATS):
+            raise InputError(f"splats: field count must be in [1, {MAX_SPLATS}], got {n!r}")
+        self.n = int(n)
+        vec = lambda: ti.Vector.field(3, ti.f32, shape=self.n)  # noqa: E731
+        self.positions, self.normals, self.tangent_u, self.tangent_v, self.colors = (vec() for _ in range(5))
+        self.radii = ti.field(ti.f32, shape=self.n)
+        self.cluster_ids = ti.field(ti.i32, shape=self.n)
+        self.has_colors = False
+        self.has_clusters = False
+        self.spacing = 0.0
+        self.coverage = float("nan")
+
+    def __len__(self) -> int:
+        return self.n
+
+    @classmethod
+    def from_splats(cls, splats: "Splats") -> "SplatFields":
+        out = cls(len(splats))
+        out.load(splats)
+        return out
+
+    def load(self, splats: "Splats") -> None:
+        """Copy host splats into these fields (same count)."""
+        if len(splats) != self.n:
+            raise InputError(f"splats: {len(splats)} splats do not fit fields of {self.n}")
+        for name in ("positions", "normals", "tangent_u", "tangent_v", "radii"):
+            getattr(self, name).from_numpy(getattr(splats, name))
+        self.has_colors = splats.colors is not None
+        self.colors.from_numpy(splats.colors if self.has_colors else np.zeros((self.n, 3), np.float32))
+        self.has_clusters = splats.cluster_ids is not None
+        self.cluster_ids.from_numpy(splats.cluster_ids if self.has_clusters else np.full(self.n, -1, np.int32))
+        self.spacing, self.coverage = splats.spacing, splats.coverage
+
+    def to_splats(self) -> "Splats":
+        return Splats(self.positions.to_numpy(), self.normals.to_numpy(), self.tangent_u.to_numpy(),
+                      self.tangent_v.to_numpy(), self.radii.to_numpy(),
+                      colors=self.colors.to_numpy() if self.has_colors else None,
+                      cluster_ids=self.cluster_ids.to_numpy() if self.has_clusters else None,
+                      spacing=self.spacing, coverage=self.coverage)
 
 
 def _normalise(v: np.ndarray) -> np.ndarray:
