@@ -1,0 +1,199 @@
+"""The `taichi-splat` command line. Exit codes: 0 success, 2 bad input, 1 other failure."""
+import argparse
+import json
+import sys
+import time
+import warnings
+from pathlib import Path
+
+from .errors import InputError
+
+DEFAULT_SCENE = "elastic_drop"
+
+
+def _resolution(text: str):
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--resolution {text!r}: expected WxH, e.g. 640x480") from None
+    if not (16 <= w <= 8192 and 16 <= h <= 8192):
+        raise argparse.ArgumentTypeError(f"--resolution {text!r}: width and height must be in [16, 8192]")
+    return w, h
+
+
+def _positive_int(text: str):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # bad usage is bad input: exit 2 with one line
+        self.print_usage(sys.stderr)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        sys.exit(2)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="taichi-splat", description="Elastic-plastic simulation and rendering on surface splats.")
+    p.add_argument("--debug", action="store_true", help="show tracebacks")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("render", help="simulate a scene and render it to MP4 / PNG frames, headless")
+    r.add_argument("scene", nargs="?", default=None, help=f"scene file or shipped scene name (default: {DEFAULT_SCENE})")
+    r.add_argument("-o", "--output", help="MP4 path (default: the scene's render.output)")
+    r.add_argument("--frames-dir", help="also write PNG frames into this directory")
+    r.add_argument("--no-mp4", action="store_true", help="PNG frames only")
+    r.add_argument("--resolution", type=_resolution, help="WxH, e.g. 640x480")
+    r.add_argument("--frames", type=_positive_int, help="number of frames (default: duration x fps)")
+    r.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"], help="Taichi arch (default: the scene's)")
+    r.add_argument("--quiet", action="store_true", help="no progress display")
+
+    v = sub.add_parser("view", help="interactive GGUI viewer (needs Vulkan)")
+    v.add_argument("scene", nargs="?", default=None, help="scene file or shipped scene name")
+    v.add_argument("--resolution", type=_resolution, help="WxH")
+    v.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"])
+    v.add_argument("--frames", type=_positive_int, help="stop after N frames")
+
+    s = sub.add_parser("simulate", help="simulate without rendering; export splats as PLY")
+    s.add_argument("scene", help="scene file or shipped scene name")
+    s.add_argument("--steps", type=int, required=True, help="frames to simulate")
+    s.add_argument("--export", help="directory for step_NNNNNN.ply files")
+    s.add_argument("--every", type=_positive_int, default=1, help="export every k-th step (default 1)")
+    s.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"])
+    s.add_argument("--quiet", action="store_true")
+
+    sp = sub.add_parser("splat", help="sample splats on a mesh or built-in shape and write a PLY")
+    sp.add_argument("mesh", help="mesh file or shape (sphere, box, torus, capsule, blob)")
+    g = sp.add_mutually_exclusive_group()
+    g.add_argument("--spacing", type=float, help="target spacing d")
+    g.add_argument("--count", type=int, help="target splat count (default 5000)")
+    sp.add_argument("--coverage", type=float, default=0.999, help="target covered fraction (default 0.999)")
+    sp.add_argument("--size", type=float, default=1.0, help="size of a built-in shape")
+    sp.add_argument("--seed", type=int, default=0)
+    sp.add_argument("--clusters", type=int, help="also cluster into K clusters (cluster ids in the PLY)")
+    sp.add_argument("-o", "--output", help="output PLY (default: renders/<name>.ply)")
+
+    b = sub.add_parser("bench", help="benchmarks: splats vs points, Taichi vs NumPy")
+    b.add_argument("what", nargs="?", default="all", choices=["all", "geometry", "solver", "render"],
+                   help="which benchmark")
+    b.add_argument("--out", default="renders/bench", help="output folder")
+    b.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+
+    sc = sub.add_parser("scenes", help="list the shipped scenes")
+    sc.add_argument("--reference", action="store_true", help="print the scene file reference (Markdown)")
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return int(COMMANDS[args.command](args) or 0)
+    except InputError as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted: frames written so far are kept; no partial MP4 is left", file=sys.stderr)
+        return 130
+    except Exception as exc:  # noqa: BLE001 - the user sees one line unless --debug
+        if args.debug:
+            raise
+        print(f"error: {type(exc).__name__}: {exc} (run with --debug for a traceback)", file=sys.stderr)
+        return 1
+
+
+def _load(args, frames=None):
+    from . import scene
+    path = scene.find_scene(args.scene or DEFAULT_SCENE)
+    config = scene.load_scene_dict(path)
+    return scene.build(config, arch=getattr(args, "arch", None), resolution=getattr(args, "resolution", None),
+                       frames=frames)
+
+
+def cmd_render(args):
+    from .pipeline import render_scene
+    t0 = time.perf_counter()
+    built = _load(args, frames=args.frames)
+    if args.no_mp4 and not args.frames_dir:
+        raise InputError("--no-mp4 needs --frames-dir")
+    print(f"scene {built.config['source']}: {built.sim.num_splats} splats, {built.sim.model.k} clusters, "
+          f"{built.frames} frames at {built.resolution[0]}x{built.resolution[1]}", file=sys.stderr)
+    result = render_scene(built, output=args.output, frames_dir=args.frames_dir, quiet=args.quiet,
+                          write_mp4=not args.no_mp4)
+    result["seconds"] = round(time.perf_counter() - t0, 2)
+    print(json.dumps(result))
+
+
+def cmd_view(args):
+    from .pipeline import SceneRenderer
+    from .viewer import Viewer, require_vulkan
+    require_vulkan(args.arch)
+    built = _load(args)
+    renderer = SceneRenderer(built)
+    Viewer(built.sim, renderer.splats, built.camera, show_window=True).run(max_frames=args.frames)
+
+
+def cmd_simulate(args):
+    from .pipeline import simulate_export
+    built = _load(args)
+    print(json.dumps({k: v for k, v in simulate_export(built, args.steps, args.export, args.every,
+                                                       quiet=args.quiet).items() if k != "files"}))
+
+
+def cmd_splat(args):
+    import numpy as np
+
+    from . import geometry
+    t0 = time.perf_counter()
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        mesh, label = geometry.load_mesh(args.mesh, size=args.size, seed=args.seed)
+    for w in caught:
+        print(f"warning: {w.message}", file=sys.stderr)
+    count = args.count if args.count is not None or args.spacing is not None else 5000
+    splats = geometry.sample_splats(mesh, spacing=args.spacing, count=count, coverage=args.coverage,
+                                    seed=args.seed, label=label)
+    info = {"source": label, "splats": len(splats), "coverage": round(splats.coverage, 6),
+            "mean_radius": float(np.mean(splats.radii)), "spacing": splats.spacing,
+            "memory_bytes": splats.nbytes, **geometry.describe_mesh(mesh)}
+    if args.clusters:
+        from .clustering import cluster_splats
+        cl = cluster_splats(splats.positions, args.clusters, seed=args.seed)
+        splats.cluster_ids = cl.assignment
+        info["clusters"] = cl.summary()
+    out = Path(args.output or f"renders/{Path(args.mesh).stem}.ply")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    geometry.write_splats_ply(out, splats)
+    info["output"] = str(out)
+    info["seconds"] = round(time.perf_counter() - t0, 2)
+    print(f"{info['splats']} splats, coverage {info['coverage']:.4%}, mean radius {info['mean_radius']:.4g}, "
+          f"{info['memory_bytes']} bytes -> {out}", file=sys.stderr)
+    print(json.dumps(info))
+
+
+def cmd_bench(args):
+    from . import bench
+    return bench.main(["--out", args.out, "--what", args.what] + (["--quick"] if args.quick else []))
+
+
+def cmd_scenes(args):
+    from . import scene
+    if args.reference:
+        print(scene.reference_markdown())
+        return
+    for path in scene.shipped_scenes():
+        cfg = scene.load_scene_dict(path)
+        print(f"{path.stem:22s} {cfg['scene']['description']}")
+
+
+COMMANDS = {"render": cmd_render, "view": cmd_view, "simulate": cmd_simulate, "splat": cmd_splat,
+            "bench": cmd_bench, "scenes": cmd_scenes}
+
+if __name__ == "__main__":
+    sys.exit(main())

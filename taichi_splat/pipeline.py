@@ -1,0 +1,155 @@
+"""Whole jobs: render a scene to MP4/PNG, simulate and export PLY frames."""
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from . import geometry
+from .errors import InputError
+from .scene import BuiltScene
+from .sink import Mp4Sink, MultiSink, PngSequenceSink, Progress
+
+
+class SceneRenderer:
+    """Draws a built scene's current state: splat objects with the splat
+    rasteriser, point objects (the baseline) with the point renderer, composited
+    by depth."""
+
+    def __init__(self, built: BuiltScene, resolution=None, supersample: int | None = None):
+        from .render import PointRenderer, Shading, SplatRenderer
+        cfg = built.config
+        w, h = resolution or built.resolution
+        env = cfg["environment"]
+        ground = env["ground"] if (env["ground_enabled"] and cfg["render"]["checker_floor"]) else None
+        shading = Shading(background=cfg["render"]["background"], ground_y=ground)
+        sim = built.sim
+        self.sim, self.camera = sim, built.camera
+        ss = supersample or cfg["render"]["supersample"]
+        self.splats = SplatRenderer(w, h, sim.num_splats, supersample=ss, shading=shading)
+        m = sim.model
+        is_points = np.array([b.primitive == "points" for b in m.bodies])[m.host_object]
+        self.point_ids = np.flatnonzero(is_points)
+        self.points = None
+        if len(self.point_ids):
+            self.points = PointRenderer(w, h, len(self.point_ids), point_size=1, shading=shading)
+            hide_point_primitives(sim, self.point_ids)
+
+    def render(self) -> np.ndarray:
+        fields = self.sim.render_fields()
+        self.splats.render(self.camera, *fields)
+        image = self.splats.to_numpy()
+        if self.points is None:
+            return image
+        ids = self.point_ids
+        x = self.sim.state.position.to_numpy()[ids]
+        n = self.sim.state.normal.to_numpy()[ids]
+        col = self.sim.model.color.to_numpy()[ids]
+        self.points.render(self.camera, x, n, col)
+        pimg = self.points.to_numpy()
+        nearer = self.points.depth_numpy() < self.splats.depth_numpy()
+        image[nearer] = pimg[nearer]
+        return image
+
+
+def hide_point_primitives(sim, ids) -> None:
+    """Point primitives have no extent: zero their splat axes so the splat
+    rasteriser skips them (the point renderer draws them)."""
+    for field in (sim.state.axis_u, sim.state.axis_v):
+        axes = field.to_numpy()
+        axes[ids] = 0.0
+        field.from_numpy(axes)
+
+
+def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: str | None = None,
+                 quiet: bool = False, write_mp4: bool = True) -> dict:
+    """Simulate and render every frame; MP4 (atomic: complete or absent) and/or PNGs."""
+    out_path = output or built.output
+    sinks = []
+    if write_mp4 and out_path:
+        Path(out_path).parent.mkdir(parents=True, exist_ok=True)
+        sinks.append(Mp4Sink(out_path, fps=built.fps))
+    if frames_dir:
+        sinks.append(PngSequenceSink(frames_dir))
+    if not sinks:
+        raise InputError("render: nothing to write (give an MP4 path or a frames directory)")
+    renderer = SceneRenderer(built)
+    sink = MultiSink(*sinks)
+    progress = Progress(built.frames, label="frames", quiet=quiet)
+    with sink:
+        for frame in range(built.frames):
+            if frame > 0:
+                built.sim.step(1)
+                check_finite(built.sim, frame)
+            sink.write(renderer.render())
+            progress.update()
+    progress.finish()
+    return {"frames": built.frames, "mp4": out_path if write_mp4 else None, "frames_dir": frames_dir,
+            "splats": built.sim.num_splats, "pieces": built.sim.n_pieces}
+
+
+def check_finite(sim, step: int) -> None:
+    """Stop cleanly, naming the object, when the state holds NaN/inf."""
+    x = sim.state.position.to_numpy()
+    bad = ~np.isfinite(x).all(axis=1)
+    if bad.any():
+        obj = int(sim.model.host_object[np.argmax(bad)])
+        name = sim.model.bodies[obj].name
+        raise FloatingPointError(f"simulation diverged at step {step}: object {obj} ({name}) has "
+                                 f"{int(bad.sum())} non-finite splat positions; lower dt or alpha, or add substeps")
+
+
+def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every: int = 1,
+                    quiet: bool = False) -> dict:
+    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically)."""
+    if steps < 0:
+        raise InputError(f"--steps must be >= 0, got {steps}")
+    if every < 1:
+        raise InputError(f"--every must be >= 1, got {every}")
+    sim = built.sim
+    m = sim.model
+    if export_dir:
+        Path(export_dir).mkdir(parents=True, exist_ok=True)
+    progress = Progress(steps, label="steps", quiet=quiet)
+    written = []
+    for step in range(steps + 1):
+        if step > 0:
+            sim.step(1)
+            check_finite(sim, step)
+            progress.update()
+        if export_dir and step % every == 0:
+            path = Path(export_dir) / f"step_{step:06d}.ply"
+            export_state_ply(sim, path)
+            written.append(str(path))
+    progress.finish()
+    return {"steps": steps, "files": written, "pieces": sim.n_pieces, "splats": m.n}
+
+
+def export_state_ply(sim, path) -> None:
+    s, m = sim.state, sim.model
+    u, v, n = s.axis_u.to_numpy(), s.axis_v.to_numpy(), s.normal.to_numpy()
+    radius = np.linalg.norm(u, axis=1)
+    splats = geometry.Splats(s.position.to_numpy(), n, u / np.maximum(radius, 1e-30)[:, None],
+                             v / np.maximum(np.linalg.norm(v, axis=1), 1e-30)[:, None], radius,
+                             colors=m.color.to_numpy(), cluster_ids=own_clusters(sim))
+    geometry.write_splats_ply(path, splats, extra={"object": m.host_object.astype(np.int32),
+                                                   "piece": np.asarray(s.splat_pieces(), np.int32)})
+
+
+def own_clusters(sim) -> np.ndarray:
+    """First live cluster of every splat (-1 when it has none)."""
+    mem_splat, mem_cluster = sim.state.active_memberships()
+    own = np.full(sim.model.n, -1, np.int32)
+    own[mem_splat[::-1]] = mem_cluster[::-1]
+    return own
+
+
+def interrupt_safe(fn):
+    """Ctrl-C: sinks have already cleaned up; report and exit 130."""
+    def wrapper(*a, **kw):
+        try:
+            return fn(*a, **kw)
+        except KeyboardInterrupt:
+            print("interrupted: frames written so far are kept; no partial MP4 was left", file=sys.stderr)
+            os._exit(130)
+    return wrapper
