@@ -46,15 +46,16 @@ def main(argv=None) -> dict:
 
     t_sample, (pts, _) = _median_time(sample, args.repeats)
     t_total, splats = _median_time(lambda: geometry.sample_splats(mesh, count=args.splats, seed=0), args.repeats)
-    # sample_splats samples twice (count correction), then sizes the radii.
-    t_radii = max(t_total - 2 * t_sample, 0.0)
+    # sample_splats samples once more when the first pass misses the count by > 2 %.
+    passes = 1 if abs(len(pts) / args.splats - 1) <= 0.02 else 2
+    t_radii = max(t_total - passes * t_sample, 0.0)
     results.update(sampling_s=t_sample, sample_splats_s=t_total, radii_coverage_s=t_radii,
                    splats=len(splats), coverage=splats.coverage,
                    mean_radius_over_spacing=float(splats.radii.mean() / splats.spacing))
     print(f"[geometry] {args.shape}: {len(splats)} splats, coverage {splats.coverage:.5f}, "
           f"mean radius {results['mean_radius_over_spacing']:.3f} x spacing")
     print(f"[geometry] one Poisson-disk pass {t_sample:.3f} s; sample_splats total {t_total:.3f} s "
-          f"(2 sampling passes ~{2 * t_sample:.3f} s, normals + radii + coverage ~{t_radii:.3f} s)")
+          f"({passes} sampling pass(es) ~{passes * t_sample:.3f} s, normals + radii + coverage ~{t_radii:.3f} s)")
 
     blob, _ = geometry.load_mesh("blob")
     points = geometry.sample_splats(blob, count=args.points, seed=0).positions

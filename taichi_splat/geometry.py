@@ -357,7 +357,7 @@ def cell_radii(points: np.ndarray, normals: np.ndarray, t1: np.ndarray, t2: np.n
 
 def spacing_for_count(area: float, count: int) -> float:
     """Spacing at which saturated dart throwing gives about `count` samples."""
-    return float(np.sqrt(0.70 * area / count))
+    return float(np.sqrt(0.565 * area / count))  # measured for oversample 6 on smooth shapes
 
 
 def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count: int | None = None,
@@ -379,7 +379,7 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     if not (0.0 < coverage <= 1.0):
         raise InputError(f"{label}: coverage must be in (0, 1], got {coverage!r}")
     points, faces = poisson_disk_sample(mesh, spacing, seed=seed)
-    if count is not None and len(points) > 0:
+    if count is not None and len(points) > 0 and abs(len(points) / count - 1) > 0.02:
         # One correction: saturation density varies a little with curvature.
         spacing *= float(np.sqrt(len(points) / count))
         points, faces = poisson_disk_sample(mesh, spacing, seed=seed)
