@@ -320,8 +320,11 @@ def build_bodies(config: dict):
     for i, obj in enumerate(config["objects"]):
         seed = seed0 if obj["seed"] is None else obj["seed"]
         source = obj["shape"] or obj["mesh"]
-        splats, area = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
-                                obj["coverage"], seed)
+        try:
+            splats, area = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
+                                    obj["coverage"], seed)
+        except InputError as exc:  # name the scene file and the object too
+            raise InputError(f"{config['source']}: objects[{i}]: {exc}") from None
         k = obj["clusters"] or clusters_for_area(area, obj["clusters_per_area"], len(splats))
         if k > len(splats):
             raise InputError(f"{config['source']}: objects[{i}].clusters = {k} exceeds the splat count {len(splats)}")
