@@ -446,10 +446,11 @@ def reference_markdown() -> str:
     lines = []
 
     def emit(schema, prefix, header):
-        lines.append(f"\n**{header}**\n")
-        lines.append("| key | type | default | meaning |")
-        lines.append("|---|---|---|---|")
         nested = []
+        if any(key.kind not in ("table", "tables") for key in schema.values()):
+            lines.append(f"\n**{header}**\n")
+            lines.append("| key | type | default | meaning |")
+            lines.append("|---|---|---|---|")
         for name, key in schema.items():
             if key.kind in ("table", "tables"):
                 nested.append((name, key))
@@ -462,5 +463,5 @@ def reference_markdown() -> str:
             sub = f"{prefix}.{name}" if prefix else name
             emit(key.schema, sub, f"[[{sub}]]" if key.kind == "tables" else f"[{sub}]")
 
-    emit({k: v for k, v in SCHEMA.items()}, "", "top level")
-    return "\n".join(lines[3:] if False else lines)
+    emit(SCHEMA, "", "top level")
+    return "\n".join(lines)
