@@ -97,6 +97,7 @@ class Environment:
         self.grab_count = ti.field(ti.i32, ())
         self._grab_active = False
         self._scripted_grab = None
+        self._snap_handle = False  # scripted grabbers give the handle per substep
         self._upload_obstacles()
 
     def _upload_obstacles(self):
@@ -135,6 +136,7 @@ class Environment:
         self.grab_count[None] = 0
         self._grab_active = False
         self._scripted_grab = None
+        self._snap_handle = False
         self.n_probes = len(self.probes)
         self.probe_radius.from_numpy(np.array([p.radius for p in self.probes] + [0.0] * (MAX_PROBES - len(self.probes)),
                                               np.float32))
@@ -159,10 +161,12 @@ class Environment:
             if g.start <= t < g.end and self._scripted_grab is not g:
                 self.grab(np.asarray(g.point, np.float32), g.radius, -1)
                 self._scripted_grab = g
+                self._snap_handle = True
             if self._scripted_grab is g:
                 if t >= g.end:
                     self.release_grab()
                     self._scripted_grab = None
+                    self._snap_handle = False
                 else:
                     self.move_grab(Probe(0.0, g.keyframes).position(t + h))
 
@@ -200,11 +204,15 @@ class Environment:
                 self.grab_count[None] += 1
 
     # ------------------------------------------------------------------ per substep
-    def resolve(self, h: float):
+    def resolve(self, h: float, remaining: int = 1):
+        """Contact after a substep; `remaining` substeps (this one included) are left
+        in the frame: the grab handle covers 1/remaining of the way to its target,
+        so a frame's move is spread evenly over its substeps."""
         if self._grab_active:
             old = self.handle[None].to_numpy()
-            self.handle_vel[None] = ti.Vector((self._handle_target - old) / h)
-            self.handle[None] = ti.Vector(self._handle_target)
+            step = (self._handle_target - old) / (1 if self._snap_handle else max(int(remaining), 1))
+            self.handle_vel[None] = ti.Vector((step / h).astype(np.float32))
+            self.handle[None] = ti.Vector((old + step).astype(np.float32))
         self.resolve_splats(h, self.n_planes, self.n_spheres, self.n_boxes, self.n_probes)
         if self.piece_collisions and self.state.n_pieces > 1:
             self.push_apart_pieces()
@@ -282,20 +290,24 @@ class Environment:
 
     @ti.kernel
     def push_apart_pieces(self):
-        """Cluster-sphere proxies of different pieces that overlap push apart (Jones et al. 2016)."""
-        for c in range(self.model.k):
-            self.state.cluster_push[c] = ti.Vector([0.0, 0.0, 0.0])
-        for a, b in ti.ndrange(self.model.k, self.model.k):
-            if a < b and self.state.piece[a] != self.state.piece[b] and self.state.cluster_offset[a + 1] > self.state.cluster_offset[a] \
-                    and self.state.cluster_offset[b + 1] > self.state.cluster_offset[b]:
-                d = self.state.cm[b] - self.state.cm[a]
-                dist = d.norm()
-                reach = self.state.proxy_radius[a] + self.state.proxy_radius[b]
-                if dist < reach and dist > 1.0e-9:
-                    n = d / dist
-                    push = 0.5 * (reach - dist) * n
-                    self.state.cluster_push[a] -= push
-                    self.state.cluster_push[b] += push
+        """Cluster-sphere proxies of different pieces that overlap push apart (Jones et al.
+        2016). A pair pushes only when closer than both the proxy reach and its rest
+        distance, so neighbours separated by a cut or a crack do not spring apart.
+        Each cluster gathers its own push (no atomics: deterministic)."""
+        k = self.model.k
+        for a in range(k):
+            push = ti.Vector([0.0, 0.0, 0.0])
+            if self.state.cluster_offset[a + 1] > self.state.cluster_offset[a]:
+                for b in range(k):
+                    if self.state.piece[a] != self.state.piece[b] and \
+                            self.state.cluster_offset[b + 1] > self.state.cluster_offset[b]:
+                        d = self.state.cm[a] - self.state.cm[b]
+                        dist = d.norm()
+                        reach = ti.min(self.state.proxy_radius[a] + self.state.proxy_radius[b],
+                                       (self.state.rest_cm[a] - self.state.rest_cm[b]).norm())
+                        if dist < reach and dist > 1.0e-9:
+                            push += 0.5 * (reach - dist) * d / dist
+            self.state.cluster_push[a] = push
 
     @ti.kernel
     def apply_piece_push(self, h: ti.f32):

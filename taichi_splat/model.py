@@ -149,8 +149,8 @@ def cluster_rest_data(rest_pos, mass, moment, mem_splat, mem_cluster, k, *, mome
     aqq9[:, :3, :3] += mom * moments_on[:, None, None]
     aqq3 = aqq9[:, :3, :3]
     proxy = np.sqrt(np.bincount(mem_cluster, wm * np.einsum("md,md->m", q, q), k) / safe)
-    return {"weight": weight, "mass": cmass, "cm": cm, "quad_mean": mu,
-            "aqq_inv": stable_inverse(aqq3), "aqq9_inv": stable_inverse(aqq9), "proxy_radius": proxy}
+    return {"weight": weight, "mass": cmass, "cm": cm, "quad_mean": mu, "q": q,
+            "aqq_inv": stable_inverse(aqq3), "aqq9_inv": stable_inverse(aqq9, rel_tol=1e-4), "proxy_radius": proxy}
 
 
 @ti.data_oriented

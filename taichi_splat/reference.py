@@ -8,6 +8,7 @@ rotations are the polar factor from an SVD with the determinant fixed to +1.
 import numpy as np
 
 MODES = ("rigid", "linear", "quadratic")
+MAX_VOLUME_SCALE = 1.5  # as in taichi_splat/solver.py
 
 
 def polar_rotation(a: np.ndarray) -> np.ndarray:
@@ -63,8 +64,8 @@ def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, damping=
     rot = polar_rotation(apq)
     a = apq @ aqq
     det = np.linalg.det(a)
-    if volume:
-        a = np.where((det > 0)[:, None, None], a / np.cbrt(np.maximum(det, 1e-300))[:, None, None], a)
+    scale = volume_scale(det) if volume else np.ones(k)
+    a = a * scale[:, None, None]
     if mode == "rigid":
         g = np.einsum("mij,mj->mi", rot[cl], q)
     elif mode == "linear":
@@ -77,10 +78,7 @@ def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, damping=
         apq9 = _segment_sum(wm[:, None, None] * p[:, :, None] * qt[:, None, :], cl, k)
         aqq9 = np.linalg.inv(_segment_sum(wm[:, None, None] * qt[:, :, None] * qt[:, None, :], cl, k))
         a9 = apq9 @ aqq9
-        det9 = np.linalg.det(a9[:, :, :3])
-        if volume:
-            scale = np.where(det9 > 0, 1.0 / np.cbrt(np.maximum(det9, 1e-300)), 1.0)
-            a9[:, :, :3] *= scale[:, None, None]
+        a9[:, :, :3] *= scale[:, None, None]  # the linear fit's volume correction (see volume_scale)
         goal = beta * a9
         goal[:, :, :3] += (1 - beta) * rot
         g = np.einsum("mij,mj->mi", goal[cl], qt)
@@ -97,6 +95,14 @@ def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, damping=
     if plastic is not None and mode != "rigid":
         sp = plastic_flow(np.einsum("kji,kjl->kil", rot, a), sp, h, *plastic)
     return x, v, sp, rot
+
+
+def volume_scale(det, bound=MAX_VOLUME_SCALE):
+    """1 / cbrt(det A) where det > 0 (else 1), bounded to [1/bound, bound]. The quadratic
+    mode applies the linear fit's factor to its linear block: the quadratic fit's
+    own linear block is ill-determined on thin clusters."""
+    s = np.where(det > 1e-12, 1.0 / np.cbrt(np.maximum(det, 1e-300)), 1.0)
+    return np.where(det > 1e-12, np.clip(s, 1.0 / bound, bound), 1.0)
 
 
 def plastic_flow(s, sp, h, c_yield, c_creep, c_max):

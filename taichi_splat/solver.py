@@ -27,6 +27,7 @@ mat9 = ti.types.matrix(9, 9, ti.f32)
 ROTATION_ITERATIONS = 6        # per cluster per substep, warm-started
 CONVERGE_ITERATIONS = 40       # first substep after a reset or a state/topology change
 SPLAT_ROTATION_ITERATIONS = 2  # per splat per substep, warm-started
+MAX_VOLUME_SCALE = 1.5      # bound on the volume-preserving rescale of A
 
 
 # ---------------------------------------------------------------------- math helpers
@@ -123,6 +124,12 @@ def plastic_flow(strain_s, sp, h, c_yield, c_creep, c_max):
 
 
 @ti.func
+def volume_scale(det):
+    """1 / cbrt(det A), bounded: a thin cluster's ill-determined det must not blow A up."""
+    return ti.min(ti.max(1.0 / ti.pow(det, 1.0 / 3.0), 1.0 / MAX_VOLUME_SCALE), MAX_VOLUME_SCALE)
+
+
+@ti.func
 def safe_inverse3(a):
     out = mat3([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
     if ti.abs(a.determinant()) > 1.0e-12:
@@ -171,7 +178,7 @@ class Solver:
                     if self.state.mem_active[j]:
                         i = self.state.mem_splat[j]
                         w = self.state.mem_weight[j]
-                        q0 = self.model.rest_position[i] - self.state.rest_cm[c]
+                        q0 = self.state.mem_rest[j]
                         p = (w * self.model.mass[i]) * (self.state.position[i] - cm)
                         if quadratic:
                             apq9 += p.outer_product(lifted(q0, self.state.quad_mean[c]))
@@ -192,7 +199,7 @@ class Solver:
                 a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
                 det = a_lin.determinant()
                 if self.model.obj_volume[o] and det > 1.0e-12:
-                    a_lin /= ti.pow(det, 1.0 / 3.0)
+                    a_lin *= volume_scale(det)
                 mode = self.model.obj_mode[o]
                 beta = self.model.obj_beta[o]
                 goal = ti.Matrix.zero(ti.f32, 3, 9)
@@ -205,10 +212,11 @@ class Solver:
                             goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot_sp[r, k]
                 elif mode == 2:
                     a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
-                    det9 = ti.Matrix([[a9[r, k] for k in range(3)] for r in range(3)]).determinant()
+                    # The quadratic fit's linear block is ill-determined on thin
+                    # clusters; its volume correction uses the linear fit's det.
                     scale = 1.0
-                    if self.model.obj_volume[o] and det9 > 1.0e-12:
-                        scale = 1.0 / ti.pow(det9, 1.0 / 3.0)
+                    if self.model.obj_volume[o] and det > 1.0e-12:
+                        scale = volume_scale(det)
                     for r in ti.static(range(3)):
                         for k in ti.static(range(9)):
                             if ti.static(k < 3):
@@ -220,6 +228,8 @@ class Solver:
                                                          self.model.obj_yield[o], self.model.obj_creep[o],
                                                          self.model.obj_max_plastic[o])
                 self.state.cm[c] = cm
+                self.state.cm_ref[c] = ref
+                self.state.cm_delta[c] = xsum / msum
                 self.state.cluster_rotation[c] = qr
                 self.state.goal_matrix[c] = goal
 
@@ -240,25 +250,26 @@ class Solver:
                 if self.state.mem_active[j]:
                     c = self.state.mem_cluster[j]
                     w = self.state.mem_weight[j]
-                    q0 = self.model.rest_position[i] - self.state.rest_cm[c]
+                    q0 = self.state.mem_rest[j]
                     goal_m = self.state.goal_matrix[c]
                     jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
-                    g = jac @ q0 + self.state.cm[c]
+                    # g - x = G q0 + (cm_ref - x) + cm_delta: no rounded |cm| enters the sum
+                    d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.cm_delta[c]
                     if quadratic:
                         quad_part = ti.Matrix([[goal_m[r, 3 + k] for k in range(6)] for r in range(3)])
-                        g += quad_part @ (quadratic_terms(q0) - self.state.quad_mean[c])
+                        d += quad_part @ (quadratic_terms(q0) - self.state.quad_mean[c])
                         if not points:
                             jac += quad_part @ quadratic_jacobian(q0)
-                    self.mem_goal[j] = g
-                    gsum += w * g
+                    self.mem_goal[j] = x + d
+                    gsum += w * d
                     wsum += w
                     fsum += w * jac
-            goal = x
+            disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
             if wsum > 0:
-                goal = gsum / wsum
+                disp = gsum / wsum
             if fracture_on and self.model.obj_fracture[o] > 0:
                 self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
-            v = self.state.velocity[i] + self.model.obj_alpha[o] * (goal - x) / h + h * gravity
+            v = self.state.velocity[i] + self.model.obj_alpha[o] * disp / h + h * gravity
             v *= ti.max(0.0, 1.0 - self.model.obj_damping[o] * h)
             self.state.velocity[i] = v
             self.state.position[i] = x + h * v
@@ -363,17 +374,25 @@ class Simulation:
 
     @property
     def n_pieces(self) -> int:
+        """Connected cluster groups over all objects (an intact object counts 1)."""
         return self.state.n_pieces
+
+    def body_pieces(self) -> list[int]:
+        """Number of pieces of every object."""
+        labels = self.state.host_cluster_piece
+        live = np.bincount(self.state.host_mem_cluster, minlength=self.model.k) > 0
+        obj = self.model.host_cluster_object
+        return [len(np.unique(labels[live & (obj == o)])) for o in range(self.model.n_objects)]
 
     def step(self, n: int = 1) -> None:
         """Advance n frames of length dt, each in `substeps` substeps."""
         h = self.dt / self.substeps
         for _ in range(n):
-            for _ in range(self.substeps):
-                self._substep(h)
+            for s in range(self.substeps):
+                self._substep(h, self.substeps - s)
             self.steps += 1
 
-    def _substep(self, h: float) -> None:
+    def _substep(self, h: float, remaining: int = 1) -> None:
         while self._pending_cuts and self._pending_cuts[0].time <= self.time + 1e-9:
             cut = self._pending_cuts.pop(0)
             self.cut_plane(cut.point, cut.normal, cut.radius)
@@ -381,7 +400,7 @@ class Simulation:
         self.solver.match_clusters(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS)
         self._converge = False
         self.solver.integrate_splats(h, ti.Vector(self.gravity), int(self.fracture_enabled))
-        self.env.resolve(h)
+        self.env.resolve(h, remaining)
         self.time += h
         if self.state.topology_dirty[None]:
             self.refresh_topology()
@@ -408,27 +427,27 @@ class Simulation:
         removed = self.solver.cut_memberships(ti.Vector(np.asarray(point, np.float32)),
                                               ti.Vector(normal / norm), float(radius))
         if removed:
-            self._last_cut = (np.asarray(point, np.float64), normal / norm)
-            self.refresh_topology()
+            self.refresh_topology(cut=(np.asarray(point, np.float64), normal / norm))
         return int(removed)
 
     def set_fracture(self, enabled: bool) -> None:
         self.fracture_enabled = bool(enabled)
 
-    def refresh_topology(self) -> None:
-        """Rebuild memberships after fracture or cuts; handle splats left in no cluster."""
+    def refresh_topology(self, cut=None) -> None:
+        """Rebuild memberships after fracture or a cut (point, unit normal); handle
+        splats left in no cluster."""
         mem_splat, mem_cluster = self.state.active_memberships()
         n, k = self.model.n, self.model.k
         orphan = np.bincount(mem_splat, minlength=n) == 0
         if orphan.any():
-            mem_splat, mem_cluster = self._place_orphans(np.flatnonzero(orphan), mem_splat, mem_cluster)
+            mem_splat, mem_cluster = self._place_orphans(np.flatnonzero(orphan), mem_splat, mem_cluster, cut)
         self.state.upload_memberships(mem_splat, mem_cluster)
         if self.orphans == "drop" and orphan.any():
             self.env.drop_splats(np.flatnonzero(np.bincount(mem_splat, minlength=n) == 0))
 
-    def _place_orphans(self, orphans, mem_splat, mem_cluster):
+    def _place_orphans(self, orphans, mem_splat, mem_cluster, cut=None):
         """Re-attach orphans to the nearest live cluster of their object on their
-        side of the last cut (policy 'reattach'); otherwise leave them free."""
+        side of the cut that orphaned them (policy 'reattach'); otherwise leave them free."""
         if self.orphans != "reattach":
             return mem_splat, mem_cluster
         x = self.state.position.to_numpy().astype(np.float64)
@@ -436,9 +455,9 @@ class Simulation:
         live = np.bincount(mem_cluster, minlength=self.model.k) > 0
         obj_s, obj_c = self.model.host_object, self.model.host_cluster_object
         side_ok = np.ones((len(orphans), self.model.k), bool)
-        if getattr(self, "_last_cut", None) is not None:
-            p, nrm = self._last_cut
-            side_ok = np.sign((x[orphans] - p) @ nrm)[:, None] == np.sign((cm - p) @ nrm)[None, :]
+        if cut is not None:
+            p, nrm = cut
+            side_ok = (((x[orphans] - p) @ nrm) >= 0)[:, None] == (((cm - p) @ nrm) >= 0)[None, :]
         d = np.linalg.norm(x[orphans, None, :] - cm[None, :, :], axis=2)
         d[~(live[None, :] & side_ok & (obj_c[None, :] == obj_s[orphans, None]))] = np.inf
         best = np.argmin(d, axis=1)

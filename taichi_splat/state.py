@@ -34,6 +34,7 @@ class State:
         self.mem_cluster = ti.field(ti.i32, cap)
         self.mem_weight = ti.field(ti.f32, cap)
         self.mem_active = ti.field(ti.i32, cap)
+        self.mem_rest = ti.Vector.field(3, ti.f32, cap)     # q0 = x0_i - x0_cm, exact float64 difference
         self.cluster_offset = ti.field(ti.i32, k + 1)
         self.splat_mem_offset = ti.field(ti.i32, n + 1)
         self.splat_mem = ti.field(ti.i32, cap)
@@ -45,6 +46,8 @@ class State:
         self.proxy_radius = ti.field(ti.f32, k)
         self.piece = ti.field(ti.i32, k)
         self.cm = ti.Vector.field(3, ti.f32, k)
+        self.cm_ref = ti.Vector.field(3, ti.f32, k)        # cm = cm_ref + cm_delta: goals use the
+        self.cm_delta = ti.Vector.field(3, ti.f32, k)      # small delta (momentum-exact in float32)
         self.cluster_rotation = ti.Vector.field(4, ti.f32, k)
         self.plastic = ti.Matrix.field(3, 3, ti.f32, k)    # S_p
         self.goal_matrix = ti.Matrix.field(3, 9, ti.f32, k)
@@ -77,6 +80,8 @@ class State:
         self.host_mem_cluster = m.host_mem_cluster.copy()
         self.upload_memberships(self.host_mem_splat, self.host_mem_cluster)
         self.cm.from_numpy(self.rest_cm.to_numpy())
+        self.cm_ref.from_numpy(self.rest_cm.to_numpy())
+        self.cm_delta.fill(0)
 
     def upload_memberships(self, mem_splat: np.ndarray, mem_cluster: np.ndarray) -> None:
         """Sort memberships by cluster, build both CSR indexes, recompute rest data."""
@@ -90,6 +95,7 @@ class State:
         self.mem_splat.from_numpy(pad(mem_splat, np.int32))
         self.mem_cluster.from_numpy(pad(mem_cluster, np.int32))
         self.mem_weight.from_numpy(pad(rest["weight"], np.float32))
+        self.mem_rest.from_numpy(np.concatenate([rest["q"], np.zeros((cap - count, 3))]).astype(np.float32))
         self.mem_active.from_numpy(pad(np.ones(count, np.int32), np.int32))
         self.cluster_offset.from_numpy(np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))]).astype(np.int32))
         by_splat = np.argsort(mem_splat, kind="stable")
@@ -117,6 +123,7 @@ class State:
         used = cluster_labels[np.bincount(self.host_mem_cluster, minlength=m.k) > 0]
         self.n_pieces = int(len(np.unique(used)))
         self.piece.from_numpy(cluster_labels.astype(np.int32))
+        self.host_cluster_piece = cluster_labels
         self.host_splat_piece = labels[: m.n]
 
     def field_bytes(self) -> dict[str, int]:
