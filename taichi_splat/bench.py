@@ -1,0 +1,499 @@
+"""Benchmarks: splats vs points at equal visual quality, plus the geometry,
+solver and render benchmarks (METHOD.md section 8).
+
+    python -m taichi_splat.bench [--out DIR] [--what all|geometry|solver|render|compare] [--quick]
+
+`compare` finds, for each model, how many points the PointRenderer needs to
+show no holes against an independent mesh silhouette and how many splats the
+SplatRenderer needs for the same, then simulates both at those counts with the
+same clusters in every mode and reports primitives, bytes, ms per step, render
+ms and fps, with the points/splats ratios.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime
+import importlib
+import importlib.util
+import io
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HOLE_LIMIT = 1e-3
+CLUSTERS_PER_AREA = 40.0
+ALL_MODES = ("rigid", "linear", "quadratic", "quadratic+plastic", "fracture")
+QUICK_MODES = ("rigid", "quadratic+plastic")
+COLOR = np.array([0.85, 0.45, 0.40], np.float32)
+
+
+def log(msg: str) -> None:
+    print(f"[bench] {msg}", file=sys.stderr, flush=True)
+
+
+# ---------------------------------------------------------------------------- silhouette
+def raster_silhouette(vertices, faces, camera, width: int, height: int) -> np.ndarray:
+    """Silhouette (H, W) of a triangle mesh: pixel centres inside any projected
+    triangle. Same definition as render.mesh_silhouette (a pixel-centre ray
+    hits a triangle in front of the camera) for meshes entirely in front of the
+    camera, but rasterised per triangle instead of rays x faces, so it is fast."""
+    px, py, z = camera.project(np.asarray(vertices, np.float64), width, height)
+    f = np.asarray(faces)
+    keep = (z[f] > 1e-9).all(axis=1)
+    if not keep.all():  # a triangle crosses the camera plane: fall back to ray casting
+        from .render import mesh_silhouette
+        return mesh_silhouette(vertices, faces, camera, width, height)
+    tx, ty = px[f], py[f]  # (F, 3)
+    x0 = np.clip(np.ceil(tx.min(1) - 0.5), 0, width).astype(np.int64)
+    x1 = np.clip(np.floor(tx.max(1) - 0.5), -1, width - 1).astype(np.int64)
+    y0 = np.clip(np.ceil(ty.min(1) - 0.5), 0, height).astype(np.int64)
+    y1 = np.clip(np.floor(ty.max(1) - 0.5), -1, height - 1).astype(np.int64)
+    w, h = x1 - x0 + 1, y1 - y0 + 1
+    live = (w > 0) & (h > 0)
+    hit = np.zeros(height * width, bool)
+    idx = np.nonzero(live)[0]
+    idx = idx[np.argsort((w * h)[idx], kind="stable")]
+    eps = 1e-9
+    chunk = 2048
+    for s in range(0, len(idx), chunk):
+        t = idx[s : s + chunk]
+        mw, mh = int(w[t].max()), int(h[t].max())
+        ox, oy = np.meshgrid(np.arange(mw), np.arange(mh))
+        ox, oy = ox.ravel(), oy.ravel()
+        cx = x0[t, None] + ox[None, :]
+        cy = y0[t, None] + oy[None, :]
+        valid = (ox[None, :] < w[t, None]) & (oy[None, :] < h[t, None])
+        qx, qy = cx + 0.5, cy + 0.5
+        ax, ay = tx[t, 0, None], ty[t, 0, None]
+        bx, by = tx[t, 1, None], ty[t, 1, None]
+        cx_, cy_ = tx[t, 2, None], ty[t, 2, None]
+        e0 = (bx - ax) * (qy - ay) - (by - ay) * (qx - ax)
+        e1 = (cx_ - bx) * (qy - by) - (cy_ - by) * (qx - bx)
+        e2 = (ax - cx_) * (qy - cy_) - (ay - cy_) * (qx - cx_)
+        inside = ((e0 >= -eps) & (e1 >= -eps) & (e2 >= -eps)) | ((e0 <= eps) & (e1 <= eps) & (e2 <= eps))
+        inside &= valid
+        hit[(cy[inside] * width + cx[inside])] = True
+    return hit.reshape(height, width)
+
+
+# ---------------------------------------------------------------------------- helpers
+def _median_ms(fn, repeats: int) -> float:
+    import taichi as ti
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        ti.sync()
+        times.append((time.perf_counter() - t) * 1e3)
+    return float(statistics.median(times))
+
+
+def _renderer_bytes(r) -> int:
+    from .model import _field_bytes
+    return int(sum(_field_bytes(r).values()))
+
+
+def _sample_points(mesh, n: int):
+    from . import geometry
+    p, faces = geometry.poisson_disk_sample(mesh, geometry.spacing_for_count(float(mesh.area), int(n)))
+    normals = np.asarray(mesh.face_normals)[faces].astype(np.float32)
+    return np.asarray(p, np.float32), normals
+
+
+def _render_points(pr, cam, pos, nrm):
+    pr.render(cam, pos, nrm, COLOR)
+    return pr
+
+
+def _render_splats(sr, cam, s):
+    r = s.radii[:, None]
+    sr.render(cam, s.positions, s.tangent_u * r, s.tangent_v * r, s.normals, COLOR)
+    return sr
+
+
+def _search(label, make, render_hole, start, limit, factor=1.6):
+    """Geometric search over the count until the hole fraction is below the limit."""
+    n, tried = int(start), []
+    while True:
+        n = min(n, limit)
+        data = make(n)
+        hole = render_hole(data)
+        count = int(len(data[0]) if isinstance(data, tuple) else len(data))
+        tried.append({"requested": n, "count": count, "holes": hole})
+        log(f"  {label}: N={tried[-1]['count']:>8d}  holes={hole:.5f}")
+        if hole < HOLE_LIMIT or n >= limit:
+            return data, tried, hole < HOLE_LIMIT
+        n = int(np.ceil(n * factor))
+
+
+def _material(mode: str):
+    from .model import Material
+    if mode == "rigid":
+        return Material(mode="rigid")
+    if mode == "linear":
+        return Material(mode="linear")
+    if mode == "quadratic":
+        return Material(mode="quadratic")
+    if mode == "quadratic+plastic":
+        return Material(mode="quadratic", plastic=True)
+    if mode == "fracture":
+        return Material(mode="linear", fracture=0.5)
+    raise ValueError(mode)
+
+
+def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_batch, render_repeats):
+    """Build one simulation, deform it, time steps and rendering; returns a dict."""
+    import taichi as ti
+    from .contact import Environment
+    from .model import Body
+    from .render import PointRenderer, SplatRenderer
+    from .solver import Simulation
+
+    body = Body.from_splats(splats, k, area=area, material=_material(mode), primitive=primitive)
+    sim = Simulation([body], Environment(ground=None), gravity=(0.0, 0.0, 0.0))
+    # initial deformation (stretch about the centre) and a spin, so the solver does real work
+    x = sim.state.position.to_numpy()
+    c = x.mean(0)
+    d = (x - c) * np.array([1.15, 0.88, 1.0], np.float32)
+    sim.state.position.from_numpy((c + d).astype(np.float32))
+    omega = np.array([0.0, 2.0, 0.5], np.float32)
+    sim.state.velocity.from_numpy(np.cross(omega, d).astype(np.float32))
+    sim.converge_rotations()
+    t = time.perf_counter()
+    sim.step(1)  # warm-up: compiles the kernels
+    ti.sync()
+    compile_s = time.perf_counter() - t
+    step_ms = _median_ms(lambda: sim.step(steps_per_batch), batches) / steps_per_batch
+    fields = sim.render_fields()
+    n = sim.num_splats
+    if primitive == "splats":
+        r = SplatRenderer(W, H, n)
+        draw = lambda: r.render(cam, *fields[:6], n=fields[6])  # noqa: E731
+    else:
+        r = PointRenderer(W, H, n, point_size=1)
+        draw = lambda: r.render(cam, fields[0], fields[3], fields[4], fields[5], n=fields[6])  # noqa: E731
+    draw()  # compile
+    ti.sync()
+    render_ms = _median_ms(draw, render_repeats)
+    fb = sim.field_bytes()
+    out = {"mode": mode, "primitive": primitive, "n": int(n), "k": int(k), "ms_per_step": step_ms,
+           "render_ms": render_ms, "compile_s": compile_s, "sim_bytes": int(sim.memory_bytes()),
+           "render_bytes": _renderer_bytes(r), "field_bytes": fb,
+           "finite": bool(np.isfinite(sim.positions()).all())}
+    out["bytes"] = out["sim_bytes"] + out["render_bytes"]
+    out["fps"] = 1000.0 / (step_ms + render_ms)
+    del sim, r
+    return out
+
+
+# ---------------------------------------------------------------------------- compare
+def run_compare(out: Path, quick: bool) -> dict:
+    from . import clustering, geometry, runtime
+    from .render import Camera, PointRenderer, SplatRenderer, hole_fraction
+
+    runtime.ensure_init()
+    W, H = (320, 240) if quick else (640, 480)
+    models = ("sphere",) if quick else ("sphere", "blob", "torus")
+    modes = QUICK_MODES if quick else ALL_MODES
+    point_limit = 400_000 if quick else 2_000_000
+    splat_limit = 200_000
+    batches, spb, rrep = (5, 1, 5) if quick else (5, 2, 7)
+    result = {"date": datetime.datetime.now().isoformat(timespec="seconds"),
+              "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
+                          "cpu_count": os.cpu_count(), "python": platform.python_version(),
+                          "arch": runtime.current_arch()},
+              "image": [W, H], "quick": quick, "hole_limit": HOLE_LIMIT, "modes": list(modes),
+              "clusters_per_area": CLUSTERS_PER_AREA, "models": {}}
+    pr = PointRenderer(W, H, point_limit, point_size=1)
+    sr = SplatRenderer(W, H, splat_limit)
+    images = []
+    for name in models:
+        t0 = time.perf_counter()
+        mesh, _ = geometry.load_mesh(name, size=0.5)
+        area = float(mesh.area)
+        cam = Camera.framing(mesh.bounds[0], mesh.bounds[1], aspect=W / H)
+        sil = raster_silhouette(mesh.vertices, mesh.faces, cam, W, H)
+        log(f"{name}: area {area:.4f}, silhouette {int(sil.sum())} px")
+
+        log(f"{name}: searching point count (PointRenderer, 1 px)")
+        (ppos, pnrm), ptried, pok = _search(
+            "points", lambda n: _sample_points(mesh, n),
+            lambda d: hole_fraction(_render_points(pr, cam, d[0], d[1]).mask(), sil), 20_000, point_limit)
+        img_points = pr.to_numpy()
+        log(f"{name}: searching splat count (SplatRenderer)")
+        splats, stried, sok = _search(
+            "splats", lambda n: geometry.sample_splats(mesh, count=n),
+            lambda s: hole_fraction(_render_splats(sr, cam, s).mask(), sil), 500, splat_limit)
+        img_splats = sr.to_numpy()
+        ns, np_ = len(splats), len(ppos)
+        # same-count comparison: points at the splat count
+        q_pos, q_nrm = _sample_points(mesh, ns)
+        holes_same = hole_fraction(_render_points(pr, cam, q_pos, q_nrm).mask(), sil)
+        img_same = pr.to_numpy()
+        log(f"{name}: {ns} splats vs {np_} points; points at {len(q_pos)} show holes {holes_same:.4f}")
+        images.append((name, img_splats, img_points, img_same))
+
+        k = clustering.clusters_for_area(area, CLUSTERS_PER_AREA, ns)
+        point_splats = geometry.Splats.from_arrays(ppos, pnrm, np.zeros(np_))
+        sims = {"splats": {}, "points": {}}
+        for mode in modes:
+            for prim, sp in (("splats", splats), ("points", point_splats)):
+                log(f"{name}: simulate {prim} mode={mode} (n={len(sp)}, K={k})")
+                sims[prim][mode] = _time_sim(sp, k, area, mode, prim, cam, W, H, batches, spb, rrep)
+                r = sims[prim][mode]
+                log(f"    {r['ms_per_step']:.2f} ms/step, render {r['render_ms']:.2f} ms, "
+                    f"{r['bytes'] / 1e6:.2f} MB, compile {r['compile_s']:.1f} s")
+        ratios = {"primitives": np_ / ns,
+                  "bytes": sims["points"][modes[0]]["bytes"] / sims["splats"][modes[0]]["bytes"],
+                  "render_ms": sims["points"][modes[0]]["render_ms"] / sims["splats"][modes[0]]["render_ms"],
+                  "ms_per_step": {m: sims["points"][m]["ms_per_step"] / sims["splats"][m]["ms_per_step"] for m in modes},
+                  "fps": {m: sims["points"][m]["fps"] / sims["splats"][m]["fps"] for m in modes}}
+        result["models"][name] = {
+            "area": area, "silhouette_px": int(sil.sum()), "k": int(k),
+            "splats": {"count": ns, "holes": stried[-1]["holes"], "hole_free": sok, "search": stried},
+            "points": {"count": np_, "holes": ptried[-1]["holes"], "hole_free": pok, "search": ptried},
+            "points_at_splat_count": {"count": int(len(q_pos)), "holes": holes_same},
+            "sim": sims, "ratios": ratios, "seconds": time.perf_counter() - t0}
+        for prim in sims:  # the per-field dicts are big: keep them once per model/primitive
+            for m in modes[1:]:
+                sims[prim][m].pop("field_bytes", None)
+    _write_compare(out, result, images)
+    return result
+
+
+def _fmt_bytes(b: float) -> str:
+    return f"{b / 1e6:.2f} MB"
+
+
+def compare_markdown(res: dict) -> str:
+    modes = res["modes"]
+    m = res["machine"]
+    lines = [f"# Splats vs points at equal visual quality", "",
+             f"Date: {res['date']}  ",
+             f"Machine: {m['platform']}, {m['processor']}, {m['cpu_count']} CPUs, Taichi arch={m['arch']}, Python {m['python']}  ",
+             f"Image {res['image'][0]}x{res['image'][1]}, hole-free means hole fraction < {res['hole_limit']} "
+             f"against the mesh silhouette; clusters {res['clusters_per_area']:g} per unit area (same K for both)"
+             + ("; **quick run**" if res["quick"] else ""), ""]
+    head = ["model", "primitive", "count", "K", "bytes"] + [f"ms/step {x}" for x in modes] + ["render ms"] + [f"fps {x}" for x in modes]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, d in res["models"].items():
+        for prim in ("splats", "points"):
+            s = d["sim"][prim]
+            row = [name, prim, str(d[prim]["count"]), str(d["k"]), _fmt_bytes(s[modes[0]]["bytes"])]
+            row += [f"{s[x]['ms_per_step']:.2f}" for x in modes]
+            row += [f"{s[modes[0]]['render_ms']:.2f}"]
+            row += [f"{s[x]['fps']:.1f}" for x in modes]
+            lines.append("| " + " | ".join(row) + " |")
+        r = d["ratios"]
+        row = [name, "**points/splats**", f"{r['primitives']:.2f}x", "", f"{r['bytes']:.2f}x"]
+        row += [f"{r['ms_per_step'][x]:.2f}x" for x in modes] + [f"{r['render_ms']:.2f}x"]
+        row += [f"{r['fps'][x]:.2f}x" for x in modes]
+        lines.append("| " + " | ".join(row) + " |")
+    lines += ["", "Hole fractions:", "",
+              "| model | splats (count: holes) | points (count: holes) | points at the splat count |", "|---|---|---|---|"]
+    for name, d in res["models"].items():
+        lines.append(f"| {name} | {d['splats']['count']}: {d['splats']['holes']:.5f} | "
+                     f"{d['points']['count']}: {d['points']['holes']:.5f}"
+                     + ("" if d["points"]["hole_free"] else " (limit reached)") + " | "
+                     f"{d['points_at_splat_count']['count']}: {d['points_at_splat_count']['holes']:.4f} |")
+    lines += ["", "ms/step: median over 5 timed batches after one warm-up (compile) step; one step is one frame "
+              "(1/60 s in 4 substeps). render ms: median, inputs already in Taichi fields. "
+              "fps = 1000 / (ms/step + render ms). bytes: every Taichi field of the simulation plus the renderer's.",
+              "", "Files: `compare.json`, `compare.png` (ms/step per mode, log scale; splats blue, points orange), "
+              "`equal_quality.png` (hole-free splats | hole-free points, one row per model), "
+              "`same_count.png` (splats | points at the splat count).", ""]
+    return "\n".join(lines)
+
+
+def _bar_chart_numpy(res: dict, path: Path) -> None:
+    """Grouped bars (splats blue, points orange) of ms/step, log scale, drawn with numpy.
+    One group per (model, mode); horizontal grey lines at the decades."""
+    import imageio.v3 as iio
+    modes = res["modes"]
+    groups = [(n, m, d["sim"]["splats"][m]["ms_per_step"], d["sim"]["points"][m]["ms_per_step"])
+              for n, d in res["models"].items() for m in modes]
+    W, H, pad = max(400, 60 * len(groups) + 80), 360, 40
+    img = np.full((H, W, 3), 255, np.uint8)
+    vals = np.array([[g[2], g[3]] for g in groups], float)
+    lo = 10 ** np.floor(np.log10(max(vals.min(), 1e-3)))
+    hi = 10 ** np.ceil(np.log10(max(vals.max(), lo * 10)))
+    def y_of(v):
+        f = (np.log10(v) - np.log10(lo)) / (np.log10(hi) - np.log10(lo))
+        return int(round(H - pad - f * (H - 2 * pad)))
+    dec = lo
+    while dec <= hi * 1.0001:
+        img[y_of(dec), pad:W - pad // 2] = (200, 200, 200)
+        dec *= 10
+    img[pad:H - pad + 1, pad] = 0
+    img[H - pad, pad:W - pad // 2] = 0
+    colors = [(60, 110, 200), (235, 140, 40)]
+    for i, g in enumerate(groups):
+        x = pad + 20 + i * 60
+        for j in range(2):
+            y = y_of(max(g[2 + j], lo))
+            img[y:H - pad, x + j * 20:x + j * 20 + 18] = colors[j]
+    iio.imwrite(path, img)
+
+
+def _bar_chart(res: dict, path: Path) -> str:
+    try:
+        import matplotlib
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except Exception:
+        _bar_chart_numpy(res, path)
+        return "numpy"
+    modes = res["modes"]
+    labels, s, p = [], [], []
+    for n, d in res["models"].items():
+        for m in modes:
+            labels.append(f"{n}\n{m}")
+            s.append(d["sim"]["splats"][m]["ms_per_step"])
+            p.append(d["sim"]["points"][m]["ms_per_step"])
+    x = np.arange(len(labels))
+    fig, ax = plt.subplots(figsize=(max(6, 1.1 * len(labels)), 4))
+    ax.bar(x - 0.2, s, 0.4, label="splats")
+    ax.bar(x + 0.2, p, 0.4, label="points")
+    ax.set_yscale("log")
+    ax.set_ylabel("ms per step")
+    ax.set_xticks(x, labels, fontsize=7)
+    ax.legend()
+    ax.set_title("splats vs points at equal visual quality")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return "matplotlib"
+
+
+def _write_compare(out: Path, res: dict, images) -> None:
+    import imageio.v3 as iio
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "compare.json").write_text(json.dumps(res, indent=1, default=float))
+    (out / "compare.md").write_text(compare_markdown(res))
+    res["plot"] = _bar_chart(res, out / "compare.png")
+    sep = lambda img: np.full((img.shape[0], 4, 3), 255, np.uint8)  # noqa: E731
+    eq = np.concatenate([np.concatenate([a, sep(a), b], axis=1) for _, a, b, _ in images], axis=0)
+    same = np.concatenate([np.concatenate([a, sep(a), c], axis=1) for _, a, _, c in images], axis=0)
+    iio.imwrite(out / "equal_quality.png", eq)
+    iio.imwrite(out / "same_count.png", same)
+    log(f"wrote {out}/compare.md, compare.json, compare.png ({res['plot']}), equal_quality.png, same_count.png")
+
+
+# ---------------------------------------------------------------------------- others
+def run_geometry(out: Path, quick: bool):
+    from . import bench_geometry
+    argv = ["--splats", "5000", "--points", "10000", "--k", "50", "--repeats", "1"] if quick else []
+    buf = io.StringIO()
+    old = sys.stdout
+    sys.stdout = buf
+    try:
+        res = bench_geometry.main(argv)
+    finally:
+        sys.stdout = old
+    text = buf.getvalue()
+    sys.stderr.write(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "geometry.txt").write_text(text)
+    (out / "geometry.json").write_text(json.dumps(res, indent=1, default=str))
+    return text
+
+
+def run_render(out: Path, quick: bool):
+    from . import bench_render
+    buf = io.StringIO()
+    kw = dict(sizes=(5_000, 20_000), width=320, height=240, repeats=3) if quick else {}
+    rows = bench_render.run(out=buf, **kw)
+    text = buf.getvalue()
+    sys.stderr.write(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "render.txt").write_text(text)
+    (out / "render.json").write_text(json.dumps(rows, indent=1, default=str))
+    return text
+
+
+def run_solver(out: Path, quick: bool):
+    if importlib.util.find_spec("taichi_splat.bench_solver") is None:
+        note = "solver benchmark skipped: taichi_splat/bench_solver.py does not exist yet"
+        log(note)
+        return note
+    mod = importlib.import_module("taichi_splat.bench_solver")
+    buf = io.StringIO()
+    old = sys.stdout
+    sys.stdout = buf
+    try:
+        argv = ["--out", str(out)] + (["--quick"] if quick else [])
+        try:
+            res = mod.main(argv)
+        except SystemExit:  # it may not take these options
+            res = mod.main(["--quick"] if quick else [])
+    finally:
+        sys.stdout = old
+    text = buf.getvalue()
+    sys.stderr.write(text)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "solver.txt").write_text(text)
+    return text if text else json.dumps(res, default=str)
+
+
+def _readme_table(out: Path, done: dict) -> None:
+    parts = ["# Benchmarks", ""]
+    if "compare" in done:
+        res = done["compare"]
+        modes = res["modes"]
+        parts += ["## Splats vs points at equal visual quality", "",
+                  f"{res['date']}, {res['machine']['platform']}, {res['machine']['cpu_count']} CPUs, "
+                  f"{res['image'][0]}x{res['image'][1]}" + (" (quick)" if res["quick"] else ""), "",
+                  "| model | splats | points | points/splats primitives | bytes ratio | "
+                  + " | ".join(f"ms/step ratio {m}" for m in modes) + " | render ratio | fps splats | fps points |",
+                  "|" + "---|" * (8 + len(modes))]
+        for name, d in res["models"].items():
+            r = d["ratios"]
+            m0 = modes[-1]
+            parts.append(f"| {name} | {d['splats']['count']} | {d['points']['count']} | {r['primitives']:.2f}x | "
+                         f"{r['bytes']:.2f}x | " + " | ".join(f"{r['ms_per_step'][m]:.2f}x" for m in modes)
+                         + f" | {r['render_ms']:.2f}x | {d['sim']['splats'][m0]['fps']:.1f} | "
+                           f"{d['sim']['points'][m0]['fps']:.1f} |")
+        parts += ["", f"(fps for mode {modes[-1]}; details in compare.md)", ""]
+    for key, title in (("geometry", "Geometry"), ("solver", "Solver"), ("render", "Render")):
+        if key in done:
+            parts += [f"## {title}", "", "```", str(done[key]).rstrip(), "```", ""]
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "README_table.md").write_text("\n".join(parts))
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", default="renders/bench", help="output folder")
+    ap.add_argument("--what", default="all", choices=("all", "geometry", "solver", "render", "compare"))
+    ap.add_argument("--quick", action="store_true", help="small sizes (under a minute)")
+    args = ap.parse_args(argv)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    which = ("geometry", "solver", "render", "compare") if args.what == "all" else (args.what,)
+    runners = {"geometry": run_geometry, "solver": run_solver, "render": run_render, "compare": run_compare}
+    done, rc = {}, 0
+    for w in which:
+        log(f"== {w} ==")
+        t = time.perf_counter()
+        try:
+            done[w] = runners[w](out, args.quick)
+        except Exception as e:  # keep going with the others; report and fail at the end
+            if args.what != "all":
+                raise
+            log(f"{w} failed: {type(e).__name__}: {e}")
+            done[w] = f"failed: {type(e).__name__}: {e}"
+            rc = 1
+        log(f"{w} took {time.perf_counter() - t:.1f} s")
+    _readme_table(out, done)
+    log(f"wrote {out / 'README_table.md'}")
+    return rc
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,49 @@
+"""The splats-vs-points comparison benchmark (quick mode) writes its report,
+and splats reach hole-free rendering with fewer primitives than points."""
+import json
+
+import numpy as np
+
+from taichi_splat import bench
+
+
+def test_raster_silhouette_matches_ray_cast():
+    from taichi_splat import geometry, render
+    mesh, _ = geometry.load_mesh("torus", size=0.5)
+    W, H = 40, 30
+    cam = render.Camera.framing(mesh.bounds[0], mesh.bounds[1], aspect=W / H)
+    fast = bench.raster_silhouette(mesh.vertices, mesh.faces, cam, W, H)
+    ref = render.mesh_silhouette(mesh.vertices, mesh.faces, cam, W, H)
+    assert fast.sum() > 50
+    assert (fast != ref).sum() <= 2
+
+
+def test_compare_quick(tmp_path):
+    rc = bench.main(["--out", str(tmp_path), "--what", "compare", "--quick"])
+    assert rc == 0
+    for name in ("compare.md", "compare.json", "compare.png", "equal_quality.png", "same_count.png",
+                 "README_table.md"):
+        assert (tmp_path / name).is_file() and (tmp_path / name).stat().st_size > 0, name
+    res = json.loads((tmp_path / "compare.json").read_text())
+    assert res["quick"] and res["image"] == [320, 240]
+    d = res["models"]["sphere"]
+    r = d["ratios"]
+    for key in ("primitives", "bytes", "render_ms", "ms_per_step", "fps"):
+        assert key in r
+    assert set(r["ms_per_step"]) == set(res["modes"])
+    assert all(np.isfinite(v) and v > 0 for v in r["ms_per_step"].values())
+    # equal visual quality: both hole-free, splats with fewer primitives
+    assert d["splats"]["hole_free"] and d["points"]["hole_free"]
+    assert d["splats"]["holes"] < bench.HOLE_LIMIT and d["points"]["holes"] < bench.HOLE_LIMIT
+    assert d["splats"]["count"] < d["points"]["count"]
+    assert r["primitives"] > 1.0
+    # points at the splat count show holes
+    assert d["points_at_splat_count"]["holes"] > d["splats"]["holes"]
+    assert d["points_at_splat_count"]["holes"] > bench.HOLE_LIMIT
+    for prim in ("splats", "points"):
+        for m in res["modes"]:
+            s = d["sim"][prim][m]
+            assert s["finite"] and s["bytes"] > 0 and s["ms_per_step"] > 0
+    assert "field_bytes" in d["sim"]["splats"][res["modes"][0]]
+    md = (tmp_path / "compare.md").read_text()
+    assert "points/splats" in md and "Machine:" in md
