@@ -1,0 +1,80 @@
+"""Solver benchmark: substeps per second and time per membership of the Taichi
+solver against the vectorised NumPy float64 reference (taichi_splat/reference.py)
+of the same step, in one process.
+
+    python -m taichi_splat.bench_solver [--sizes 10000,50000,200000] [--repeats 5]
+
+One step here is one substep (match clusters, integrate splats, contact) of a
+sphere on the ground under gravity; K = N / 50 clusters (overlap 2). Figures are
+medians over the repeats.
+"""
+import argparse
+import time
+
+import numpy as np
+
+from . import geometry, reference, runtime
+from .contact import Environment
+from .model import MODES, Body, Material
+from .solver import Simulation
+
+CASES = [("rigid", False), ("quadratic", False), ("quadratic", True)]
+
+
+def _median_time(fn, repeats):
+    times = []
+    for _ in range(repeats):
+        t = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t)
+    return float(np.median(times))
+
+
+def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
+    mesh, _ = geometry.load_mesh("sphere", size=0.5)
+    splats = geometry.sample_splats(mesh, count=n)
+    n = len(splats)
+    k = max(1, n // splats_per_cluster)
+    body = Body.from_splats(splats, k, area=mesh.area, material=Material(mode="quadratic", plastic=True))
+    sim = Simulation([body], Environment(ground=-0.45), dt=1 / 240, substeps=1)
+    m = sim.model
+    mem = reference.Memberships(m.host_rest_position, m.host_mass, m.host_mem_splat, m.host_mem_cluster, m.k)
+    rows = []
+    for mode, plastic in CASES:
+        # Same compiled kernels: the material is data (per-object fields).
+        m.obj_mode[0] = MODES[mode]
+        m.obj_plastic[0] = int(plastic)
+        sim.reset()
+        sim.step(5)
+        ti_time = _median_time(lambda: (sim.step(steps), sim.state.position.to_numpy()[:1]), repeats) / steps
+        x, v = sim.positions().astype(np.float64), sim.state.velocities().astype(np.float64)
+        mat = body.material
+        np_time = _median_time(lambda: reference.step(x, v, mem, mode=mode, alpha=mat.alpha, beta=mat.beta,
+                                                      damping=mat.damping, h=1 / 240, gravity=(0, -9.81, 0),
+                                                      plastic=(mat.yield_, mat.creep, mat.max_plastic) if plastic else None),
+                               numpy_repeats)
+        rows.append({"n": n, "k": m.k, "memberships": m.m, "mode": mode + ("+plastic" if plastic else ""),
+                     "steps_per_s": 1.0 / ti_time, "us_per_membership": 1e6 * ti_time / m.m,
+                     "numpy_steps_per_s": 1.0 / np_time, "speedup": np_time / ti_time})
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="10000,20000,50000,200000")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--arch", default=None)
+    args = ap.parse_args(argv)
+    runtime.init(args.arch)
+    print(f"arch={runtime.current_arch()}  (one step = one substep; medians of {args.repeats} repeats)")
+    print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'numpy st/s':>10} {'x numpy':>8}")
+    for n in [int(s) for s in args.sizes.split(",")]:
+        steps = max(10, int(args.steps * 20000 / max(n, 20000)))
+        for r in bench_size(n, args.repeats, steps):
+            print(f"{r['n']:>7} {r['k']:>5} {r['memberships']:>7} {r['mode']:<18} {r['steps_per_s']:>9.1f} "
+                  f"{r['us_per_membership']:>8.4f} {r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
