@@ -427,11 +427,8 @@ def run_solver(out: Path, quick: bool):
     old = sys.stdout
     sys.stdout = buf
     try:
-        argv = ["--out", str(out)] + (["--quick"] if quick else [])
-        try:
-            res = mod.main(argv)
-        except SystemExit:  # it may not take these options
-            res = mod.main(["--quick"] if quick else [])
+        # bench_solver takes --sizes/--repeats/--steps (no --out/--quick)
+        res = mod.main(["--sizes", "5000,20000", "--repeats", "2", "--steps", "10"] if quick else [])
     finally:
         sys.stdout = old
     text = buf.getvalue()
