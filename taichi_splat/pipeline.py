@@ -1,12 +1,11 @@
 """Whole jobs: render a scene to MP4/PNG, simulate and export PLY frames."""
-import os
-import sys
 from pathlib import Path
 
 import numpy as np
 
 from . import geometry
 from .errors import InputError
+from .health import HealthGuard
 from .scene import BuiltScene
 from .sink import Mp4Sink, MultiSink, PngSequenceSink, Progress
 
@@ -65,6 +64,8 @@ def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: st
                  quiet: bool = False, write_mp4: bool = True) -> dict:
     """Simulate and render every frame; MP4 (atomic: complete or absent) and/or PNGs."""
     out_path = output or built.output
+    if write_mp4 and out_path and not str(out_path).lower().endswith(".mp4"):
+        raise InputError(f"render output {out_path!r}: must be an .mp4 path (use --frames-dir for PNG frames)")
     sinks = []
     if write_mp4 and out_path:
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)
@@ -74,29 +75,24 @@ def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: st
     if not sinks:
         raise InputError("render: nothing to write (give an MP4 path or a frames directory)")
     renderer = SceneRenderer(built)
+    guard = health_guard(built)
     sink = MultiSink(*sinks)
     progress = Progress(built.frames, label="frames", quiet=quiet)
     with sink:
         for frame in range(built.frames):
             if frame > 0:
                 built.sim.step(1)
-                check_finite(built.sim, frame)
+                guard.check(frame)
             sink.write(renderer.render())
             progress.update()
     progress.finish()
-    return {"frames": built.frames, "mp4": out_path if write_mp4 else None, "frames_dir": frames_dir,
+    return {"frames": built.frames, "resets": guard.resets, "mp4": out_path if write_mp4 else None, "frames_dir": frames_dir,
             "splats": built.sim.num_splats, "pieces": built.sim.n_pieces}
 
 
-def check_finite(sim, step: int) -> None:
-    """Stop cleanly, naming the object, when the state holds NaN/inf."""
-    x = sim.state.position.to_numpy()
-    bad = ~np.isfinite(x).all(axis=1)
-    if bad.any():
-        obj = int(sim.model.host_object[np.argmax(bad)])
-        name = sim.model.bodies[obj].name
-        raise FloatingPointError(f"simulation diverged at step {step}: object {obj} ({name}) has "
-                                 f"{int(bad.sum())} non-finite splat positions; lower dt or alpha, or add substeps")
+def health_guard(built: BuiltScene) -> HealthGuard:
+    sc = built.config["scene"]
+    return HealthGuard(built.sim, max_speed=sc["max_speed"], policy=sc["on_divergence"])
 
 
 def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every: int = 1,
@@ -111,18 +107,19 @@ def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every
     if export_dir:
         Path(export_dir).mkdir(parents=True, exist_ok=True)
     progress = Progress(steps, label="steps", quiet=quiet)
+    guard = health_guard(built)
     written = []
     for step in range(steps + 1):
         if step > 0:
             sim.step(1)
-            check_finite(sim, step)
+            guard.check(step)
             progress.update()
         if export_dir and step % every == 0:
             path = Path(export_dir) / f"step_{step:06d}.ply"
             export_state_ply(sim, path)
             written.append(str(path))
     progress.finish()
-    return {"steps": steps, "files": written, "pieces": sim.n_pieces, "splats": m.n}
+    return {"steps": steps, "resets": guard.resets, "files": written, "pieces": sim.n_pieces, "splats": m.n}
 
 
 def export_state_ply(sim, path) -> None:
@@ -142,14 +139,3 @@ def own_clusters(sim) -> np.ndarray:
     own = np.full(sim.model.n, -1, np.int32)
     own[mem_splat[::-1]] = mem_cluster[::-1]
     return own
-
-
-def interrupt_safe(fn):
-    """Ctrl-C: sinks have already cleaned up; report and exit 130."""
-    def wrapper(*a, **kw):
-        try:
-            return fn(*a, **kw)
-        except KeyboardInterrupt:
-            print("interrupted: frames written so far are kept; no partial MP4 was left", file=sys.stderr)
-            os._exit(130)
-    return wrapper

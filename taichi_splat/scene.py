@@ -92,6 +92,9 @@ SCENE = {
     "gravity": Key("vec3", (0.0, -9.81, 0.0), "gravity"),
     "arch": Key("str", "cpu", "Taichi arch", choices=("cpu", "cuda", "vulkan", "gpu")),
     "orphans": Key("str", "reattach", "splats cut from every cluster", choices=("reattach", "drop", "free")),
+    "on_divergence": Key("str", "stop", "NaN/inf or speed above max_speed: stop with a message, or reset "
+                         "that object", choices=("stop", "reset")),
+    "max_speed": Key("float", 1000.0, "speed limit of the health guard, world units/s", 1e-6, 1e30),
 }
 
 RENDER = {
