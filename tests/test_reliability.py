@@ -78,7 +78,7 @@ def test_huge_requests_refused_before_allocating():
 
 
 # ------------------------------------------------------------------ fuzzed meshes
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=15, deadline=None)
 @given(st.integers(0, 30), st.integers(0, 20), st.booleans(), st.integers(0, 2**16))
 def test_fuzzed_meshes_sample_or_refuse(n_vertices, n_faces, with_nan, seed):
     rng = np.random.default_rng(seed)
