@@ -131,9 +131,19 @@ def cmd_render(args):
 
 
 def cmd_view(args):
+    import os
+
     from .pipeline import SceneRenderer
-    from .viewer import Viewer, require_vulkan
-    require_vulkan(args.arch)
+    from .viewer import Viewer, ViewerUnavailable, require_vulkan
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")) and sys.platform.startswith("linux"):
+        print("error: the viewer needs a display (no DISPLAY or WAYLAND_DISPLAY is set); render headless with "
+              f"`taichi-splat render {args.scene or DEFAULT_SCENE}` instead", file=sys.stderr)
+        return 1
+    try:
+        require_vulkan(args.arch)
+    except ViewerUnavailable as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
     built = _load(args)
     renderer = SceneRenderer(built)
     Viewer(built.sim, renderer.splats, built.camera, show_window=True).run(max_frames=args.frames)

@@ -158,3 +158,11 @@ def test_bad_input_exit_codes(tmp_path):
     assert run_cli("render", "elastic_drop", "--resolution", "big").returncode == 2
     assert run_cli("splat", "no_such_shape.obj").returncode == 2
     assert run_cli("simulate", str(path), "--steps", "1").returncode == 2
+
+
+def test_view_without_display_suggests_render():
+    import os
+    env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
+    res = subprocess.run([sys.executable, "-m", "taichi_splat.cli", "view", "elastic_drop"], capture_output=True,
+                         text=True, cwd=ROOT, env=env, timeout=120)
+    assert res.returncode == 1 and "taichi-splat render" in res.stderr and "Traceback" not in res.stderr
