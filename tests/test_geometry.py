@@ -1,5 +1,4 @@
 """Geometry stage: meshes in, splats out (METHOD.md section 2)."""
-import os
 import warnings
 
 import numpy as np

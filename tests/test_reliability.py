@@ -1,11 +1,9 @@
 """Reliability: fuzzed bad input, the health guard, a soak run, interrupted renders, determinism."""
 import math
-import os
 import signal
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,7 +18,8 @@ from taichi_splat.health import HealthGuard, SimulationDiverged
 from taichi_splat.model import Body, Material
 from taichi_splat.solver import Simulation
 
-ROOT = Path(__file__).resolve().parent.parent
+from conftest import ROOT, run_cli, tiny_scene
+
 
 # ------------------------------------------------------------------ fuzzed scene files
 scalars = st.one_of(st.none(), st.booleans(), st.integers(-10**12, 10**12),
@@ -171,21 +170,7 @@ def test_soak_hard_scene_20k_steps_stays_finite_and_bounded():
 
 
 # ------------------------------------------------------------------ interrupted work
-TINY = """
-[scene]
-name = "tiny"
-substeps = 1
-[render]
-resolution = [64, 48]
-fps = 30
-duration = 100.0
-[[objects]]
-shape = "sphere"
-size = 0.3
-position = [0.0, 0.5, 0.0]
-count = 300
-clusters = 4
-"""
+TINY = tiny_scene(substeps=1, fps=30, duration=100.0)
 
 
 @pytest.mark.parametrize("command", ["render", "simulate"])
@@ -233,9 +218,8 @@ fracture = 0.5
     outs = []
     for run in range(2):
         d = tmp_path / f"run{run}"
-        res = subprocess.run([sys.executable, "-m", "taichi_splat.cli", "simulate", str(path), "--steps", "20",
-                              "--export", str(d), "--every", "10", "--quiet"], cwd=ROOT, capture_output=True,
-                             text=True, timeout=300)
+        res = run_cli("simulate", str(path), "--steps", "20", "--export", str(d), "--every", "10", "--quiet",
+                      timeout=300)
         assert res.returncode == 0, res.stderr
         outs.append([p.read_bytes() for p in sorted(d.glob("*.ply"))])
     assert len(outs[0]) == 3 and outs[0] == outs[1]

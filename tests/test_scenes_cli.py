@@ -1,9 +1,6 @@
 """Scene files and the command line: every shipped scene loads and steps; render,
 simulate and splat produce readable output; bad input exits 2 with its message."""
 import json
-import subprocess
-import sys
-from pathlib import Path
 
 import imageio.v3 as iio
 import numpy as np
@@ -12,31 +9,13 @@ import pytest
 from taichi_splat import cli, scene
 from taichi_splat.errors import InputError
 
-ROOT = Path(__file__).resolve().parent.parent
-TINY = """
-[scene]
-name = "tiny"
-substeps = 2
-[render]
-resolution = [64, 48]
-fps = 10
-duration = 0.5
-[[objects]]
-shape = "sphere"
-size = 0.3
-position = [0.0, 0.5, 0.0]
-count = 300
-clusters = 4
-[[tools.cuts]]
+from conftest import run_cli, tiny_scene
+
+TINY = tiny_scene(extra="""[[tools.cuts]]
 time = 0.2
 point = [0.0, 0.5, 0.0]
 normal = [1.0, 0.0, 0.0]
-"""
-
-
-def run_cli(*args, cwd=None):
-    return subprocess.run([sys.executable, "-m", "taichi_splat.cli", *args], capture_output=True, text=True,
-                          cwd=cwd or ROOT, timeout=600)
+""")
 
 
 def test_shipped_scenes_cover_the_required_kinds():
@@ -163,6 +142,5 @@ def test_bad_input_exit_codes(tmp_path):
 def test_view_without_display_suggests_render():
     import os
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
-    res = subprocess.run([sys.executable, "-m", "taichi_splat.cli", "view", "elastic_drop"], capture_output=True,
-                         text=True, cwd=ROOT, env=env, timeout=120)
+    res = run_cli("view", "elastic_drop", env=env, timeout=120)
     assert res.returncode == 1 and "taichi-splat render" in res.stderr and "Traceback" not in res.stderr

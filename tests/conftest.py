@@ -1,0 +1,31 @@
+"""Shared test helpers."""
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def tiny_scene(substeps: int = 2, fps: int = 10, duration: float = 0.5, extra: str = "") -> str:
+    """A small, fast scene file: one 300-splat sphere rendered at 64x48."""
+    return f"""
+[scene]
+name = "tiny"
+substeps = {substeps}
+[render]
+resolution = [64, 48]
+fps = {fps}
+duration = {duration}
+[[objects]]
+shape = "sphere"
+size = 0.3
+position = [0.0, 0.5, 0.0]
+count = 300
+clusters = 4
+{extra}"""
+
+
+def run_cli(*args, cwd=None, timeout=600, **kw):
+    """`taichi-splat ARGS` in a subprocess, from the repository root."""
+    return subprocess.run([sys.executable, "-m", "taichi_splat.cli", *args], capture_output=True, text=True,
+                          cwd=cwd or ROOT, timeout=timeout, **kw)
