@@ -229,7 +229,7 @@ def run_compare(out: Path, quick: bool) -> dict:
         log(f"{name}: searching splat count (SplatRenderer)")
         splats, stried, sok = _search(
             "splats", lambda n: geometry.sample_splats(mesh, count=n),
-            lambda s: hole_fraction(_render_splats(sr, cam, s).mask(), sil), 500, splat_limit)
+            lambda s: hole_fraction(_render_splats(sr, cam, s).mask(), sil), 200, splat_limit)
         img_splats = sr.to_numpy()
         ns, np_ = len(splats), len(ppos)
         # same-count comparison: points at the splat count
@@ -311,44 +311,10 @@ def compare_markdown(res: dict) -> str:
     return "\n".join(lines)
 
 
-def _bar_chart_numpy(res: dict, path: Path) -> None:
-    """Grouped bars (splats blue, points orange) of ms/step, log scale, drawn with numpy.
-    One group per (model, mode); horizontal grey lines at the decades."""
-    import imageio.v3 as iio
-    modes = res["modes"]
-    groups = [(n, m, d["sim"]["splats"][m]["ms_per_step"], d["sim"]["points"][m]["ms_per_step"])
-              for n, d in res["models"].items() for m in modes]
-    W, H, pad = max(400, 60 * len(groups) + 80), 360, 40
-    img = np.full((H, W, 3), 255, np.uint8)
-    vals = np.array([[g[2], g[3]] for g in groups], float)
-    lo = 10 ** np.floor(np.log10(max(vals.min(), 1e-3)))
-    hi = 10 ** np.ceil(np.log10(max(vals.max(), lo * 10)))
-    def y_of(v):
-        f = (np.log10(v) - np.log10(lo)) / (np.log10(hi) - np.log10(lo))
-        return int(round(H - pad - f * (H - 2 * pad)))
-    dec = lo
-    while dec <= hi * 1.0001:
-        img[y_of(dec), pad:W - pad // 2] = (200, 200, 200)
-        dec *= 10
-    img[pad:H - pad + 1, pad] = 0
-    img[H - pad, pad:W - pad // 2] = 0
-    colors = [(60, 110, 200), (235, 140, 40)]
-    for i, g in enumerate(groups):
-        x = pad + 20 + i * 60
-        for j in range(2):
-            y = y_of(max(g[2 + j], lo))
-            img[y:H - pad, x + j * 20:x + j * 20 + 18] = colors[j]
-    iio.imwrite(path, img)
-
-
 def _bar_chart(res: dict, path: Path) -> str:
-    try:
-        import matplotlib
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except Exception:
-        _bar_chart_numpy(res, path)
-        return "numpy"
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
     modes = res["modes"]
     labels, s, p = [], [], []
     for n, d in res["models"].items():
@@ -438,6 +404,99 @@ def run_solver(out: Path, quick: bool):
     return text if text else json.dumps(res, default=str)
 
 
+SCALING_SIZES = (10_000, 30_000, 100_000, 300_000, 1_000_000)
+QUICK_SCALING_SIZES = (3_000, 10_000)
+NUMPY_LIMIT = 300_000  # the NumPy reference step is timed up to this many primitives
+
+
+def run_scaling(out: Path, quick: bool) -> dict:
+    """Time per step (quadratic+plastic) and per frame against the primitive count,
+    splats and points, with the NumPy reference step of the same size."""
+    from . import geometry, reference, runtime
+    from .contact import Environment
+    from .model import Body, Material
+    from .render import Camera, PointRenderer, SplatRenderer
+    from .solver import Simulation
+    import taichi as ti
+
+    runtime.ensure_init()
+    W, H = (320, 240) if quick else (640, 480)
+    mesh, _ = geometry.load_mesh("sphere", size=0.5)
+    cam = Camera.framing(mesh.bounds[0], mesh.bounds[1], aspect=W / H)
+    rows = []
+    for n in (QUICK_SCALING_SIZES if quick else SCALING_SIZES):
+        splats = geometry.sample_splats(mesh, count=n)
+        k = max(1, len(splats) // 50)
+        for prim in ("splats", "points"):
+            body = Body.from_splats(splats, k, area=mesh.area, primitive=prim,
+                                    material=Material(mode="quadratic", plastic=True))
+            sim = Simulation([body], Environment(ground=-0.45), dt=1 / 240, substeps=1)
+            sim.step(2)
+            ti.sync()
+            steps = max(2, int(2_000_000 / len(splats)))
+            step_ms = _median_ms(lambda: (sim.step(steps), ti.sync()), 3) / steps
+            f = sim.render_fields()
+            if prim == "splats":
+                r = SplatRenderer(W, H, sim.num_splats)
+                draw = lambda: r.render(cam, *f[:6], n=f[6])  # noqa: E731
+            else:
+                r = PointRenderer(W, H, sim.num_splats, point_size=1)
+                draw = lambda: r.render(cam, f[0], f[3], f[4], f[5], n=f[6])  # noqa: E731
+            draw()
+            render_ms = _median_ms(draw, 3)
+            row = {"n": len(splats), "primitive": prim, "k": k, "memberships": sim.model.m,
+                   "ms_per_step": step_ms, "render_ms": render_ms, "bytes": sim.memory_bytes(),
+                   "frame_ms": step_ms + render_ms}
+            if prim == "splats" and len(splats) <= NUMPY_LIMIT:
+                m = sim.model
+                mem = reference.Memberships(m.host_rest_position, m.host_mass, m.host_mem_splat,
+                                            m.host_mem_cluster, m.k)
+                x, v = sim.positions().astype(np.float64), sim.state.velocities().astype(np.float64)
+                mat = body.material
+                row["numpy_ms_per_step"] = _median_ms(lambda: reference.step(
+                    x, v, mem, mode="quadratic", alpha=mat.alpha, beta=mat.beta, damping=mat.damping, h=1 / 240,
+                    gravity=(0, -9.81, 0), plastic=(mat.yield_, mat.creep, mat.max_plastic)), 2)
+                row["x_numpy"] = row["numpy_ms_per_step"] / step_ms
+            rows.append(row)
+            log(f"scaling: {prim:6s} N={len(splats):>8d}  {step_ms:8.2f} ms/step  render {render_ms:7.2f} ms"
+                + (f"  numpy {row['numpy_ms_per_step']:.1f} ms ({row['x_numpy']:.1f}x)" if "x_numpy" in row else ""))
+            del sim, r
+    res = {"image": [W, H], "mode": "quadratic+plastic", "substeps": 1, "rows": rows}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "scaling.json").write_text(json.dumps(res, indent=1))
+    lines = ["| N | primitive | K | ms/step | render ms | frame ms | NumPy ms/step | x NumPy |", "|---|---|---|---|---|---|---|---|"]
+    for r_ in rows:
+        lines.append(f"| {r_['n']} | {r_['primitive']} | {r_['k']} | {r_['ms_per_step']:.2f} | {r_['render_ms']:.1f} | "
+                     f"{r_['frame_ms']:.1f} | " + (f"{r_['numpy_ms_per_step']:.1f} | {r_['x_numpy']:.1f} |"
+                                                   if "x_numpy" in r_ else "— | — |"))
+    (out / "scaling.md").write_text("\n".join(lines) + "\n")
+    _scaling_plot(res, out / "scaling.png")
+    return res
+
+
+def _scaling_plot(res: dict, path: Path) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(6.4, 4.2))
+    for prim, style in (("splats", "-"), ("points", "--")):
+        rows = [r for r in res["rows"] if r["primitive"] == prim]
+        n = [r["n"] for r in rows]
+        ax.loglog(n, [r["ms_per_step"] for r in rows], "o" + style, color="tab:blue", label=f"{prim}: solver step")
+        ax.loglog(n, [r["render_ms"] for r in rows], "s" + style, color="tab:orange", label=f"{prim}: render")
+    ref = [r for r in res["rows"] if "numpy_ms_per_step" in r]
+    ax.loglog([r["n"] for r in ref], [r["numpy_ms_per_step"] for r in ref], "^:", color="tab:gray",
+              label="NumPy reference step")
+    ax.axhline(1000 / 30, color="tab:red", lw=0.8, label="33 ms (30 fps)")
+    ax.set_xlabel("primitives")
+    ax.set_ylabel("ms")
+    ax.set_title(f"quadratic+plastic, {res['image'][0]}x{res['image'][1]}, one substep")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def _readme_table(out: Path, done: dict) -> None:
     parts = ["# Benchmarks", ""]
     if "compare" in done:
@@ -457,6 +516,8 @@ def _readme_table(out: Path, done: dict) -> None:
                          + f" | {r['render_ms']:.2f}x | {d['sim']['splats'][m0]['fps']:.1f} | "
                            f"{d['sim']['points'][m0]['fps']:.1f} |")
         parts += ["", f"(fps for mode {modes[-1]}; details in compare.md)", ""]
+    if isinstance(done.get("scaling"), dict):
+        parts += ["## Scaling (quadratic+plastic, one substep)", "", (out / "scaling.md").read_text(), ""]
     for key, title in (("geometry", "Geometry"), ("solver", "Solver"), ("render", "Render")):
         if key in done:
             parts += [f"## {title}", "", "```", str(done[key]).rstrip(), "```", ""]
@@ -467,13 +528,14 @@ def _readme_table(out: Path, done: dict) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="renders/bench", help="output folder")
-    ap.add_argument("--what", default="all", choices=("all", "geometry", "solver", "render", "compare"))
+    ap.add_argument("--what", default="all", choices=("all", "geometry", "solver", "render", "compare", "scaling"))
     ap.add_argument("--quick", action="store_true", help="small sizes (under a minute)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    which = ("geometry", "solver", "render", "compare") if args.what == "all" else (args.what,)
-    runners = {"geometry": run_geometry, "solver": run_solver, "render": run_render, "compare": run_compare}
+    which = ("geometry", "solver", "render", "compare", "scaling") if args.what == "all" else (args.what,)
+    runners = {"geometry": run_geometry, "solver": run_solver, "render": run_render, "compare": run_compare,
+               "scaling": run_scaling}
     done, rc = {}, 0
     for w in which:
         log(f"== {w} ==")

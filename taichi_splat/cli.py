@@ -79,8 +79,8 @@ def build_parser() -> argparse.ArgumentParser:
     sp.add_argument("-o", "--output", help="output PLY (default: renders/<name>.ply)")
 
     b = sub.add_parser("bench", help="benchmarks: splats vs points, Taichi vs NumPy")
-    b.add_argument("what", nargs="?", default="all", choices=["all", "geometry", "solver", "render"],
-                   help="which benchmark")
+    b.add_argument("what", nargs="?", default="all",
+                   choices=["all", "geometry", "solver", "render", "compare", "scaling"], help="which benchmark")
     b.add_argument("--out", default="renders/bench", help="output folder")
     b.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
 
