@@ -6,7 +6,9 @@ of the same step, in one process.
 
 One step here is one substep (match clusters, integrate splats, contact) of a
 sphere on the ground under gravity; K = N / 50 clusters (overlap 2). Figures are
-medians over the repeats.
+medians over the repeats. "steps/s" runs substeps=1 (every step also updates the
+splat frames); "frames/s" runs frames of FRAME_SUBSTEPS substeps of the same h
+(frames updated on the last substep only), "sub/s" is FRAME_SUBSTEPS * frames/s.
 """
 import argparse
 import time
@@ -19,6 +21,8 @@ from .model import MODES, Body, Material
 from .solver import Simulation
 
 CASES = [("rigid", False), ("quadratic", False), ("quadratic", True)]
+FRAME_SUBSTEPS = 4
+H = 1 / 240
 
 
 def _median_time(fn, repeats):
@@ -36,7 +40,7 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
     n = len(splats)
     k = max(1, n // splats_per_cluster)
     body = Body.from_splats(splats, k, area=mesh.area, material=Material(mode="quadratic", plastic=True))
-    sim = Simulation([body], Environment(ground=-0.45), dt=1 / 240, substeps=1)
+    sim = Simulation([body], Environment(ground=-0.45), dt=H, substeps=1)
     m = sim.model
     mem = reference.Memberships(m.host_rest_position, m.host_mass, m.host_mem_splat, m.host_mem_cluster, m.k)
     rows = []
@@ -46,15 +50,21 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
         m.obj_plastic[0] = int(plastic)
         sim.reset()
         sim.step(5)
+        sim.dt, sim.substeps = H, 1
         ti_time = _median_time(lambda: (sim.step(steps), sim.state.position.to_numpy()[:1]), repeats) / steps
+        sim.dt, sim.substeps = FRAME_SUBSTEPS * H, FRAME_SUBSTEPS
+        frames = max(1, steps // FRAME_SUBSTEPS)
+        frame_time = _median_time(lambda: (sim.step(frames), sim.state.position.to_numpy()[:1]), repeats) / frames
+        sim.dt, sim.substeps = H, 1
         x, v = sim.positions().astype(np.float64), sim.state.velocities().astype(np.float64)
         mat = body.material
         np_time = _median_time(lambda: reference.step(x, v, mem, mode=mode, alpha=mat.alpha, beta=mat.beta,
-                                                      damping=mat.damping, h=1 / 240, gravity=(0, -9.81, 0),
+                                                      damping=mat.damping, h=H, gravity=(0, -9.81, 0),
                                                       plastic=(mat.yield_, mat.creep, mat.max_plastic) if plastic else None),
                                numpy_repeats)
         rows.append({"n": n, "k": m.k, "memberships": m.m, "mode": mode + ("+plastic" if plastic else ""),
                      "steps_per_s": 1.0 / ti_time, "us_per_membership": 1e6 * ti_time / m.m,
+                     "frames_per_s": 1.0 / frame_time, "substeps_per_s_in_frames": FRAME_SUBSTEPS / frame_time,
                      "numpy_steps_per_s": 1.0 / np_time, "speedup": np_time / ti_time})
     return rows
 
@@ -67,13 +77,16 @@ def main(argv=None):
     ap.add_argument("--arch", default=None)
     args = ap.parse_args(argv)
     runtime.init(args.arch)
-    print(f"arch={runtime.current_arch()}  (one step = one substep; medians of {args.repeats} repeats)")
-    print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'numpy st/s':>10} {'x numpy':>8}")
+    print(f"arch={runtime.current_arch()}  (one step = one substep; one frame = {FRAME_SUBSTEPS} substeps; "
+          f"medians of {args.repeats} repeats)")
+    print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'frames/s':>9} {'sub/s':>8} "
+          f"{'numpy st/s':>10} {'x numpy':>8}")
     for n in [int(s) for s in args.sizes.split(",")]:
         steps = max(10, int(args.steps * 20000 / max(n, 20000)))
         for r in bench_size(n, args.repeats, steps):
             print(f"{r['n']:>7} {r['k']:>5} {r['memberships']:>7} {r['mode']:<18} {r['steps_per_s']:>9.1f} "
-                  f"{r['us_per_membership']:>8.4f} {r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f}", flush=True)
+                  f"{r['us_per_membership']:>8.4f} {r['frames_per_s']:>9.1f} {r['substeps_per_s_in_frames']:>8.1f} "
+                  f"{r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -234,8 +234,10 @@ class Solver:
                 self.state.goal_matrix[c] = goal
 
     @ti.kernel
-    def integrate_splats(self, h: ti.f32, gravity: ti.types.vector(3, ti.f32), fracture_on: ti.i32):
-        """Averaged goal of every splat, fracture test, integration, splat frame."""
+    def integrate_splats(self, h: ti.f32, gravity: ti.types.vector(3, ti.f32), fracture_on: ti.i32,
+                         frames: ti.i32):
+        """Averaged goal of every splat, fracture test, integration; with `frames`,
+        also the splat frame (ellipse axes, normal, rotation)."""
         for i in range(self.model.n):
             o = self.model.object_id[i]
             x = self.state.position[i]
@@ -243,6 +245,10 @@ class Solver:
             fsum = mat3(0.0)
             wsum = 0.0
             points = self.model.obj_points[o]
+            # The splat rotation (moment term of match_clusters) is kept current every
+            # substep; the ellipse axes and normal are drawn once per frame (`frames`).
+            with_frame = not points and (frames or self.model.obj_moments[o])
+            tear = fracture_on and self.model.obj_fracture[o] > 0
             quadratic = self.model.obj_mode[o] == 2
             start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
             for jj in range(start, end):
@@ -258,29 +264,36 @@ class Solver:
                     if quadratic:
                         quad_part = ti.Matrix([[goal_m[r, 3 + k] for k in range(6)] for r in range(3)])
                         d += quad_part @ (quadratic_terms(q0) - self.state.quad_mean[c])
-                        if not points:
+                        if with_frame:
                             jac += quad_part @ quadratic_jacobian(q0)
-                    self.mem_goal[j] = x + d
+                    if tear:
+                        self.mem_goal[j] = x + d
                     gsum += w * d
                     wsum += w
-                    fsum += w * jac
+                    if with_frame:
+                        fsum += w * jac
             disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
             if wsum > 0:
                 disp = gsum / wsum
-            if fracture_on and self.model.obj_fracture[o] > 0:
+            if tear:
                 self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
             v = self.state.velocity[i] + self.model.obj_alpha[o] * disp / h + h * gravity
             v *= ti.max(0.0, 1.0 - self.model.obj_damping[o] * h)
             self.state.velocity[i] = v
             self.state.position[i] = x + h * v
-            if not points and wsum > 0:
-                self.update_splat_frame(i, fsum / wsum)
+            if with_frame and wsum > 0:
+                self.update_splat_frame(i, fsum / wsum, frames)
 
     @ti.func
-    def update_splat_frame(self, i, f):
-        """Ellipse axes F t r, normal F^-T n0, frame rotation = rotation of F (METHOD.md 5)."""
+    def update_splat_frame(self, i, f, axes):
+        """Frame rotation = rotation of F; with `axes`, ellipse axes F t r and normal F^-T n0 (METHOD.md 5)."""
         qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS)
         self.state.rotation[i] = qr
+        if axes:
+            self.update_splat_axes(i, f, qr)
+
+    @ti.func
+    def update_splat_axes(self, i, f, qr):
         r = self.model.radius[i]
         u = f @ (self.model.rest_tangent_u[i] * r)
         v = f @ (self.model.rest_tangent_v[i] * r)
@@ -389,17 +402,19 @@ class Simulation:
         h = self.dt / self.substeps
         for _ in range(n):
             for s in range(self.substeps):
-                self._substep(h, self.substeps - s)
+                # Splat axes and normals are drawn once per frame: only its last
+                # substep computes them (splat rotations are updated every substep).
+                self._substep(h, self.substeps - s, frames=s == self.substeps - 1)
             self.steps += 1
 
-    def _substep(self, h: float, remaining: int = 1) -> None:
+    def _substep(self, h: float, remaining: int = 1, frames: bool = True) -> None:
         while self._pending_cuts and self._pending_cuts[0].time <= self.time + 1e-9:
             cut = self._pending_cuts.pop(0)
             self.cut_plane(cut.point, cut.normal, cut.radius)
         self.env.update_tools(self.time, h)
         self.solver.match_clusters(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS)
         self._converge = False
-        self.solver.integrate_splats(h, ti.Vector(self.gravity), int(self.fracture_enabled))
+        self.solver.integrate_splats(h, ti.Vector(self.gravity), int(self.fracture_enabled), int(frames))
         self.env.resolve(h, remaining)
         self.time += h
         if self.state.topology_dirty[None]:
