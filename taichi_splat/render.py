@@ -14,9 +14,12 @@ surface splatting on today's GPUs") and Zwicker et al. 2001:
    optional checker ground plane and the background are composited and the
    supersampled image is box-filtered down.
 
-Depths are compared as the integer bit patterns of positive floats and the
-blending sums are fixed-point integers, so a frame is bit-for-bit
-deterministic whatever the order the threads run in.
+Each splat's box is the exact screen extent of its projected ellipse; the
+splats are binned into 16 x 16 pixel tiles and one thread runs all three
+passes for a tile, so no pixel update needs an atomic. Depths are compared as
+the integer bit patterns of positive floats and the blending sums are
+fixed-point integers, so a frame is bit-for-bit deterministic whatever the
+order of a tile's list or of the threads.
 
 Image convention: Taichi fields are indexed [x, y] with y = 0 the bottom row
 (what ``ti.ui.Canvas.set_image`` expects); the ``*_numpy`` helpers return
@@ -54,6 +57,7 @@ _DEPTH_FAR_BITS = 0x7F7FFFFF  # bit pattern of the largest finite f32
 _NO_ID = 0x7FFFFFFF
 _FIXED = 65536.0  # fixed-point scale of the blending sums (2^16)
 _NO_KEY = (_DEPTH_FAR_BITS << 32) | _NO_ID  # packed (depth bits, id) of an empty pixel
+_TILE = 16  # high-res pixels per side of a screen tile (splat rasteriser)
 
 
 def _vec3(x) -> np.ndarray:
@@ -508,6 +512,22 @@ class SplatRenderer(_RasterTarget):
         self.acc_c = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self.acc_n = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self._inputs = None  # internal fields for numpy inputs, made on demand
+        # per-splat frame, computed once per frame and shared by both passes
+        self.sf_cc = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_pn = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_a = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_b = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_eps = ti.field(ti.f32, shape=self.capacity)
+        self.sf_box = ti.Vector.field(4, ti.i32, shape=self.capacity)  # x0, x1, y0, y1 (empty: not drawn)
+        # screen tiles: each splat is listed in every tile its box touches, and
+        # one thread owns a tile, so no pixel update needs an atomic
+        self.ntx = (self.wi + _TILE - 1) // _TILE
+        self.nty = (self.hi + _TILE - 1) // _TILE
+        self.tile_cnt = ti.field(ti.i32, shape=self.ntx * self.nty)
+        self.tile_start = ti.field(ti.i32, shape=self.ntx * self.nty)
+        self.tile_fill = ti.field(ti.i32, shape=self.ntx * self.nty)
+        self._list_cap = 0
+        self._tile_list = None
 
     # -- inputs ----------------------------------------------------------------
     def _input_fields(self):
@@ -552,13 +572,22 @@ class SplatRenderer(_RasterTarget):
         c, u, v, nr, col, icol = self._as_fields((centers, axes_u, axes_v, normals, colors, interior_colors), n)
         self._upload_uniforms(camera, lights)
         self.params.from_numpy(np.array([self.depth_epsilon, self.kernel_sharpness], np.float32))
-        self._clear()
-        if n > 0:
-            self._visibility(c, u, v, n)
-            self._blend(c, u, v, nr, col, icol, n)
-        self._resolve()
+        self._setup(c, u, v, n)
+        total = int(self._prefix())
+        if total > self._list_cap:
+            self._list_cap = max(1 << 16, 1 << int(math.ceil(math.log2(total * 1.25))))
+            self._tile_list = ti.field(ti.i32, shape=self._list_cap)
+        lst = self._tile_list if self._tile_list is not None else self._empty_list()
+        if total > 0:
+            self._fill(lst, n)
+        self._tiles(u, v, nr, col, icol, lst)
         self._downsample()
         return self
+
+    def _empty_list(self):
+        self._list_cap = 1 << 16
+        self._tile_list = ti.field(ti.i32, shape=self._list_cap)
+        return self._tile_list
 
     # -- Taichi: per-splat setup --------------------------------------------------
     @ti.func
@@ -587,14 +616,16 @@ class SplatRenderer(_RasterTarget):
             elif zmin <= near:  # crosses the near plane: test every pixel
                 x0, x1, y0, y1 = 0, self.wi, 0, self.hi
             else:
-                sx0 = ti.min((cc[0] - ext[0]) / zmin, (cc[0] - ext[0]) / zmax)
-                sx1 = ti.max((cc[0] + ext[0]) / zmin, (cc[0] + ext[0]) / zmax)
-                sy0 = ti.min((cc[1] - ext[1]) / zmin, (cc[1] - ext[1]) / zmax)
-                sy1 = ti.max((cc[1] + ext[1]) / zmin, (cc[1] + ext[1]) / zmax)
-                fx0 = ti.max(ti.floor(self._screen_x(sx0)), -1.0)
-                fx1 = ti.min(ti.floor(self._screen_x(sx1)) + 2.0, self.wi + 1.0)
-                fy0 = ti.max(ti.floor(self._screen_y(sy0)), -1.0)
-                fy1 = ti.min(ti.floor(self._screen_y(sy1)) + 2.0, self.hi + 1.0)
+                # exact screen bounds of the projected ellipse: the planes
+                # through the eye containing the lines x = X z (y = Y z) that
+                # touch the ellipse, a quadratic in X (Y)
+                X0, X1 = self._conic_bounds(cc[0], cc[2], uc[0], uc[2], vc[0], vc[2])
+                Y0, Y1 = self._conic_bounds(cc[1], cc[2], uc[1], uc[2], vc[1], vc[2])
+                pad = 0.05  # pixels, for rounding: a pixel centre this close to the rim is tested anyway
+                fx0 = ti.max(ti.ceil(self._screen_x(X0) - pad), -1.0)
+                fx1 = ti.min(ti.floor(self._screen_x(X1) + pad) + 1.0, self.wi + 1.0)
+                fy0 = ti.max(ti.ceil(self._screen_y(Y0) - pad), -1.0)
+                fy1 = ti.min(ti.floor(self._screen_y(Y1) + pad) + 1.0, self.hi + 1.0)
                 x0 = ti.max(ti.cast(fx0, ti.i32), 0)
                 x1 = ti.min(ti.cast(fx1, ti.i32), self.wi)
                 y0 = ti.max(ti.cast(fy0, ti.i32), 0)
@@ -603,6 +634,19 @@ class SplatRenderer(_RasterTarget):
                     ok = False
         eps = self.params[0] * ti.sqrt(ti.max(uu, vv))
         return ok, cc, pn, a, b, eps, x0, x1, y0, y1
+
+    @ti.func
+    def _conic_bounds(self, A: ti.f32, B: ti.f32, ux: ti.f32, uz: ti.f32, vx: ti.f32, vz: ti.f32):
+        """Range [X0, X1] of x/z over the ellipse {(A, B) + cos(q) (ux, uz) +
+        sin(q) (vx, vz)} (x, z camera components), for an ellipse wholly in
+        front of the eye: the roots of (A - X B)^2 = (ux - X uz)^2 + (vx - X vz)^2."""
+        qa = B * B - uz * uz - vz * vz  # > 0: the ellipse is in front of the eye
+        qb = A * B - ux * uz - vx * vz
+        # discriminant qb^2 - qa qc, expanded so that no large terms cancel
+        w = ux * vz - vx * uz
+        disc = (A * uz - B * ux) ** 2 + (A * vz - B * vx) ** 2 - w * w
+        r = ti.sqrt(ti.max(disc, 0.0))
+        return (qb - r) / qa, (qb + r) / qa
 
     @ti.func
     def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3):
@@ -622,42 +666,107 @@ class SplatRenderer(_RasterTarget):
                 inside = r2 <= 1.0
         return inside, z, r2
 
-    @ti.kernel
-    def _clear(self):
-        for px, py in self.depth:
-            self.depth_id[px, py] = ti.i64(_NO_KEY)
-            self.depth_off[px, py] = _DEPTH_FAR_BITS
-            self.acc_w[px, py] = 0
-            self.acc_c[px, py] = ti.math.ivec3(0)
-            self.acc_n[px, py] = ti.math.ivec3(0)
+    @ti.func
+    def _tile_range(self, i: ti.i32):
+        b = self.sf_box[i]
+        t0, t1, u0, u1 = 0, 0, 0, 0
+        if b[0] < b[1] and b[2] < b[3]:
+            t0, t1 = b[0] // _TILE, (b[1] - 1) // _TILE + 1
+            u0, u1 = b[2] // _TILE, (b[3] - 1) // _TILE + 1
+        return t0, t1, u0, u1
 
     @ti.kernel
-    def _visibility(self, c: ti.template(), u: ti.template(), v: ti.template(), n: ti.i32):
-        """Pass 1: nearest depth (true and offset by epsilon) per pixel."""
+    def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), n: ti.i32):
+        """Per splat: camera-space frame and pixel box, and how many splats touch each tile."""
+        for t in self.tile_cnt:
+            self.tile_cnt[t] = 0
         for i in range(n):
             ok, cc, pn, a, b, eps, x0, x1, y0, y1 = self._splat_frame(c[i], u[i], v[i])
-            if ok:
-                for py in range(y0, y1):
-                    for px in range(x0, x1):
-                        inside, z, r2 = self._ray_splat(px, py, cc, pn, a, b)
+            self.sf_cc[i] = cc
+            self.sf_pn[i] = pn
+            self.sf_a[i] = a
+            self.sf_b[i] = b
+            self.sf_eps[i] = eps
+            if not ok:
+                x0, x1, y0, y1 = 0, 0, 0, 0
+            self.sf_box[i] = ti.math.ivec4(x0, x1, y0, y1)
+            t0, t1, u0, u1 = self._tile_range(i)
+            for ty in range(u0, u1):
+                for tx in range(t0, t1):
+                    ti.atomic_add(self.tile_cnt[ty * self.ntx + tx], 1)
+
+    @ti.kernel
+    def _prefix(self) -> ti.i32:
+        total = 0
+        ti.loop_config(serialize=True)
+        for t in range(self.ntx * self.nty):
+            self.tile_start[t] = total
+            self.tile_fill[t] = 0
+            total += self.tile_cnt[t]
+        return total
+
+    @ti.kernel
+    def _fill(self, lst: ti.template(), n: ti.i32):
+        """List every splat in the tiles it touches (order within a tile is
+        arbitrary; every per-pixel reduction below is order-independent)."""
+        for i in range(n):
+            t0, t1, u0, u1 = self._tile_range(i)
+            for ty in range(u0, u1):
+                for tx in range(t0, t1):
+                    t = ty * self.ntx + tx
+                    slot = ti.atomic_add(self.tile_fill[t], 1)
+                    lst[self.tile_start[t] + slot] = i
+
+    @ti.kernel
+    def _tiles(self, u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(), lst: ti.template()):
+        """One thread per screen tile: clear its pixels, then
+
+        1. visibility: nearest depth (true, and offset by epsilon) per pixel;
+        2. blending: accumulate kernel-weighted colour and viewer-facing normal
+           of every splat within epsilon of the visible surface;
+        3. shading: normalise, shade, composite over ground and background.
+
+        Depth keys are minima and the sums integers, so the result does not
+        depend on the order of a tile's list."""
+        ti.loop_config(block_dim=1)
+        for t in range(self.ntx * self.nty):
+            tx0 = (t % self.ntx) * _TILE
+            ty0 = (t // self.ntx) * _TILE
+            tx1 = ti.min(tx0 + _TILE, self.wi)
+            ty1 = ti.min(ty0 + _TILE, self.hi)
+            for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                self.depth_id[px, py] = ti.i64(_NO_KEY)
+                self.depth_off[px, py] = _DEPTH_FAR_BITS
+                self.acc_w[px, py] = 0
+                self.acc_c[px, py] = ti.math.ivec3(0)
+                self.acc_n[px, py] = ti.math.ivec3(0)
+            k0 = self.tile_start[t]
+            k1 = k0 + self.tile_cnt[t]
+            for k in range(k0, k1):
+                i = lst[k]
+                b = self.sf_box[i]
+                cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
+                for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
+                    for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
+                        inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
                         if inside:
-                            ti.atomic_min(self.depth_id[px, py], self._depth_key(z, i))
-                            ti.atomic_min(self.depth_off[px, py], ti.bit_cast(z + eps, ti.i32))
-
-    @ti.kernel
-    def _blend(self, c: ti.template(), u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(), n: ti.i32):
-        """Pass 2: accumulate kernel-weighted colour and viewer-facing normal of
-        every splat within epsilon of the visible surface."""
-        for i in range(n):
-            ok, cc, pn, a, b, eps, x0, x1, y0, y1 = self._splat_frame(c[i], u[i], v[i])
-            if ok:
+                            key = self._depth_key(z, i)
+                            if key < self.depth_id[px, py]:
+                                self.depth_id[px, py] = key
+                            zo = ti.bit_cast(z + eps, ti.i32)
+                            if zo < self.depth_off[px, py]:
+                                self.depth_off[px, py] = zo
+            for k in range(k0, k1):
+                i = lst[k]
+                b = self.sf_box[i]
+                cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
                 ni = nrm[i]
                 if ni.norm_sqr() == 0.0:
                     ni = u[i].cross(v[i])
                 ni = ni.normalized()
-                for py in range(y0, y1):
-                    for px in range(x0, x1):
-                        inside, z, r2 = self._ray_splat(px, py, cc, pn, a, b)
+                for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
+                    for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
+                        inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
                         zb = ti.bit_cast(z, ti.i32)
                         if inside and zb <= self.depth_off[px, py]:
                             w = ti.exp(-self.params[1] * r2)
@@ -667,30 +776,27 @@ class SplatRenderer(_RasterTarget):
                             if ni.dot(dw) > 0.0:  # seen from behind: the inside
                                 albedo = icol[i]
                                 nf = -ni
-                            self.acc_w[px, py] += ti.cast(ti.round(w * _FIXED), ti.i32)
-                            self.acc_c[px, py] += ti.cast(ti.round(w * albedo * _FIXED), ti.i32)
-                            self.acc_n[px, py] += ti.cast(ti.round(w * nf * _FIXED), ti.i32)
-
-    @ti.kernel
-    def _resolve(self):
-        """Pass 3: normalise, shade, composite over ground and background."""
-        for px, py in self.color_hi:
-            self._unpack_depth_id(px, py)
-            wsum = self.acc_w[px, py]
-            has_obj = wsum > 0
-            obj = ti.math.vec3(0.0)
-            zf = ti.bit_cast(self.depth[px, py], ti.f32)
-            if has_obj:
-                inv = 1.0 / ti.cast(wsum, ti.f32)
-                albedo = ti.cast(self.acc_c[px, py], ti.f32) * inv
-                nsum = ti.cast(self.acc_n[px, py], ti.f32)
-                dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
-                view = (-dw).normalized()
-                nn = view
-                if nsum.norm_sqr() > 0.0:
-                    nn = nsum.normalized()
-                obj = self._blinn_phong(nn, albedo, view)
-            self.color_hi[px, py] = self._ground_or_background(px, py, has_obj, zf, obj)
+                            # plain load and store: this thread owns the pixel
+                            self.acc_w[px, py] = self.acc_w[px, py] + ti.cast(ti.round(w * _FIXED), ti.i32)
+                            self.acc_c[px, py] = self.acc_c[px, py] + ti.cast(ti.round(w * albedo * _FIXED), ti.i32)
+                            self.acc_n[px, py] = self.acc_n[px, py] + ti.cast(ti.round(w * nf * _FIXED), ti.i32)
+            for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                self._unpack_depth_id(px, py)
+                wsum = self.acc_w[px, py]
+                has_obj = wsum > 0
+                obj = ti.math.vec3(0.0)
+                zf = ti.bit_cast(self.depth[px, py], ti.f32)
+                if has_obj:
+                    inv = 1.0 / ti.cast(wsum, ti.f32)
+                    albedo = ti.cast(self.acc_c[px, py], ti.f32) * inv
+                    nsum = ti.cast(self.acc_n[px, py], ti.f32)
+                    dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
+                    view = (-dw).normalized()
+                    nn = view
+                    if nsum.norm_sqr() > 0.0:
+                        nn = nsum.normalized()
+                    obj = self._blinn_phong(nn, albedo, view)
+                self.color_hi[px, py] = self._ground_or_background(px, py, has_obj, zf, obj)
 
 
 # ----------------------------------------------------------------------------
