@@ -62,11 +62,10 @@ def extract_rotation(a, q, iterations):
             omega += rk.cross(ak)
             dots += rk.dot(ak)
         omega /= ti.abs(dots) + 1.0e-9
-        angle = omega.norm()
-        if angle > 1.0e-9:
-            axis = omega / angle
-            half = 0.5 * ti.min(angle, 3.14159265)
-            dq = ti.Vector([ti.cos(half), axis[0] * ti.sin(half), axis[1] * ti.sin(half), axis[2] * ti.sin(half)])
+        if omega.norm_sqr() > 1.0e-18:
+            # Rotate by omega: (1, omega / 2) normalised turns by 2 atan(|omega| / 2), which
+            # equals |omega| to second order and never overshoots; no sin/cos per iteration.
+            dq = ti.Vector([1.0, 0.5 * omega[0], 0.5 * omega[1], 0.5 * omega[2]])
             q = quat_mul(dq, q)
             q /= q.norm() + 1.0e-30
     return q
