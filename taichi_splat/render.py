@@ -437,10 +437,19 @@ class _RasterTarget:
             self.depth_out[x, y] = ti.bit_cast(self.depth[cx, cy], ti.f32)
 
     # -- outputs -------------------------------------------------------------
+    @ti.kernel
+    def _to_u8(self, out: ti.types.ndarray(dtype=ti.u8, ndim=3)):
+        """The image as uint8 straight into a numpy (H, W, 3) array, row 0 the top."""
+        for x, y in self.image:
+            c = ti.math.clamp(self.image[x, y], 0.0, 1.0) * 255.0 + 0.5
+            for k in ti.static(range(3)):
+                out[self.height - 1 - y, x, k] = ti.cast(c[k], ti.u8)
+
     def to_numpy(self) -> np.ndarray:
         """The last frame as uint8 (H, W, 3), row 0 the top."""
-        img = self.image.to_numpy()
-        return (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8).transpose(1, 0, 2)[::-1].copy()
+        out = np.empty((self.height, self.width, 3), np.uint8)
+        self._to_u8(out)
+        return out
 
     def ids_numpy(self) -> np.ndarray:
         """Winning primitive id per pixel (H, W) int32, -1 for background; row 0 the top."""
