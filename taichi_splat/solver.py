@@ -371,7 +371,8 @@ class Simulation:
         self.env.attach(self.model, self.state)
         self.solver = Solver(self.model, self.state, self.env)
         self.dt, self.substeps = float(dt), int(substeps)
-        self.gravity = np.asarray(gravity, np.float32)
+        self.gravity = gravity
+        self._fracturing = any(b.material.fracture > 0 for b in bodies)
         self.orphans = orphans
         self.fracture_enabled = True
         self.time = 0.0
@@ -380,6 +381,15 @@ class Simulation:
         self._converge = True  # next substep iterates the rotations to convergence
 
     # ------------------------------------------------------------------ stepping
+    @property
+    def gravity(self) -> np.ndarray:
+        return self._gravity_np
+
+    @gravity.setter
+    def gravity(self, value) -> None:
+        self._gravity_np = np.asarray(value, np.float32).reshape(3)
+        self._gravity = ti.Vector(self._gravity_np)  # built once, not per substep
+
     @property
     def num_splats(self) -> int:
         return self.model.n
@@ -413,10 +423,11 @@ class Simulation:
         self.env.update_tools(self.time, h)
         self.solver.match_clusters(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS)
         self._converge = False
-        self.solver.integrate_splats(h, ti.Vector(self.gravity), int(self.fracture_enabled), int(frames))
+        fracture = self.fracture_enabled and self._fracturing
+        self.solver.integrate_splats(h, self._gravity, int(fracture), int(frames))
         self.env.resolve(h, remaining)
         self.time += h
-        if self.state.topology_dirty[None]:
+        if fracture and self.state.topology_dirty[None]:  # reading the flag syncs: only when it can be set
             self.refresh_topology()
 
     def reset(self) -> None:
