@@ -305,8 +305,21 @@ def poisson_disk_sample(mesh: trimesh.Trimesh, spacing: float, seed: int = 0,
         keep = (state[a] == 0) & (state[b] == 0)
         a, b = a[keep], b[keep]
     chosen = np.flatnonzero(state == 1)
-    chosen = chosen[np.argsort(priority[chosen])[::-1]]  # stable, seed-determined order
+    # Spatial (Morton) order: neighbours on the surface are neighbours in memory,
+    # which keeps the solver's per-cluster gathers in cache. Deterministic.
+    chosen = chosen[morton_order(points[chosen])]
     return points[chosen], faces[chosen]
+
+
+def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
+    """Indices sorting points along a Z-order curve over their bounding box (stable)."""
+    lo, hi = points.min(0), points.max(0)
+    cells = ((points - lo) / np.maximum(hi - lo, 1e-30) * ((1 << bits) - 1)).astype(np.uint64)
+    code = np.zeros(len(points), np.uint64)
+    for bit in range(bits):
+        for axis in range(3):
+            code |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
+    return np.argsort(code, kind="stable")
 
 
 _CELL_NEIGHBOURS = 10
