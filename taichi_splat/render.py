@@ -295,15 +295,15 @@ class _RasterTarget:
         self.ids = ti.field(ti.i32, shape=(self.width, self.height))
         self.depth_out = ti.field(ti.f32, shape=(self.width, self.height))
         self.camera: Camera | None = None
+        self._uploaded: dict = {}  # uniforms as last sent to the fields
 
     # -- uniforms --------------------------------------------------------------
     def _upload_uniforms(self, camera: Camera, lights) -> None:
         f, r, u = camera.basis()
         self.camera = camera.copy()
         vec = np.stack([camera.position, r, u, f]).astype(np.float32)
-        self.cam_vec.from_numpy(vec)
         tx, ty = camera.tan_half_fov(self.width / self.height)
-        self.cam_par.from_numpy(np.array([tx, ty, camera.near], np.float32))
+        par = np.array([tx, ty, camera.near], np.float32)
         lights = tuple(lights) if lights is not None else self.lights
         if not 1 <= len(lights) <= MAX_LIGHTS:
             raise ValueError(f"between 1 and {MAX_LIGHTS} lights are supported")
@@ -312,28 +312,31 @@ class _RasterTarget:
         for k, lt in enumerate(lights):
             ld[k] = _normalize(_vec3(lt.direction))
             lc[k] = _vec3(lt.color)
-        self.light_dir.from_numpy(ld)
-        self.light_col.from_numpy(lc)
-        self.n_lights[None] = len(lights)
         sh = self.shading
         gy = 0.0 if sh.ground_y is None else float(sh.ground_y)
-        self.shade_par.from_numpy(
-            np.array(
-                [
-                    sh.ambient,
-                    sh.specular,
-                    sh.shininess,
-                    0.0 if sh.ground_y is None else 1.0,
-                    gy,
-                    sh.checker_size,
-                    sh.ground_fade,
-                ],
-                np.float32,
-            )
+        spar = np.array(
+            [
+                sh.ambient,
+                sh.specular,
+                sh.shininess,
+                0.0 if sh.ground_y is None else 1.0,
+                gy,
+                sh.checker_size,
+                sh.ground_fade,
+            ],
+            np.float32,
         )
-        self.shade_col.from_numpy(
-            np.stack([_vec3(sh.background), _vec3(sh.ground_colors[0]), _vec3(sh.ground_colors[1]), _vec3(sh.default_interior)]).astype(np.float32)
-        )
+        scol = np.stack([_vec3(sh.background), _vec3(sh.ground_colors[0]), _vec3(sh.ground_colors[1]), _vec3(sh.default_interior)]).astype(np.float32)
+        # each upload is a kernel launch: only send what changed since the last frame
+        new = {"cam_vec": vec, "cam_par": par, "light_dir": ld, "light_col": lc, "shade_par": spar, "shade_col": scol}
+        last = self._uploaded
+        for name, arr in new.items():
+            if name not in last or not np.array_equal(last[name], arr):
+                getattr(self, name).from_numpy(arr)
+                last[name] = arr
+        if last.get("n_lights") != len(lights):
+            self.n_lights[None] = len(lights)
+            last["n_lights"] = len(lights)
 
     # -- Taichi helpers -----------------------------------------------------------
     @ti.func
@@ -521,12 +524,21 @@ class SplatRenderer(_RasterTarget):
         self.acc_c = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self.acc_n = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self._inputs = None  # internal fields for numpy inputs, made on demand
+        self._params_sent = None
         # per-splat frame, computed once per frame and shared by both passes
         self.sf_cc = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_pn = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_a = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_b = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_eps = ti.field(ti.f32, shape=self.capacity)
+        self.sf_zmin = ti.field(ti.f32, shape=self.capacity)  # nearest view depth of the ellipse
+        self.sf_front = ti.field(ti.i32, shape=self.capacity)  # 1: the oriented normal faces the eye
+        # the blending inputs, copied so that the tile kernel reads only the
+        # renderer's own fields: it is then compiled once, identically for
+        # numpy and any field inputs (bit-identical frames either way)
+        self.sf_n = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_col = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_icol = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_box = ti.Vector.field(4, ti.i32, shape=self.capacity)  # x0, x1, y0, y1 (empty: not drawn)
         # screen tiles: each splat is listed in every tile its box touches, and
         # one thread owns a tile, so no pixel update needs an atomic
@@ -580,8 +592,11 @@ class SplatRenderer(_RasterTarget):
             interior_colors = np.asarray(self.shading.default_interior, np.float32)
         c, u, v, nr, col, icol = self._as_fields((centers, axes_u, axes_v, normals, colors, interior_colors), n)
         self._upload_uniforms(camera, lights)
-        self.params.from_numpy(np.array([self.depth_epsilon, self.kernel_sharpness], np.float32))
-        self._setup(c, u, v, n)
+        params = (self.depth_epsilon, self.kernel_sharpness)
+        if params != self._params_sent:
+            self.params.from_numpy(np.array(params, np.float32))
+            self._params_sent = params
+        self._setup(c, u, v, nr, col, icol, n)
         total = int(self._prefix())
         if total > self._list_cap:
             self._list_cap = max(1 << 16, 1 << int(math.ceil(math.log2(total * 1.25))))
@@ -589,8 +604,9 @@ class SplatRenderer(_RasterTarget):
         lst = self._tile_list if self._tile_list is not None else self._empty_list()
         if total > 0:
             self._fill(lst, n)
-        self._tiles(u, v, nr, col, icol, lst)
-        self._downsample()
+        self._tiles(lst)
+        if self.ss > 1:
+            self._downsample()
         return self
 
     def _empty_list(self):
@@ -642,7 +658,8 @@ class SplatRenderer(_RasterTarget):
                 if x0 >= x1 or y0 >= y1:
                     ok = False
         eps = self.params[0] * ti.sqrt(ti.max(uu, vv))
-        return ok, cc, pn, a, b, eps, x0, x1, y0, y1
+        zlo = cc[2] - ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2])
+        return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo
 
     @ti.func
     def _conic_bounds(self, A: ti.f32, B: ti.f32, ux: ti.f32, uz: ti.f32, vx: ti.f32, vz: ti.f32):
@@ -685,12 +702,20 @@ class SplatRenderer(_RasterTarget):
         return t0, t1, u0, u1
 
     @ti.kernel
-    def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), n: ti.i32):
+    def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(), n: ti.i32):
         """Per splat: camera-space frame and pixel box, and how many splats touch each tile."""
         for t in self.tile_cnt:
             self.tile_cnt[t] = 0
         for i in range(n):
-            ok, cc, pn, a, b, eps, x0, x1, y0, y1 = self._splat_frame(c[i], u[i], v[i])
+            ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo = self._splat_frame(c[i], u[i], v[i])
+            self.sf_zmin[i] = zlo
+            ni = nrm[i]
+            if ni.norm_sqr() == 0.0:
+                ni = u[i].cross(v[i])
+            self.sf_front[i] = 1 if ni.dot(self.cam_vec[0] - c[i]) > 0.0 else 0
+            self.sf_n[i] = ni.normalized()
+            self.sf_col[i] = col[i]
+            self.sf_icol[i] = icol[i]
             self.sf_cc[i] = cc
             self.sf_pn[i] = pn
             self.sf_a[i] = a
@@ -726,8 +751,21 @@ class SplatRenderer(_RasterTarget):
                     slot = ti.atomic_add(self.tile_fill[t], 1)
                     lst[self.tile_start[t] + slot] = i
 
+    @ti.func
+    def _tile_off_max(self, tx0: ti.i32, tx1: ti.i32, ty0: ti.i32, ty1: ti.i32) -> ti.i32:
+        m = 0
+        for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+            m = ti.max(m, self.depth_off[px, py])
+        return m
+
+    @ti.func
+    def _culled(self, i: ti.i32, off_max: ti.i32) -> ti.i32:
+        # 1e-3 relative margin: far above the rounding of a ray's depth; a
+        # splat crossing the near plane has zmin < 0, negative bits, never culled
+        return ti.bit_cast(self.sf_zmin[i] * (1.0 - 1e-3), ti.i32) > off_max
+
     @ti.kernel
-    def _tiles(self, u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(), lst: ti.template()):
+    def _tiles(self, lst: ti.template()):
         """One thread per screen tile: clear its pixels, then
 
         1. visibility: nearest depth (true, and offset by epsilon) per pixel;
@@ -751,28 +789,37 @@ class SplatRenderer(_RasterTarget):
                 self.acc_n[px, py] = ti.math.ivec3(0)
             k0 = self.tile_start[t]
             k1 = k0 + self.tile_cnt[t]
+            # splats facing the eye first, then the others; a splat wholly
+            # behind the tile's farthest blending window (depth_off >= depth)
+            # can change neither buffer (e.g. the back of a closed surface)
+            off_max = _DEPTH_FAR_BITS
+            for sweep in ti.static(range(2)):
+                if ti.static(sweep == 1):
+                    off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
+                for k in range(k0, k1):
+                    i = lst[k]
+                    if self.sf_front[i] != 1 - sweep or self._culled(i, off_max):
+                        continue
+                    b = self.sf_box[i]
+                    cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
+                    for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
+                        for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
+                            inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
+                            if inside:
+                                key = self._depth_key(z, i)
+                                if key < self.depth_id[px, py]:
+                                    self.depth_id[px, py] = key
+                                zo = ti.bit_cast(z + eps, ti.i32)
+                                if zo < self.depth_off[px, py]:
+                                    self.depth_off[px, py] = zo
+            off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
             for k in range(k0, k1):
                 i = lst[k]
-                b = self.sf_box[i]
-                cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
-                for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
-                    for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                        inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
-                        if inside:
-                            key = self._depth_key(z, i)
-                            if key < self.depth_id[px, py]:
-                                self.depth_id[px, py] = key
-                            zo = ti.bit_cast(z + eps, ti.i32)
-                            if zo < self.depth_off[px, py]:
-                                self.depth_off[px, py] = zo
-            for k in range(k0, k1):
-                i = lst[k]
+                if self._culled(i, off_max):
+                    continue
                 b = self.sf_box[i]
                 cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
-                ni = nrm[i]
-                if ni.norm_sqr() == 0.0:
-                    ni = u[i].cross(v[i])
-                ni = ni.normalized()
+                ni = self.sf_n[i]
                 for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                     for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
                         inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
@@ -780,10 +827,10 @@ class SplatRenderer(_RasterTarget):
                         if inside and zb <= self.depth_off[px, py]:
                             w = ti.exp(-self.params[1] * r2)
                             dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
-                            albedo = col[i]
+                            albedo = self.sf_col[i]
                             nf = ni
                             if ni.dot(dw) > 0.0:  # seen from behind: the inside
-                                albedo = icol[i]
+                                albedo = self.sf_icol[i]
                                 nf = -ni
                             # plain load and store: this thread owns the pixel
                             self.acc_w[px, py] = self.acc_w[px, py] + ti.cast(ti.round(w * _FIXED), ti.i32)
@@ -805,7 +852,14 @@ class SplatRenderer(_RasterTarget):
                     if nsum.norm_sqr() > 0.0:
                         nn = nsum.normalized()
                     obj = self._blinn_phong(nn, albedo, view)
-                self.color_hi[px, py] = self._ground_or_background(px, py, has_obj, zf, obj)
+                colr = self._ground_or_background(px, py, has_obj, zf, obj)
+                if ti.static(self.ss == 1):  # the output pixel itself: no downsample pass
+                    self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
+                    idv = self.id_hi[px, py]
+                    self.ids[px, py] = -1 if idv == _NO_ID else idv
+                    self.depth_out[px, py] = zf
+                else:
+                    self.color_hi[px, py] = colr
 
 
 # ----------------------------------------------------------------------------
