@@ -486,6 +486,16 @@ class _RasterTarget:
         return pid, self.camera.position + z * d
 
 
+@ti.func
+def _round_fixed(x):
+    """round(x * _FIXED) as i32, halves away from zero, exactly as ti.round
+    (|x * _FIXED| < 2^24) but without a libm call per value."""
+    y = x * _FIXED
+    i = ti.cast(y, ti.i32)  # truncation
+    f = y - ti.cast(i, ti.f32)  # exact
+    return i + ti.select(f >= 0.5, 1, 0) - ti.select(f <= -0.5, 1, 0)
+
+
 # ----------------------------------------------------------------------------
 # Splat renderer
 # ----------------------------------------------------------------------------
@@ -781,85 +791,95 @@ class SplatRenderer(_RasterTarget):
             ty0 = (t // self.ntx) * _TILE
             tx1 = ti.min(tx0 + _TILE, self.wi)
             ty1 = ti.min(ty0 + _TILE, self.hi)
-            for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
-                self.depth_id[px, py] = ti.i64(_NO_KEY)
-                self.depth_off[px, py] = _DEPTH_FAR_BITS
-                self.acc_w[px, py] = 0
-                self.acc_c[px, py] = ti.math.ivec3(0)
-                self.acc_n[px, py] = ti.math.ivec3(0)
-            k0 = self.tile_start[t]
-            k1 = k0 + self.tile_cnt[t]
-            # splats facing the eye first, then the others; a splat wholly
-            # behind the tile's farthest blending window (depth_off >= depth)
-            # can change neither buffer (e.g. the back of a closed surface)
-            off_max = _DEPTH_FAR_BITS
-            for sweep in ti.static(range(2)):
-                if ti.static(sweep == 1):
-                    off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
+            empty = False
+            if ti.static(self.ss == 1):
+                empty = self.tile_cnt[t] == 0
+            if empty:  # no splat touches this tile: ground or background only
+                for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                    colr = self._ground_or_background(px, py, False, 0.0, ti.math.vec3(0.0))
+                    self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
+                    self.ids[px, py] = -1
+                    self.depth_out[px, py] = ti.bit_cast(_DEPTH_FAR_BITS, ti.f32)
+            else:
+                for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                    self.depth_id[px, py] = ti.i64(_NO_KEY)
+                    self.depth_off[px, py] = _DEPTH_FAR_BITS
+                    self.acc_w[px, py] = 0
+                    self.acc_c[px, py] = ti.math.ivec3(0)
+                    self.acc_n[px, py] = ti.math.ivec3(0)
+                k0 = self.tile_start[t]
+                k1 = k0 + self.tile_cnt[t]
+                # splats facing the eye first, then the others; a splat wholly
+                # behind the tile's farthest blending window (depth_off >= depth)
+                # can change neither buffer (e.g. the back of a closed surface)
+                off_max = _DEPTH_FAR_BITS
+                for sweep in ti.static(range(2)):
+                    if ti.static(sweep == 1):
+                        off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
+                    for k in range(k0, k1):
+                        i = lst[k]
+                        if self.sf_front[i] != 1 - sweep or self._culled(i, off_max):
+                            continue
+                        b = self.sf_box[i]
+                        cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
+                        for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
+                            for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
+                                inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
+                                if inside:
+                                    key = self._depth_key(z, i)
+                                    if key < self.depth_id[px, py]:
+                                        self.depth_id[px, py] = key
+                                    zo = ti.bit_cast(z + eps, ti.i32)
+                                    if zo < self.depth_off[px, py]:
+                                        self.depth_off[px, py] = zo
+                off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
                 for k in range(k0, k1):
                     i = lst[k]
-                    if self.sf_front[i] != 1 - sweep or self._culled(i, off_max):
+                    if self._culled(i, off_max):
                         continue
                     b = self.sf_box[i]
-                    cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
+                    cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
+                    ni = self.sf_n[i]
                     for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                         for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
                             inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
-                            if inside:
-                                key = self._depth_key(z, i)
-                                if key < self.depth_id[px, py]:
-                                    self.depth_id[px, py] = key
-                                zo = ti.bit_cast(z + eps, ti.i32)
-                                if zo < self.depth_off[px, py]:
-                                    self.depth_off[px, py] = zo
-            off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
-            for k in range(k0, k1):
-                i = lst[k]
-                if self._culled(i, off_max):
-                    continue
-                b = self.sf_box[i]
-                cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
-                ni = self.sf_n[i]
-                for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
-                    for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                        inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
-                        zb = ti.bit_cast(z, ti.i32)
-                        if inside and zb <= self.depth_off[px, py]:
-                            w = ti.exp(-self.params[1] * r2)
-                            dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
-                            albedo = self.sf_col[i]
-                            nf = ni
-                            if ni.dot(dw) > 0.0:  # seen from behind: the inside
-                                albedo = self.sf_icol[i]
-                                nf = -ni
-                            # plain load and store: this thread owns the pixel
-                            self.acc_w[px, py] = self.acc_w[px, py] + ti.cast(ti.round(w * _FIXED), ti.i32)
-                            self.acc_c[px, py] = self.acc_c[px, py] + ti.cast(ti.round(w * albedo * _FIXED), ti.i32)
-                            self.acc_n[px, py] = self.acc_n[px, py] + ti.cast(ti.round(w * nf * _FIXED), ti.i32)
-            for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
-                self._unpack_depth_id(px, py)
-                wsum = self.acc_w[px, py]
-                has_obj = wsum > 0
-                obj = ti.math.vec3(0.0)
-                zf = ti.bit_cast(self.depth[px, py], ti.f32)
-                if has_obj:
-                    inv = 1.0 / ti.cast(wsum, ti.f32)
-                    albedo = ti.cast(self.acc_c[px, py], ti.f32) * inv
-                    nsum = ti.cast(self.acc_n[px, py], ti.f32)
-                    dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
-                    view = (-dw).normalized()
-                    nn = view
-                    if nsum.norm_sqr() > 0.0:
-                        nn = nsum.normalized()
-                    obj = self._blinn_phong(nn, albedo, view)
-                colr = self._ground_or_background(px, py, has_obj, zf, obj)
-                if ti.static(self.ss == 1):  # the output pixel itself: no downsample pass
-                    self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
-                    idv = self.id_hi[px, py]
-                    self.ids[px, py] = -1 if idv == _NO_ID else idv
-                    self.depth_out[px, py] = zf
-                else:
-                    self.color_hi[px, py] = colr
+                            zb = ti.bit_cast(z, ti.i32)
+                            if inside and zb <= self.depth_off[px, py]:
+                                w = ti.exp(-self.params[1] * r2)
+                                dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
+                                albedo = self.sf_col[i]
+                                nf = ni
+                                if ni.dot(dw) > 0.0:  # seen from behind: the inside
+                                    albedo = self.sf_icol[i]
+                                    nf = -ni
+                                # plain load and store: this thread owns the pixel
+                                self.acc_w[px, py] = self.acc_w[px, py] + _round_fixed(w)
+                                self.acc_c[px, py] = self.acc_c[px, py] + _round_fixed(w * albedo)
+                                self.acc_n[px, py] = self.acc_n[px, py] + _round_fixed(w * nf)
+                for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                    self._unpack_depth_id(px, py)
+                    wsum = self.acc_w[px, py]
+                    has_obj = wsum > 0
+                    obj = ti.math.vec3(0.0)
+                    zf = ti.bit_cast(self.depth[px, py], ti.f32)
+                    if has_obj:
+                        inv = 1.0 / ti.cast(wsum, ti.f32)
+                        albedo = ti.cast(self.acc_c[px, py], ti.f32) * inv
+                        nsum = ti.cast(self.acc_n[px, py], ti.f32)
+                        dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
+                        view = (-dw).normalized()
+                        nn = view
+                        if nsum.norm_sqr() > 0.0:
+                            nn = nsum.normalized()
+                        obj = self._blinn_phong(nn, albedo, view)
+                    colr = self._ground_or_background(px, py, has_obj, zf, obj)
+                    if ti.static(self.ss == 1):  # the output pixel itself: no downsample pass
+                        self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
+                        idv = self.id_hi[px, py]
+                        self.ids[px, py] = -1 if idv == _NO_ID else idv
+                        self.depth_out[px, py] = zf
+                    else:
+                        self.color_hi[px, py] = colr
 
 
 # ----------------------------------------------------------------------------
