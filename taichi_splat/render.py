@@ -941,7 +941,6 @@ class PointRenderer(_RasterTarget):
         if n > 0:
             self._points_depth(fields[0], n)
         self._points_resolve(*fields)
-        self._downsample()
         return self
 
     def render_like_splats(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None):
@@ -989,7 +988,10 @@ class PointRenderer(_RasterTarget):
                         nn = -nn
                         albedo = icol[i]
                 obj = self._blinn_phong(nn, albedo, view)
-            self.color_hi[px, py] = self._ground_or_background(px, py, has_obj, zf, obj)
+            # points render at ss = 1: the output pixel itself, no downsample pass
+            self.image[px, py] = ti.math.clamp(self._ground_or_background(px, py, has_obj, zf, obj), 0.0, 1.0)
+            self.ids[px, py] = -1 if i == _NO_ID else i
+            self.depth_out[px, py] = zf
 
 
 # ----------------------------------------------------------------------------
