@@ -63,8 +63,9 @@ def _median_ms(fn, repeats: int) -> float:
 
 def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, repeats: int = 5, out=sys.stdout):
     """Time SplatRenderer vs PointRenderer on Fibonacci spheres of each size
-    (same camera, same image size, inputs already in Taichi fields). Prints a
-    table and returns a list of dicts."""
+    (same camera, same image size, inputs already in Taichi fields), and the
+    splat frame including its uint8 readback (``to_numpy``). Prints a table
+    and returns a list of dicts."""
     import taichi as ti
 
     from . import runtime
@@ -79,7 +80,7 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
     fields = [ti.Vector.field(3, ti.f32, shape=cap) for _ in range(6)]
     rows = []
     print(f"render benchmark, {width}x{height}, arch={runtime.current_arch()}, median of {repeats}", file=out)
-    print(f"{'splats':>9} {'splat ms':>10} {'point ms':>10} {'ratio':>7} {'splat holes':>12} {'point holes':>12}", file=out)
+    print(f"{'splats':>9} {'splat ms':>10} {'point ms':>10} {'ratio':>7} {'splat holes':>12} {'point holes':>12} {'+to_numpy ms':>13}", file=out)
     for n in sizes:
         c, u, v, nr = sphere_splats(n)
         col = np.tile(np.array([0.3, 0.55, 0.85], np.float32), (n, 1))
@@ -97,13 +98,18 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
             points.render(cam, fields[0], fields[3], fields[4], fields[5], n=n)
             ti.sync()
 
+        def frame_splats():  # what a sink or the pipeline pays: render plus the uint8 frame
+            splats.render(cam, *fields, n=n)
+            splats.to_numpy()
+
         ms_s = _median_ms(draw_splats, repeats)
         hs = hole_fraction(splats.mask(), sil)
+        ms_f = _median_ms(frame_splats, repeats)
         ms_p = _median_ms(draw_points, repeats)
         hp = hole_fraction(points.mask(), sil)
-        row = dict(n=n, splat_ms=ms_s, point_ms=ms_p, ratio=ms_s / ms_p, splat_holes=hs, point_holes=hp)
+        row = dict(n=n, splat_ms=ms_s, point_ms=ms_p, ratio=ms_s / ms_p, splat_holes=hs, point_holes=hp, splat_frame_ms=ms_f)
         rows.append(row)
-        print(f"{n:>9} {ms_s:>10.2f} {ms_p:>10.2f} {ms_s / ms_p:>7.2f} {hs:>12.5f} {hp:>12.5f}", file=out)
+        print(f"{n:>9} {ms_s:>10.2f} {ms_p:>10.2f} {ms_s / ms_p:>7.2f} {hs:>12.5f} {hp:>12.5f} {ms_f:>13.2f}", file=out)
     return rows
 
 
