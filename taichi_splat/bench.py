@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 HOLE_LIMIT = 1e-3
+IOU_LIMIT = 0.99  # silhouette agreement too: big disks that cover but overhang do not count as equal quality
 CLUSTERS_PER_AREA = 40.0
 ALL_MODES = ("rigid", "linear", "quadratic", "quadratic+plastic", "fracture")
 QUICK_MODES = ("rigid", "quadratic+plastic")
@@ -117,18 +118,22 @@ def _render_splats(sr, cam, s):
     return sr
 
 
-def _search(label, make, render_hole, start, limit, factor=1.6):
-    """Geometric search over the count until the hole fraction is below the limit."""
+def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
+    """Geometric search over the count until the image matches the mesh: hole
+    fraction inside the silhouette below HOLE_LIMIT and silhouette IoU above IOU_LIMIT."""
+    from .render import hole_fraction, iou
     n, tried = int(start), []
     while True:
         n = min(n, limit)
         data = make(n)
-        hole = render_hole(data)
+        mask = render_mask(data)
+        hole, agreement = hole_fraction(mask, silhouette), iou(mask, silhouette)
         count = int(len(data[0]) if isinstance(data, tuple) else len(data))
-        tried.append({"requested": n, "count": count, "holes": hole})
-        log(f"  {label}: N={tried[-1]['count']:>8d}  holes={hole:.5f}")
-        if hole < HOLE_LIMIT or n >= limit:
-            return data, tried, hole < HOLE_LIMIT
+        tried.append({"requested": n, "count": count, "holes": hole, "iou": agreement})
+        log(f"  {label}: N={tried[-1]['count']:>8d}  holes={hole:.5f}  IoU={agreement:.4f}")
+        ok = hole < HOLE_LIMIT and agreement >= IOU_LIMIT
+        if ok or n >= limit:
+            return data, tried, ok
         n = int(np.ceil(n * factor))
 
 
@@ -208,7 +213,7 @@ def run_compare(out: Path, quick: bool) -> dict:
               "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                           "cpu_count": os.cpu_count(), "python": platform.python_version(),
                           "arch": runtime.current_arch()},
-              "image": [W, H], "quick": quick, "hole_limit": HOLE_LIMIT, "modes": list(modes),
+              "image": [W, H], "quick": quick, "hole_limit": HOLE_LIMIT, "iou_limit": IOU_LIMIT, "modes": list(modes),
               "clusters_per_area": CLUSTERS_PER_AREA, "models": {}}
     pr = PointRenderer(W, H, point_limit, point_size=1)
     sr = SplatRenderer(W, H, splat_limit)
@@ -224,12 +229,12 @@ def run_compare(out: Path, quick: bool) -> dict:
         log(f"{name}: searching point count (PointRenderer, 1 px)")
         (ppos, pnrm), ptried, pok = _search(
             "points", lambda n: _sample_points(mesh, n),
-            lambda d: hole_fraction(_render_points(pr, cam, d[0], d[1]).mask(), sil), 20_000, point_limit)
+            lambda d: _render_points(pr, cam, d[0], d[1]).mask(), sil, 20_000, point_limit)
         img_points = pr.to_numpy()
         log(f"{name}: searching splat count (SplatRenderer)")
         splats, stried, sok = _search(
             "splats", lambda n: geometry.sample_splats(mesh, count=n),
-            lambda s: hole_fraction(_render_splats(sr, cam, s).mask(), sil), 200, splat_limit)
+            lambda s: _render_splats(sr, cam, s).mask(), sil, 200, splat_limit)
         img_splats = sr.to_numpy()
         ns, np_ = len(splats), len(ppos)
         # same-count comparison: points at the splat count
@@ -256,8 +261,10 @@ def run_compare(out: Path, quick: bool) -> dict:
                   "fps": {m: sims["points"][m]["fps"] / sims["splats"][m]["fps"] for m in modes}}
         result["models"][name] = {
             "area": area, "silhouette_px": int(sil.sum()), "k": int(k),
-            "splats": {"count": ns, "holes": stried[-1]["holes"], "hole_free": sok, "search": stried},
-            "points": {"count": np_, "holes": ptried[-1]["holes"], "hole_free": pok, "search": ptried},
+            "splats": {"count": ns, "holes": stried[-1]["holes"], "iou": stried[-1]["iou"], "hole_free": sok,
+                       "search": stried},
+            "points": {"count": np_, "holes": ptried[-1]["holes"], "iou": ptried[-1]["iou"], "hole_free": pok,
+                       "search": ptried},
             "points_at_splat_count": {"count": int(len(q_pos)), "holes": holes_same},
             "sim": sims, "ratios": ratios, "seconds": time.perf_counter() - t0}
         for prim in sims:  # the per-field dicts are big: keep them once per model/primitive
@@ -277,8 +284,8 @@ def compare_markdown(res: dict) -> str:
     lines = [f"# Splats vs points at equal visual quality", "",
              f"Date: {res['date']}  ",
              f"Machine: {m['platform']}, {m['processor']}, {m['cpu_count']} CPUs, Taichi arch={m['arch']}, Python {m['python']}  ",
-             f"Image {res['image'][0]}x{res['image'][1]}, hole-free means hole fraction < {res['hole_limit']} "
-             f"against the mesh silhouette; clusters {res['clusters_per_area']:g} per unit area (same K for both)"
+             f"Image {res['image'][0]}x{res['image'][1]}; equal quality means hole fraction < {res['hole_limit']} "
+             f"inside the mesh silhouette and silhouette IoU >= {res['iou_limit']}; clusters {res['clusters_per_area']:g} per unit area (same K for both)"
              + ("; **quick run**" if res["quick"] else ""), ""]
     head = ["model", "primitive", "count", "K", "bytes"] + [f"ms/step {x}" for x in modes] + ["render ms"] + [f"fps {x}" for x in modes]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -427,9 +434,14 @@ def run_scaling(out: Path, quick: bool) -> dict:
     for n in (QUICK_SCALING_SIZES if quick else SCALING_SIZES):
         splats = geometry.sample_splats(mesh, count=n)
         k = max(1, len(splats) // 50)
+        clustering = None
         for prim in ("splats", "points"):
-            body = Body.from_splats(splats, k, area=mesh.area, primitive=prim,
-                                    material=Material(mode="quadratic", plastic=True))
+            material = Material(mode="quadratic", plastic=True)
+            if clustering is None:
+                body = Body.from_splats(splats, k, area=mesh.area, primitive=prim, material=material)
+                clustering = body.clustering
+            else:  # the same clusters for the points: K-means once per size
+                body = Body(splats, clustering, material, primitive=prim, area=mesh.area)
             sim = Simulation([body], Environment(ground=-0.45), dt=1 / 240, substeps=1)
             sim.step(2)
             ti.sync()
