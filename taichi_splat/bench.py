@@ -27,7 +27,8 @@ from pathlib import Path
 import numpy as np
 
 HOLE_LIMIT = 1e-3
-IOU_LIMIT = 0.99  # silhouette agreement too: big disks that cover but overhang do not count as equal quality
+EXCESS_LIMIT = 5e-3  # and drawn pixels beyond a 1-pixel band around the silhouette, per silhouette pixel:
+# big disks that cover the surface but overhang its outline do not count as equal quality
 CLUSTERS_PER_AREA = 40.0
 ALL_MODES = ("rigid", "linear", "quadratic", "quadratic+plastic", "fracture")
 QUICK_MODES = ("rigid", "quadratic+plastic")
@@ -118,20 +119,38 @@ def _render_splats(sr, cam, s):
     return sr
 
 
+def dilate(mask: np.ndarray, pixels: int = 1) -> np.ndarray:
+    out = mask.copy()
+    for _ in range(pixels):
+        grown = out.copy()
+        grown[1:] |= out[:-1]
+        grown[:-1] |= out[1:]
+        grown[:, 1:] |= out[:, :-1]
+        grown[:, :-1] |= out[:, 1:]
+        out = grown
+    return out
+
+
+def excess_fraction(mask: np.ndarray, silhouette: np.ndarray) -> float:
+    """Drawn pixels more than one pixel outside the silhouette, per silhouette pixel."""
+    return float((mask & ~dilate(silhouette)).sum() / max(silhouette.sum(), 1))
+
+
 def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
     """Geometric search over the count until the image matches the mesh: hole
-    fraction inside the silhouette below HOLE_LIMIT and silhouette IoU above IOU_LIMIT."""
+    fraction inside the silhouette below HOLE_LIMIT and excess outside it (beyond
+    a 1-pixel band, so pixel snapping is no fault) below EXCESS_LIMIT."""
     from .render import hole_fraction, iou
     n, tried = int(start), []
     while True:
         n = min(n, limit)
         data = make(n)
         mask = render_mask(data)
-        hole, agreement = hole_fraction(mask, silhouette), iou(mask, silhouette)
+        hole, excess, agreement = hole_fraction(mask, silhouette), excess_fraction(mask, silhouette), iou(mask, silhouette)
         count = int(len(data[0]) if isinstance(data, tuple) else len(data))
-        tried.append({"requested": n, "count": count, "holes": hole, "iou": agreement})
-        log(f"  {label}: N={tried[-1]['count']:>8d}  holes={hole:.5f}  IoU={agreement:.4f}")
-        ok = hole < HOLE_LIMIT and agreement >= IOU_LIMIT
+        tried.append({"requested": n, "count": count, "holes": hole, "excess": excess, "iou": agreement})
+        log(f"  {label}: N={tried[-1]['count']:>8d}  holes={hole:.5f}  excess={excess:.5f}  IoU={agreement:.4f}")
+        ok = hole < HOLE_LIMIT and excess < EXCESS_LIMIT
         if ok or n >= limit:
             return data, tried, ok
         n = int(np.ceil(n * factor))
@@ -213,7 +232,7 @@ def run_compare(out: Path, quick: bool) -> dict:
               "machine": {"platform": platform.platform(), "processor": platform.processor() or platform.machine(),
                           "cpu_count": os.cpu_count(), "python": platform.python_version(),
                           "arch": runtime.current_arch()},
-              "image": [W, H], "quick": quick, "hole_limit": HOLE_LIMIT, "iou_limit": IOU_LIMIT, "modes": list(modes),
+              "image": [W, H], "quick": quick, "hole_limit": HOLE_LIMIT, "excess_limit": EXCESS_LIMIT, "modes": list(modes),
               "clusters_per_area": CLUSTERS_PER_AREA, "models": {}}
     pr = PointRenderer(W, H, point_limit, point_size=1)
     sr = SplatRenderer(W, H, splat_limit)
@@ -285,7 +304,7 @@ def compare_markdown(res: dict) -> str:
              f"Date: {res['date']}  ",
              f"Machine: {m['platform']}, {m['processor']}, {m['cpu_count']} CPUs, Taichi arch={m['arch']}, Python {m['python']}  ",
              f"Image {res['image'][0]}x{res['image'][1]}; equal quality means hole fraction < {res['hole_limit']} "
-             f"inside the mesh silhouette and silhouette IoU >= {res['iou_limit']}; clusters {res['clusters_per_area']:g} per unit area (same K for both)"
+             f"inside the mesh silhouette and drawn pixels beyond a 1-pixel band outside it < {res['excess_limit']}; clusters {res['clusters_per_area']:g} per unit area (same K for both)"
              + ("; **quick run**" if res["quick"] else ""), ""]
     head = ["model", "primitive", "count", "K", "bytes"] + [f"ms/step {x}" for x in modes] + ["render ms"] + [f"fps {x}" for x in modes]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
