@@ -12,9 +12,8 @@ ms and fps, with the points/splats ratios.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
-import importlib
-import importlib.util
 import io
 import json
 import os
@@ -378,56 +377,36 @@ def _write_compare(out: Path, res: dict, images) -> None:
 
 
 # ---------------------------------------------------------------------------- others
-def run_geometry(out: Path, quick: bool):
-    from . import bench_geometry
-    argv = ["--splats", "5000", "--points", "10000", "--k", "50", "--repeats", "1"] if quick else []
+def _run_captured(out: Path, name: str, fn, *args, **kwargs):
+    """Run a benchmark that prints its table; echo it to stderr and save NAME.txt and NAME.json."""
     buf = io.StringIO()
-    old = sys.stdout
-    sys.stdout = buf
-    try:
-        res = bench_geometry.main(argv)
-    finally:
-        sys.stdout = old
+    with contextlib.redirect_stdout(buf):
+        result = fn(*args, **kwargs)
     text = buf.getvalue()
     sys.stderr.write(text)
     out.mkdir(parents=True, exist_ok=True)
-    (out / "geometry.txt").write_text(text)
-    (out / "geometry.json").write_text(json.dumps(res, indent=1, default=str))
+    (out / f"{name}.txt").write_text(text)
+    (out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
     return text
+
+
+def run_geometry(out: Path, quick: bool):
+    from . import bench_geometry
+    argv = ["--splats", "5000", "--points", "10000", "--k", "50", "--repeats", "1"] if quick else []
+    return _run_captured(out, "geometry", bench_geometry.main, argv)
 
 
 def run_render(out: Path, quick: bool):
     from . import bench_render
-    buf = io.StringIO()
     kw = dict(sizes=(5_000, 20_000), width=320, height=240, repeats=3) if quick else {}
-    rows = bench_render.run(out=buf, **kw)
-    text = buf.getvalue()
-    sys.stderr.write(text)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "render.txt").write_text(text)
-    (out / "render.json").write_text(json.dumps(rows, indent=1, default=str))
-    return text
+    # sys.stdout is looked up at call time, inside the capture
+    return _run_captured(out, "render", lambda: bench_render.run(out=sys.stdout, **kw))
 
 
 def run_solver(out: Path, quick: bool):
-    if importlib.util.find_spec("taichi_splat.bench_solver") is None:
-        note = "solver benchmark skipped: taichi_splat/bench_solver.py does not exist yet"
-        log(note)
-        return note
-    mod = importlib.import_module("taichi_splat.bench_solver")
-    buf = io.StringIO()
-    old = sys.stdout
-    sys.stdout = buf
-    try:
-        # bench_solver takes --sizes/--repeats/--steps (no --out/--quick)
-        res = mod.main(["--sizes", "5000,20000", "--repeats", "2", "--steps", "10"] if quick else [])
-    finally:
-        sys.stdout = old
-    text = buf.getvalue()
-    sys.stderr.write(text)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "solver.txt").write_text(text)
-    return text if text else json.dumps(res, default=str)
+    from . import bench_solver
+    argv = ["--sizes", "5000,20000", "--repeats", "2", "--steps", "10"] if quick else []
+    return _run_captured(out, "solver", bench_solver.main, argv)
 
 
 SCALING_SIZES = (10_000, 30_000, 100_000, 300_000, 1_000_000)
