@@ -13,7 +13,6 @@ import argparse
 import statistics
 import time
 
-import numpy as np
 
 
 def _median_time(fn, repeats: int):

@@ -28,7 +28,7 @@ arrays with row 0 the top of the image.
 
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np

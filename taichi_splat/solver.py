@@ -462,7 +462,7 @@ class Simulation:
         """Rebuild memberships after fracture or a cut (point, unit normal); handle
         splats left in no cluster."""
         mem_splat, mem_cluster = self.state.active_memberships()
-        n, k = self.model.n, self.model.k
+        n = self.model.n
         orphan = np.bincount(mem_splat, minlength=n) == 0
         if orphan.any():
             mem_splat, mem_cluster = self._place_orphans(np.flatnonzero(orphan), mem_splat, mem_cluster, cut)

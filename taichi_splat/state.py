@@ -148,9 +148,3 @@ class State:
     def splat_pieces(self) -> np.ndarray:
         """Piece label of every splat (splats of one connected cluster group share it)."""
         return self.host_splat_piece
-
-
-def pieces_of(mem_splat: np.ndarray, mem_cluster: np.ndarray, n: int, k: int) -> int:
-    graph = coo_matrix((np.ones(len(mem_splat)), (mem_splat, n + mem_cluster)), shape=(n + k, n + k))
-    _, labels = connected_components(graph, directed=False)
-    return len(np.unique(labels[mem_splat]))
