@@ -77,6 +77,7 @@ def test_huge_requests_refused_before_allocating():
 
 
 # ------------------------------------------------------------------ fuzzed meshes
+@pytest.mark.filterwarnings("ignore")  # open soups warn "not watertight"; that is expected here
 @settings(max_examples=15, deadline=None)
 @given(st.integers(0, 30), st.integers(0, 20), st.booleans(), st.integers(0, 2**16))
 def test_fuzzed_meshes_sample_or_refuse(n_vertices, n_faces, with_nan, seed):
@@ -87,37 +88,24 @@ def test_fuzzed_meshes_sample_or_refuse(n_vertices, n_faces, with_nan, seed):
     f = rng.integers(0, max(n_vertices, 1), size=(n_faces, 3)) if n_vertices else np.zeros((0, 3), int)
     mesh = trimesh.Trimesh(v, f, process=False)
     try:
-        with pytest.warns() if False else _quiet():
-            geometry.validate_mesh(mesh, "soup.obj")
-            splats = geometry.sample_splats(mesh, count=64, label="soup.obj")
+        geometry.validate_mesh(mesh, "soup.obj")
+        splats = geometry.sample_splats(mesh, count=64, label="soup.obj")
     except InputError as exc:
         assert "soup.obj" in str(exc)
         return
     assert np.isfinite(splats.positions).all() and (splats.radii > 0).all()
 
 
-class _quiet:
-    def __enter__(self):
-        import warnings
-        self._ctx = warnings.catch_warnings()
-        self._ctx.__enter__()
-        warnings.simplefilter("ignore")
-
-    def __exit__(self, *exc):
-        return self._ctx.__exit__(*exc)
-
-
+@pytest.mark.filterwarnings("ignore")
 def test_one_triangle_and_self_intersecting_soup():
     tri = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [0, 1, 0]], [[0, 1, 2]], process=False)
-    with _quiet():
-        splats = geometry.sample_splats(tri, count=50, label="tri.obj")
+    splats = geometry.sample_splats(tri, count=50, label="tri.obj")
     assert len(splats) >= 20 and geometry.coverage_fraction(splats, tri) >= 0.99
     a = trimesh.creation.box(extents=(1, 1, 1))
     b = trimesh.creation.box(extents=(1, 1, 1))
     b.apply_translation((0.4, 0.3, 0.2))
     soup = trimesh.util.concatenate([a, b])  # two interpenetrating boxes, not a manifold
-    with _quiet():
-        splats = geometry.sample_splats(soup, count=2000, label="soup.obj")
+    splats = geometry.sample_splats(soup, count=2000, label="soup.obj")
     assert splats.coverage >= 0.999
 
 
