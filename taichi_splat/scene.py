@@ -332,12 +332,8 @@ def build_bodies(config: dict):
         if k > len(splats):
             raise InputError(f"{config['source']}: objects[{i}].clusters = {k} exceeds the splat count {len(splats)}")
         mat = obj["material"]
-        material = Material(mode=mat["mode"], alpha=mat["alpha"], beta=mat["beta"], damping=mat["damping"],
-                            density=mat["density"], plastic=mat["plastic"], yield_=mat["yield"],
-                            creep=mat["creep"], max_plastic=mat["max_plastic"], fracture=mat["fracture"],
-                            moments=mat["moments"], thickness=mat["thickness"],
-                            centred_quadratic=mat["centred_quadratic"], volume_preserve=mat["volume_preserve"],
-                            friction=mat["friction"], restitution=mat["restitution"])
+        # Scene keys are Material's fields ('yield' is a Python keyword there: yield_).
+        material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
         rng = np.random.default_rng(seed + 7919 * i)
         clustering_cache = None
         for copy in range(obj["repeat"]):
