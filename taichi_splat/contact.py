@@ -88,6 +88,7 @@ class Environment:
         self.box_centre = ti.Vector.field(3, ti.f32, MAX_OBSTACLES)
         self.box_half = ti.Vector.field(3, ti.f32, MAX_OBSTACLES)
         self.n_planes, self.n_spheres, self.n_boxes = len(self.planes), len(self.spheres), len(self.boxes)
+        self.counts = ti.field(ti.i32, 4)  # planes, spheres, boxes, probes: read by contact_splat
         # Kinematic probes: position, velocity (set per substep), radius.
         self.probe_pos = ti.Vector.field(3, ti.f32, MAX_PROBES)
         self.probe_vel = ti.Vector.field(3, ti.f32, MAX_PROBES)
@@ -120,6 +121,7 @@ class Environment:
             bc[i], bh[i] = b.centre, b.half_extents
         self.box_centre.from_numpy(bc)
         self.box_half.from_numpy(bh)
+        self.counts.from_numpy(np.array([self.n_planes, self.n_spheres, self.n_boxes, len(self.probes)], np.int32))
 
     def attach(self, model, state):
         """Bind to a model/state (called by Simulation) and allocate per-splat tool data."""
@@ -175,6 +177,7 @@ class Environment:
         self.handle[None] = ti.Vector(np.asarray(centre, np.float32))
         self.handle_vel[None] = ti.Vector([0.0, 0.0, 0.0])
         self._handle_target = np.asarray(centre, np.float32)
+        self._handle_np = np.asarray(centre, np.float32)  # host copy: no read-back per substep
         self.grab_count[None] = 0
         self._attach_grab(float(radius), int(obj))
         self._grab_active = True
@@ -204,18 +207,22 @@ class Environment:
                 self.grab_count[None] += 1
 
     # ------------------------------------------------------------------ per substep
-    def resolve(self, h: float, remaining: int = 1):
-        """Contact after a substep; `remaining` substeps (this one included) are left
-        in the frame: the grab handle covers 1/remaining of the way to its target,
-        so a frame's move is spread evenly over its substeps."""
+    def move_handle(self, h: float, remaining: int = 1):
+        """Before a substep: the grab handle covers 1/remaining of the way to its
+        target (`remaining` substeps, this one included, are left in the frame), so
+        a frame's move is spread evenly over its substeps."""
         if self._grab_active:
-            old = self.handle[None].to_numpy()
+            old = self._handle_np
             step = (self._handle_target - old) / (1 if self._snap_handle else max(int(remaining), 1))
+            self._handle_np = (old + step).astype(np.float32)
             self.handle_vel[None] = ti.Vector((step / h).astype(np.float32))
-            self.handle[None] = ti.Vector((old + step).astype(np.float32))
-        self.resolve_splats(h, self.n_planes, self.n_spheres, self.n_boxes, self.n_probes)
+            self.handle[None] = ti.Vector(self._handle_np)
+
+    def resolve_pieces(self, h: float):
+        """After a substep: fractured pieces push apart through their cluster proxies."""
         if self.piece_collisions and self.state.n_pieces > 1:
-            self.push_apart_pieces()
+            spread = runtime.parallel_spread(self.model.k)
+            self.push_apart_pieces(spread)
             self.apply_piece_push(h)
 
     @ti.func
@@ -232,72 +239,73 @@ class Environment:
             rel = vt * keep - restitution * vn * n
         return rel + vel_surface
 
-    @ti.kernel
-    def resolve_splats(self, h: ti.f32, n_planes: ti.i32, n_spheres: ti.i32, n_boxes: ti.i32, n_probes: ti.i32):
-        for i in range(self.model.n):
-            o = self.model.object_id[i]
-            e, mu = self.model.obj_restitution[o], self.model.obj_friction[o]
-            x, v = self.state.position[i], self.state.velocity[i]
-            zero = ti.Vector([0.0, 0.0, 0.0])
-            for p in range(n_planes):
-                d = (x - self.plane_point[p]).dot(self.plane_normal[p])
-                if d < 0:
-                    x -= d * self.plane_normal[p]
-                    v = self._bounce(v, self.plane_normal[p], zero, e, mu)
-            for k in range(n_spheres):
-                c = ti.Vector([self.sphere_data[k][0], self.sphere_data[k][1], self.sphere_data[k][2]])
-                r = self.sphere_data[k][3]
-                off = x - c
-                dist = off.norm()
-                if dist < r:
-                    nrm = off / ti.max(dist, 1.0e-12) if dist > 1.0e-12 else ti.Vector([0.0, 1.0, 0.0])
-                    x = c + nrm * r
-                    v = self._bounce(v, nrm, zero, e, mu)
-            for b in range(n_boxes):
-                local = x - self.box_centre[b]
-                half = self.box_half[b]
-                inside = ti.abs(local[0]) < half[0] and ti.abs(local[1]) < half[1] and ti.abs(local[2]) < half[2]
-                if inside:
-                    # Leave through the nearest face.
-                    axis = 0
-                    depth = half[0] - ti.abs(local[0])
-                    for a in ti.static(range(1, 3)):
-                        da = half[a] - ti.abs(local[a])
-                        if da < depth:
-                            depth, axis = da, a
-                    nrm = ti.Vector([0.0, 0.0, 0.0])
-                    nrm[axis] = 1.0 if local[axis] >= 0 else -1.0
-                    x += depth * nrm
-                    v = self._bounce(v, nrm, zero, e, mu)
-            for k in range(n_probes):
-                off = x - self.probe_pos[k]
-                r = self.probe_radius[k]
-                dist = off.norm()
-                if dist < r:
-                    nrm = off / ti.max(dist, 1.0e-12) if dist > 1.0e-12 else ti.Vector([0.0, 1.0, 0.0])
-                    x = self.probe_pos[k] + nrm * r
-                    v = self._bounce(v, nrm, self.probe_vel[k], 0.0, mu)
-            if self.state.pinned[i]:
-                x = self.state.pin_target[i]
-                v = zero
-            if self.grabbed[i]:
-                target = self.handle[None] + self.grab_offset[i]
-                x = target
-                v = self.handle_vel[None]
-            if self.dropped[i]:
-                v = zero
-            self.state.position[i], self.state.velocity[i] = x, v
+    @ti.func
+    def contact_splat(self, i, o, x, v):
+        """Position and velocity of splat i (object o) after contact with obstacles
+        and probes, pins, grabbing; called by the solver's per-splat pass."""
+        e, mu = self.model.obj_restitution[o], self.model.obj_friction[o]
+        zero = ti.Vector([0.0, 0.0, 0.0])
+        n_planes, n_spheres, n_boxes, n_probes = self.counts[0], self.counts[1], self.counts[2], self.counts[3]
+        for p in range(n_planes):
+            d = (x - self.plane_point[p]).dot(self.plane_normal[p])
+            if d < 0:
+                x -= d * self.plane_normal[p]
+                v = self._bounce(v, self.plane_normal[p], zero, e, mu)
+        for k in range(n_spheres):
+            c = ti.Vector([self.sphere_data[k][0], self.sphere_data[k][1], self.sphere_data[k][2]])
+            r = self.sphere_data[k][3]
+            off = x - c
+            dist = off.norm()
+            if dist < r:
+                nrm = off / ti.max(dist, 1.0e-12) if dist > 1.0e-12 else ti.Vector([0.0, 1.0, 0.0])
+                x = c + nrm * r
+                v = self._bounce(v, nrm, zero, e, mu)
+        for b in range(n_boxes):
+            local = x - self.box_centre[b]
+            half = self.box_half[b]
+            inside = ti.abs(local[0]) < half[0] and ti.abs(local[1]) < half[1] and ti.abs(local[2]) < half[2]
+            if inside:
+                # Leave through the nearest face.
+                axis = 0
+                depth = half[0] - ti.abs(local[0])
+                for a in ti.static(range(1, 3)):
+                    da = half[a] - ti.abs(local[a])
+                    if da < depth:
+                        depth, axis = da, a
+                nrm = ti.Vector([0.0, 0.0, 0.0])
+                nrm[axis] = 1.0 if local[axis] >= 0 else -1.0
+                x += depth * nrm
+                v = self._bounce(v, nrm, zero, e, mu)
+        for k in range(n_probes):
+            off = x - self.probe_pos[k]
+            r = self.probe_radius[k]
+            dist = off.norm()
+            if dist < r:
+                nrm = off / ti.max(dist, 1.0e-12) if dist > 1.0e-12 else ti.Vector([0.0, 1.0, 0.0])
+                x = self.probe_pos[k] + nrm * r
+                v = self._bounce(v, nrm, self.probe_vel[k], 0.0, mu)
+        if self.state.pinned[i]:
+            x = self.state.pin_target[i]
+            v = zero
+        if self.grabbed[i]:
+            target = self.handle[None] + self.grab_offset[i]
+            x = target
+            v = self.handle_vel[None]
+        if self.dropped[i]:
+            v = zero
+        return x, v
 
     @ti.kernel
-    def push_apart_pieces(self):
+    def push_apart_pieces(self, spread: ti.i32):
         """Cluster-sphere proxies of different pieces that overlap push apart (Jones et al.
         2016). A pair pushes only when closer than both the proxy reach and its rest
         distance, so neighbours separated by a cut or a crack do not spring apart.
         Each cluster gathers its own push (no atomics: deterministic)."""
         k = self.model.k
-        for a in range(k):
+        for t in range(k * spread):  # spread: see runtime.parallel_spread
+            a = t // spread
             push = ti.Vector([0.0, 0.0, 0.0])
-            if self.state.cluster_offset[a + 1] > self.state.cluster_offset[a]:
+            if t % spread == 0 and self.state.cluster_offset[a + 1] > self.state.cluster_offset[a]:
                 for b in range(k):
                     if self.state.piece[a] != self.state.piece[b] and \
                             self.state.cluster_offset[b + 1] > self.state.cluster_offset[b]:
@@ -307,7 +315,8 @@ class Environment:
                                        (self.state.rest_cm[a] - self.state.rest_cm[b]).norm())
                         if dist < reach and dist > 1.0e-9:
                             push += 0.5 * (reach - dist) * d / dist
-            self.state.cluster_push[a] = push
+            if t % spread == 0:
+                self.state.cluster_push[a] = push
 
     @ti.kernel
     def apply_piece_push(self, h: ti.f32):

@@ -148,8 +148,10 @@ def cluster_rest_data(rest_pos, mass, moment, mem_splat, mem_cluster, k, *, mome
     np.add.at(mom, mem_cluster, weight[:, None, None] * moment[mem_splat])
     aqq9[:, :3, :3] += mom * moments_on[:, None, None]
     aqq3 = aqq9[:, :3, :3]
+    lift = np.concatenate([q, quad], axis=1)
+    lift_sum = np.stack([np.bincount(mem_cluster, wm * lift[:, d], k) for d in range(9)], 1)
     proxy = np.sqrt(np.bincount(mem_cluster, wm * np.einsum("md,md->m", q, q), k) / safe)
-    return {"weight": weight, "mass": cmass, "cm": cm, "quad_mean": mu, "q": q,
+    return {"weight": weight, "mass": cmass, "cm": cm, "quad_mean": mu, "q": q, "lift_sum": lift_sum,
             "aqq_inv": stable_inverse(aqq3), "aqq9_inv": stable_inverse(aqq9, rel_tol=1e-4), "proxy_radius": proxy}
 
 

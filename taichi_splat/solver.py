@@ -5,7 +5,10 @@ Per substep, all objects at once:
      rotation (warm-started Mueller 2016 extraction), goal matrix, plastic flow;
   2. `integrate_splats` one thread per splat: averaged goal over its clusters,
      fracture test, velocity/position update, splat frame (ellipse axes, normal);
-  3. contact (contact.py): obstacles, probes, pins, grabbers, piece proxies.
+     contact (contact.py: obstacles, probes, pins, grabbers) in the same pass;
+  3. collisions between fractured pieces (cluster-sphere proxies).
+Every parallel loop costs a thread-pool hand-off (~0.1 ms on a 2-core VM), so
+a substep has two, and more only once an object has broken.
 Topology changes (fracture, cuts) set a flag; the host then rebuilds the
 memberships and their rest data before the next substep.
 """
@@ -19,9 +22,7 @@ from .model import MODES, Body, Model
 from .state import State
 
 vec6 = ti.types.vector(6, ti.f32)
-vec9 = ti.types.vector(9, ti.f32)
 mat3 = ti.types.matrix(3, 3, ti.f32)
-mat6x3 = ti.types.matrix(6, 3, ti.f32)
 mat9 = ti.types.matrix(9, 9, ti.f32)
 
 ROTATION_ITERATIONS = 6        # per cluster per substep, warm-started
@@ -77,17 +78,15 @@ def quadratic_terms(q):
 
 
 @ti.func
-def quadratic_jacobian(q):
-    """d quadratic_terms / dq (6x3)."""
-    return mat6x3([[2 * q[0], 0, 0], [0, 2 * q[1], 0], [0, 0, 2 * q[2]],
-                   [q[1], q[0], 0], [0, q[2], q[1]], [q[2], 0, q[0]]])
-
-
-@ti.func
-def lifted(q, mean):
-    """q~ = [q, quadratic terms of q minus their cluster mean]."""
-    quad = quadratic_terms(q) - mean
-    return vec9([q[0], q[1], q[2], quad[0], quad[1], quad[2], quad[3], quad[4], quad[5]])
+def quadratic_part_jacobian(goal, q):
+    """d/dq of goal[:, 3:] @ quadratic_terms(q): its 6x3 Jacobian has 9 non-zeros,
+    so three columns of three terms each."""
+    out = mat3(0.0)
+    for r in ti.static(range(3)):
+        out[r, 0] = 2 * q[0] * goal[r, 3] + q[1] * goal[r, 6] + q[2] * goal[r, 8]
+        out[r, 1] = 2 * q[1] * goal[r, 4] + q[0] * goal[r, 6] + q[2] * goal[r, 7]
+        out[r, 2] = 2 * q[2] * goal[r, 5] + q[1] * goal[r, 7] + q[0] * goal[r, 8]
+    return out
 
 
 @ti.func
@@ -146,97 +145,110 @@ class Solver:
         self.mem_goal = ti.Vector.field(3, ti.f32, model.membership_capacity)
 
     @ti.kernel
-    def match_clusters(self, h: ti.f32, iterations: ti.i32):
-        """Shape matching of every cluster (one thread per cluster).
+    def match_clusters(self, h: ti.f32, iterations: ti.i32, spread: ti.i32):
+        """Shape matching of every cluster (one thread per cluster; `spread`: see
+        runtime.parallel_spread)."""
+        for t in range(self.model.k * spread):
+            if t % spread == 0:
+                self.match_cluster(t // spread, h, iterations)
 
-        With plastic state S_p the rest offsets are q = S_p q0. Since then
+    @ti.func
+    def match_cluster(self, c, h, iterations):
+        """With plastic state S_p the rest offsets are q = S_p q0. Since then
         A_pq = A_pq0 S_p^T and A_qq^-1 = S_p^-T A_qq0^-1 S_p^-1 (also for the
         quadratic basis, whose lift of S_p q0 is a linear map of the lift of q0),
         A = A0 S_p^-1 and A q = A0 q0: the sums run over the unchanging rest
         offsets q0, and S_p enters only through the rigid part R q = R S_p q0.
         The goal matrix stored acts on the rest lift q~0.
+
+        One pass: with y = x - ref (ref: last centre, so y is small) and d the
+        new centre minus ref, sum w m (x - cm) q~^T = sum w m y q~^T - d (sum w m q~)^T,
+        and sum w m q~ is rest data. The centring of the quadratic terms drops out
+        of A_pq, since sum w m (x - cm) = 0.
         """
-        for c in range(self.model.k):
-            o = self.model.cluster_object[c]
-            start, end = self.state.cluster_offset[c], self.state.cluster_offset[c + 1]
-            ref = self.state.cm[c]  # sums relative to last centre: less float32 cancellation
-            msum = 0.0
-            xsum = ti.Vector([0.0, 0.0, 0.0])
-            for j in range(start, end):
-                if self.state.mem_active[j]:
-                    i = self.state.mem_splat[j]
-                    wm = self.state.mem_weight[j] * self.model.mass[i]
-                    msum += wm
-                    xsum += wm * (self.state.position[i] - ref)
-            if msum > 0:
-                cm = ref + xsum / msum
-                quadratic = self.model.obj_mode[o] == 2
-                apq9 = ti.Matrix.zero(ti.f32, 3, 9)
-                moment = mat3(0.0)
-                for j in range(start, end):
-                    if self.state.mem_active[j]:
-                        i = self.state.mem_splat[j]
-                        w = self.state.mem_weight[j]
-                        q0 = self.state.mem_rest[j]
-                        p = (w * self.model.mass[i]) * (self.state.position[i] - cm)
-                        if quadratic:
-                            apq9 += p.outer_product(lifted(q0, self.state.quad_mean[c]))
+        o = self.model.cluster_object[c]
+        start, end = self.state.cluster_offset[c], self.state.cluster_offset[c + 1]
+        ref = self.state.cm[c]
+        quadratic = self.model.obj_mode[o] == 2
+        moments = self.model.obj_moments[o]
+        msum = 0.0
+        ysum = ti.Vector([0.0, 0.0, 0.0])
+        apq9 = ti.Matrix.zero(ti.f32, 3, 9)
+        moment = mat3(0.0)
+        for j in range(start, end):
+            i = self.state.mem_splat[j]
+            wm = self.state.mem_mass_weight[j]
+            q0 = self.state.mem_rest[j]
+            y = wm * (self.state.position[i] - ref)
+            msum += wm
+            ysum += y
+            for r in ti.static(range(3)):
+                for k in ti.static(range(3)):
+                    apq9[r, k] += y[r] * q0[k]
+            if quadratic:
+                quad = quadratic_terms(q0)
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(6)):
+                        apq9[r, 3 + k] += y[r] * quad[k]
+            if moments:
+                moment += self.state.mem_weight[j] * self.state.splat_moment[i]
+        if msum > 0:
+            d = ysum / msum
+            apq9 -= d.outer_product(self.state.rest_lift_sum[c])
+            for r in ti.static(range(3)):
+                for k in ti.static(range(3)):
+                    apq9[r, k] += moment[r, k]
+            apq0 = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)])
+            sp = self.state.plastic[c]
+            qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations)
+            rot = quat_to_matrix(qr)
+            rot_sp = rot @ sp
+            a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
+            det = a_lin.determinant()
+            scale = 1.0
+            if self.model.obj_volume[o] and det > 1.0e-12:
+                scale = volume_scale(det)
+            a_lin *= scale
+            mode = self.model.obj_mode[o]
+            beta = self.model.obj_beta[o]
+            goal = ti.Matrix.zero(ti.f32, 3, 9)
+            offset = d
+            for r in ti.static(range(3)):
+                for k in ti.static(range(3)):
+                    goal[r, k] = rot_sp[r, k]
+            if mode == 1:
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(3)):
+                        goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot_sp[r, k]
+            elif mode == 2:
+                a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
+                # The quadratic fit's linear block is ill-determined on thin
+                # clusters; its volume correction uses the linear fit's det.
+                mean = self.state.quad_mean[c]
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(9)):
+                        if ti.static(k < 3):
+                            goal[r, k] = beta * scale * a9[r, k] + (1 - beta) * rot_sp[r, k]
                         else:
-                            for r in ti.static(range(3)):
-                                for k in ti.static(range(3)):
-                                    apq9[r, k] += p[r] * q0[k]
-                        if self.model.obj_moments[o]:
-                            moment += w * quat_to_matrix(self.state.rotation[i]) @ self.model.moment[i]
-                for r in ti.static(range(3)):
-                    for k in ti.static(range(3)):
-                        apq9[r, k] += moment[r, k]
-                apq0 = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)])
-                sp = self.state.plastic[c]
-                qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations)
-                rot = quat_to_matrix(qr)
-                rot_sp = rot @ sp
-                a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
-                det = a_lin.determinant()
-                if self.model.obj_volume[o] and det > 1.0e-12:
-                    a_lin *= volume_scale(det)
-                mode = self.model.obj_mode[o]
-                beta = self.model.obj_beta[o]
-                goal = ti.Matrix.zero(ti.f32, 3, 9)
-                for r in ti.static(range(3)):
-                    for k in ti.static(range(3)):
-                        goal[r, k] = rot_sp[r, k]
-                if mode == 1:
-                    for r in ti.static(range(3)):
-                        for k in ti.static(range(3)):
-                            goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot_sp[r, k]
-                elif mode == 2:
-                    a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
-                    # The quadratic fit's linear block is ill-determined on thin
-                    # clusters; its volume correction uses the linear fit's det.
-                    scale = 1.0
-                    if self.model.obj_volume[o] and det > 1.0e-12:
-                        scale = volume_scale(det)
-                    for r in ti.static(range(3)):
-                        for k in ti.static(range(9)):
-                            if ti.static(k < 3):
-                                goal[r, k] = beta * scale * a9[r, k] + (1 - beta) * rot_sp[r, k]
-                            else:
-                                goal[r, k] = beta * a9[r, k]
-                if self.model.obj_plastic[o]:
-                    self.state.plastic[c] = plastic_flow(rot.transpose() @ a_lin @ safe_inverse3(sp), sp, h,
-                                                         self.model.obj_yield[o], self.model.obj_creep[o],
-                                                         self.model.obj_max_plastic[o])
-                self.state.cm[c] = cm
-                self.state.cm_ref[c] = ref
-                self.state.cm_delta[c] = xsum / msum
-                self.state.cluster_rotation[c] = qr
-                self.state.goal_matrix[c] = goal
+                            goal[r, k] = beta * a9[r, k]
+                            offset[r] -= goal[r, k] * mean[k - 3]  # centring, folded into the offset
+            if self.model.obj_plastic[o]:
+                self.state.plastic[c] = plastic_flow(rot.transpose() @ a_lin @ safe_inverse3(sp), sp, h,
+                                                     self.model.obj_yield[o], self.model.obj_creep[o],
+                                                     self.model.obj_max_plastic[o])
+            self.state.cm[c] = ref + d
+            self.state.cm_ref[c] = ref
+            self.state.goal_offset[c] = offset
+            self.state.cluster_rotation[c] = qr
+            self.state.goal_matrix[c] = goal
 
     @ti.kernel
-    def integrate_splats(self, h: ti.f32, gravity: ti.types.vector(3, ti.f32), fracture_on: ti.i32,
+    def integrate_splats(self, h: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, fracture_on: ti.i32,
                          frames: ti.i32):
-        """Averaged goal of every splat, fracture test, integration; with `frames`,
-        also the splat frame (ellipse axes, normal, rotation)."""
+        """One pass over the splats: averaged goal, fracture test, integration,
+        contact (contact.py), and the splat frame: its rotation (for the disk term
+        of the next matching), with `frames` also the ellipse axes and normal."""
+        gravity = ti.Vector([gx, gy, gz])
         for i in range(self.model.n):
             o = self.model.object_id[i]
             x = self.state.position[i]
@@ -244,33 +256,32 @@ class Solver:
             fsum = mat3(0.0)
             wsum = 0.0
             points = self.model.obj_points[o]
-            # The splat rotation (moment term of match_clusters) is kept current every
+            # The splat rotation (disk term of match_cluster) is kept current every
             # substep; the ellipse axes and normal are drawn once per frame (`frames`).
             with_frame = not points and (frames or self.model.obj_moments[o])
             tear = fracture_on and self.model.obj_fracture[o] > 0
             quadratic = self.model.obj_mode[o] == 2
             start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
             for jj in range(start, end):
-                j = self.state.splat_mem[jj]
-                if self.state.mem_active[j]:
-                    c = self.state.mem_cluster[j]
-                    w = self.state.mem_weight[j]
-                    q0 = self.state.mem_rest[j]
-                    goal_m = self.state.goal_matrix[c]
-                    jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
-                    # g - x = G q0 + (cm_ref - x) + cm_delta: no rounded |cm| enters the sum
-                    d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.cm_delta[c]
-                    if quadratic:
-                        quad_part = ti.Matrix([[goal_m[r, 3 + k] for k in range(6)] for r in range(3)])
-                        d += quad_part @ (quadratic_terms(q0) - self.state.quad_mean[c])
-                        if with_frame:
-                            jac += quad_part @ quadratic_jacobian(q0)
-                    if tear:
-                        self.mem_goal[j] = x + d
-                    gsum += w * d
-                    wsum += w
+                c = self.state.smem_cluster[jj]
+                w = self.state.smem_weight[jj]
+                q0 = self.state.smem_rest[jj]
+                goal_m = self.state.goal_matrix[c]
+                jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
+                d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
+                if quadratic:
+                    quad = quadratic_terms(q0)
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(6)):
+                            d[r] += goal_m[r, 3 + k] * quad[k]
                     if with_frame:
-                        fsum += w * jac
+                        jac += quadratic_part_jacobian(goal_m, q0)
+                if tear:
+                    self.mem_goal[self.state.splat_mem[jj]] = x + d
+                gsum += w * d
+                wsum += w
+                if with_frame:
+                    fsum += w * jac
             disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
             if wsum > 0:
                 disp = gsum / wsum
@@ -278,8 +289,9 @@ class Solver:
                 self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
             v = self.state.velocity[i] + self.model.obj_alpha[o] * disp / h + h * gravity
             v *= ti.max(0.0, 1.0 - self.model.obj_damping[o] * h)
+            x, v = self.env.contact_splat(i, o, x + h * v, v)
             self.state.velocity[i] = v
-            self.state.position[i] = x + h * v
+            self.state.position[i] = x
             if with_frame and wsum > 0:
                 self.update_splat_frame(i, fsum / wsum, frames)
 
@@ -288,6 +300,7 @@ class Solver:
         """Frame rotation = rotation of F; with `axes`, ellipse axes F t r and normal F^-T n0 (METHOD.md 5)."""
         qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS)
         self.state.rotation[i] = qr
+        self.state.splat_moment[i] = quat_to_matrix(qr) @ self.model.moment[i]
         if axes:
             self.update_splat_axes(i, f, qr)
 
@@ -379,6 +392,7 @@ class Simulation:
         self.steps = 0
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
         self._converge = True  # next substep iterates the rotations to convergence
+        self._cluster_spread = runtime.parallel_spread(self.model.k)
 
     # ------------------------------------------------------------------ stepping
     @property
@@ -388,7 +402,7 @@ class Simulation:
     @gravity.setter
     def gravity(self, value) -> None:
         self._gravity_np = np.asarray(value, np.float32).reshape(3)
-        self._gravity = ti.Vector(self._gravity_np)  # built once, not per substep
+        self._gravity = tuple(float(g) for g in self._gravity_np)  # scalars: vector kernel args are slow
 
     @property
     def num_splats(self) -> int:
@@ -421,11 +435,14 @@ class Simulation:
             cut = self._pending_cuts.pop(0)
             self.cut_plane(cut.point, cut.normal, cut.radius)
         self.env.update_tools(self.time, h)
-        self.solver.match_clusters(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS)
+        self.env.move_handle(h, remaining)
+        self.solver.match_clusters(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS,
+                                   self._cluster_spread)
         self._converge = False
         fracture = self.fracture_enabled and self._fracturing
-        self.solver.integrate_splats(h, self._gravity, int(fracture), int(frames))
-        self.env.resolve(h, remaining)
+        gx, gy, gz = self._gravity
+        self.solver.integrate_splats(h, gx, gy, gz, int(fracture), int(frames))
+        self.env.resolve_pieces(h)
         self.time += h
         if fracture and self.state.topology_dirty[None]:  # reading the flag syncs: only when it can be set
             self.refresh_topology()

@@ -23,6 +23,7 @@ class State:
         self.position = ti.Vector.field(3, ti.f32, n)
         self.velocity = ti.Vector.field(3, ti.f32, n)
         self.rotation = ti.Vector.field(4, ti.f32, n)      # quaternion (w, x, y, z) of the splat frame
+        self.splat_moment = ti.Matrix.field(3, 3, ti.f32, n)  # R_i times the rest moment: the disk term of A_pq
         self.axis_u = ti.Vector.field(3, ti.f32, n)        # semi-axes of the (elliptical) splat, world
         self.axis_v = ti.Vector.field(3, ti.f32, n)
         self.normal = ti.Vector.field(3, ti.f32, n)
@@ -35,23 +36,32 @@ class State:
         self.mem_weight = ti.field(ti.f32, cap)
         self.mem_active = ti.field(ti.i32, cap)
         self.mem_rest = ti.Vector.field(3, ti.f32, cap)     # q0 = x0_i - x0_cm, exact float64 difference
+        self.mem_mass_weight = ti.field(ti.f32, cap)        # weight * splat mass
         self.cluster_offset = ti.field(ti.i32, k + 1)
+        # The same memberships in splat order (splat_mem: their cluster-order index),
+        # so the per-splat pass reads them contiguously.
         self.splat_mem_offset = ti.field(ti.i32, n + 1)
         self.splat_mem = ti.field(ti.i32, cap)
+        self.smem_cluster = ti.field(ti.i32, cap)
+        self.smem_weight = ti.field(ti.f32, cap)
+        self.smem_rest = ti.Vector.field(3, ti.f32, cap)
         # Clusters: rest data (depends on memberships) and current shape.
         self.rest_cm = ti.Vector.field(3, ti.f32, k)
         self.aqq_inv = ti.Matrix.field(3, 3, ti.f32, k)
         self.aqq9_inv = ti.Matrix.field(9, 9, ti.f32, k)
         self.quad_mean = ti.Vector.field(6, ti.f32, k)
+        self.rest_lift_sum = ti.Vector.field(9, ti.f32, k)  # sum of w m [q0, quadratic terms of q0]
         self.proxy_radius = ti.field(ti.f32, k)
         self.piece = ti.field(ti.i32, k)
         self.cm = ti.Vector.field(3, ti.f32, k)
-        self.cm_ref = ti.Vector.field(3, ti.f32, k)        # cm = cm_ref + cm_delta: goals use the
-        self.cm_delta = ti.Vector.field(3, ti.f32, k)      # small delta (momentum-exact in float32)
+        # Goal of a membership: x + (cm_ref - x) + goal_offset + G [q0, quad(q0)]. The small
+        # terms are summed apart from cm_ref (no rounded |cm| enters: momentum-exact in float32);
+        # goal_offset = cm - cm_ref minus the quadratic part of the centring.
+        self.cm_ref = ti.Vector.field(3, ti.f32, k)
+        self.goal_offset = ti.Vector.field(3, ti.f32, k)
         self.cluster_rotation = ti.Vector.field(4, ti.f32, k)
         self.plastic = ti.Matrix.field(3, 3, ti.f32, k)    # S_p
         self.goal_matrix = ti.Matrix.field(3, 9, ti.f32, k)
-        self.quad_mean_now = ti.Vector.field(6, ti.f32, k)  # mean of the plastic rest's quadratic terms
         self.cluster_push = ti.Vector.field(3, ti.f32, k)  # proxy-collision displacement
         self.topology_dirty = ti.field(ti.i32, ())
         self.n_pieces = 1
@@ -67,6 +77,7 @@ class State:
         self.position.from_numpy(f32(m.host_rest_position))
         self.velocity.from_numpy(f32(m.host_velocity))
         self.rotation.from_numpy(np.tile(np.array([1, 0, 0, 0], np.float32), (m.n, 1)))
+        self.splat_moment.from_numpy(f32(m.host_moment))
         self.axis_u.from_numpy(f32(m.host_tangent_u * m.host_radius[:, None]))
         self.axis_v.from_numpy(f32(m.host_tangent_v * m.host_radius[:, None]))
         self.normal.from_numpy(f32(m.host_normal))
@@ -81,7 +92,7 @@ class State:
         self.upload_memberships(self.host_mem_splat, self.host_mem_cluster)
         self.cm.from_numpy(self.rest_cm.to_numpy())
         self.cm_ref.from_numpy(self.rest_cm.to_numpy())
-        self.cm_delta.fill(0)
+        self.goal_offset.fill(0)
 
     def upload_memberships(self, mem_splat: np.ndarray, mem_cluster: np.ndarray) -> None:
         """Sort memberships by cluster, build both CSR indexes, recompute rest data."""
@@ -96,15 +107,20 @@ class State:
         self.mem_cluster.from_numpy(pad(mem_cluster, np.int32))
         self.mem_weight.from_numpy(pad(rest["weight"], np.float32))
         self.mem_rest.from_numpy(np.concatenate([rest["q"], np.zeros((cap - count, 3))]).astype(np.float32))
+        self.mem_mass_weight.from_numpy(pad(rest["weight"] * m.host_mass[mem_splat], np.float32))
         self.mem_active.from_numpy(pad(np.ones(count, np.int32), np.int32))
         self.cluster_offset.from_numpy(np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))]).astype(np.int32))
         by_splat = np.argsort(mem_splat, kind="stable")
         self.splat_mem.from_numpy(pad(by_splat, np.int32))
+        self.smem_cluster.from_numpy(pad(mem_cluster[by_splat], np.int32))
+        self.smem_weight.from_numpy(pad(rest["weight"][by_splat], np.float32))
+        self.smem_rest.from_numpy(np.concatenate([rest["q"][by_splat], np.zeros((cap - count, 3))]).astype(np.float32))
         self.splat_mem_offset.from_numpy(np.concatenate([[0], np.cumsum(np.bincount(mem_splat, minlength=m.n))]).astype(np.int32))
         self.rest_cm.from_numpy(rest["cm"].astype(np.float32))
         self.aqq_inv.from_numpy(rest["aqq_inv"].astype(np.float32))
         self.aqq9_inv.from_numpy(rest["aqq9_inv"].astype(np.float32))
         self.quad_mean.from_numpy(rest["quad_mean"].astype(np.float32))
+        self.rest_lift_sum.from_numpy(rest["lift_sum"].astype(np.float32))
         self.proxy_radius.from_numpy(rest["proxy_radius"].astype(np.float32))
         self.host_mem_splat, self.host_mem_cluster = mem_splat, mem_cluster
         self.cluster_mass = rest["mass"]
