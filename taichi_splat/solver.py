@@ -27,7 +27,7 @@ mat9 = ti.types.matrix(9, 9, ti.f32)
 
 ROTATION_ITERATIONS = 6        # per cluster per substep, warm-started
 CONVERGE_ITERATIONS = 40       # first substep after a reset or a state/topology change
-SPLAT_ROTATION_ITERATIONS = 2  # per splat per substep, warm-started
+SPLAT_ROTATION_ITERATIONS = 1  # per splat per substep, warm-started: F changes little per substep
 MAX_VOLUME_SCALE = 1.5      # bound on the volume-preserving rescale of A
 
 
