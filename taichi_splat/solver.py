@@ -270,12 +270,17 @@ class Solver:
                 jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
                 d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
                 if quadratic:
-                    quad = quadratic_terms(q0)
-                    for r in ti.static(range(3)):
-                        for k in ti.static(range(6)):
-                            d[r] += goal_m[r, 3 + k] * quad[k]
                     if with_frame:
-                        jac += quadratic_part_jacobian(goal_m, q0)
+                        # The quadratic terms are homogeneous of degree 2, so their
+                        # value is half their Jacobian times q0 (Euler).
+                        quad_jac = quadratic_part_jacobian(goal_m, q0)
+                        d += 0.5 * (quad_jac @ q0)
+                        jac += quad_jac
+                    else:
+                        quad = quadratic_terms(q0)
+                        for r in ti.static(range(3)):
+                            for k in ti.static(range(6)):
+                                d[r] += goal_m[r, 3 + k] * quad[k]
                 if tear:
                     self.mem_goal[self.state.splat_mem[jj]] = x + d
                 gsum += w * d
