@@ -1,14 +1,14 @@
 """Solver stage: one step maps the state to the next (METHOD.md sections 4 to 6).
 
-Per substep, all objects at once:
-  1. `match_clusters`  one thread per cluster: centre of mass, A_pq (+ disk moments),
+Per substep, all objects at once, in one kernel (`Solver.substep`):
+  1. `match_cluster`   one thread per cluster: centre of mass, A_pq (+ disk moments),
      rotation (warm-started Mueller 2016 extraction), goal matrix, plastic flow;
-  2. `integrate_splats` one thread per splat: averaged goal over its clusters,
-     fracture test, velocity/position update, splat frame (ellipse axes, normal);
-     contact (contact.py: obstacles, probes, pins, grabbers) in the same pass;
-  3. collisions between fractured pieces (cluster-sphere proxies).
-Every parallel loop costs a thread-pool hand-off (~0.1 ms on a 2-core VM), so
-a substep has two, and more only once an object has broken.
+  2. `integrate_splat` one thread per splat: averaged goal over its clusters,
+     fracture test, velocity/position update, contact (contact.py: obstacles,
+     probes, pins, grabbers), splat frame (rotation; ellipse axes and normal);
+then, once an object has broken, collisions between its pieces (cluster-sphere
+proxies). On the CPU every parallel loop costs a thread-pool hand-off (about
+0.1 ms on a 2-core VM), hence two loops per substep and contact in the second.
 Topology changes (fracture, cuts) set a flag; the host then rebuilds the
 memberships and their rest data before the next substep.
 """
@@ -145,12 +145,17 @@ class Solver:
         self.mem_goal = ti.Vector.field(3, ti.f32, model.membership_capacity)
 
     @ti.kernel
-    def match_clusters(self, h: ti.f32, iterations: ti.i32, spread: ti.i32):
-        """Shape matching of every cluster (one thread per cluster; `spread`: see
-        runtime.parallel_spread)."""
+    def substep(self, h: ti.f32, iterations: ti.i32, spread: ti.i32, gx: ti.f32, gy: ti.f32, gz: ti.f32,
+                fracture_on: ti.i32, frames: ti.i32):
+        """One substep in two parallel loops (one kernel launch): shape matching of
+        every cluster (one thread per cluster; `spread`: see runtime.parallel_spread),
+        then one pass over the splats."""
         for t in range(self.model.k * spread):
             if t % spread == 0:
                 self.match_cluster(t // spread, h, iterations)
+        gravity = ti.Vector([gx, gy, gz])
+        for i in range(self.model.n):
+            self.integrate_splat(i, h, gravity, fracture_on, frames)
 
     @ti.func
     def match_cluster(self, c, h, iterations):
@@ -242,63 +247,60 @@ class Solver:
             self.state.cluster_rotation[c] = qr
             self.state.goal_matrix[c] = goal
 
-    @ti.kernel
-    def integrate_splats(self, h: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, fracture_on: ti.i32,
-                         frames: ti.i32):
-        """One pass over the splats: averaged goal, fracture test, integration,
-        contact (contact.py), and the splat frame: its rotation (for the disk term
-        of the next matching), with `frames` also the ellipse axes and normal."""
-        gravity = ti.Vector([gx, gy, gz])
-        for i in range(self.model.n):
-            o = self.model.object_id[i]
-            x = self.state.position[i]
-            gsum = ti.Vector([0.0, 0.0, 0.0])
-            fsum = mat3(0.0)
-            wsum = 0.0
-            points = self.model.obj_points[o]
-            # The splat rotation (disk term of match_cluster) is kept current every
-            # substep; the ellipse axes and normal are drawn once per frame (`frames`).
-            with_frame = not points and (frames or self.model.obj_moments[o])
-            tear = fracture_on and self.model.obj_fracture[o] > 0
-            quadratic = self.model.obj_mode[o] == 2
-            start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
-            for jj in range(start, end):
-                c = self.state.smem_cluster[jj]
-                w = self.state.smem_weight[jj]
-                q0 = self.state.smem_rest[jj]
-                goal_m = self.state.goal_matrix[c]
-                jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
-                d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
-                if quadratic:
-                    if with_frame:
-                        # The quadratic terms are homogeneous of degree 2, so their
-                        # value is half their Jacobian times q0 (Euler).
-                        quad_jac = quadratic_part_jacobian(goal_m, q0)
-                        d += 0.5 * (quad_jac @ q0)
-                        jac += quad_jac
-                    else:
-                        quad = quadratic_terms(q0)
-                        for r in ti.static(range(3)):
-                            for k in ti.static(range(6)):
-                                d[r] += goal_m[r, 3 + k] * quad[k]
-                if tear:
-                    self.mem_goal[self.state.splat_mem[jj]] = x + d
-                gsum += w * d
-                wsum += w
+    @ti.func
+    def integrate_splat(self, i, h, gravity, fracture_on, frames):
+        """Splat i: averaged goal, fracture test, integration, contact (contact.py),
+        and its frame: the rotation (for the disk term of the next matching), with
+        `frames` also the ellipse axes and normal."""
+        o = self.model.object_id[i]
+        x = self.state.position[i]
+        gsum = ti.Vector([0.0, 0.0, 0.0])
+        fsum = mat3(0.0)
+        wsum = 0.0
+        points = self.model.obj_points[o]
+        # The splat rotation (disk term of match_cluster) is kept current every
+        # substep; the ellipse axes and normal are drawn once per frame (`frames`).
+        with_frame = not points and (frames or self.model.obj_moments[o])
+        tear = fracture_on and self.model.obj_fracture[o] > 0
+        quadratic = self.model.obj_mode[o] == 2
+        start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
+        for jj in range(start, end):
+            c = self.state.smem_cluster[jj]
+            w = self.state.smem_weight[jj]
+            q0 = self.state.smem_rest[jj]
+            goal_m = self.state.goal_matrix[c]
+            jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
+            d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
+            if quadratic:
                 if with_frame:
-                    fsum += w * jac
-            disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
-            if wsum > 0:
-                disp = gsum / wsum
+                    # The quadratic terms are homogeneous of degree 2, so their
+                    # value is half their Jacobian times q0 (Euler).
+                    quad_jac = quadratic_part_jacobian(goal_m, q0)
+                    d += 0.5 * (quad_jac @ q0)
+                    jac += quad_jac
+                else:
+                    quad = quadratic_terms(q0)
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(6)):
+                            d[r] += goal_m[r, 3 + k] * quad[k]
             if tear:
-                self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
-            v = self.state.velocity[i] + self.model.obj_alpha[o] * disp / h + h * gravity
-            v *= ti.max(0.0, 1.0 - self.model.obj_damping[o] * h)
-            x, v = self.env.contact_splat(i, o, x + h * v, v)
-            self.state.velocity[i] = v
-            self.state.position[i] = x
-            if with_frame and wsum > 0:
-                self.update_splat_frame(i, fsum / wsum, frames)
+                self.mem_goal[self.state.splat_mem[jj]] = x + d
+            gsum += w * d
+            wsum += w
+            if with_frame:
+                fsum += w * jac
+        disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
+        if wsum > 0:
+            disp = gsum / wsum
+        if tear:
+            self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
+        v = self.state.velocity[i] + self.model.obj_alpha[o] * disp / h + h * gravity
+        v *= ti.max(0.0, 1.0 - self.model.obj_damping[o] * h)
+        x, v = self.env.contact_splat(i, o, x + h * v, v)
+        self.state.velocity[i] = v
+        self.state.position[i] = x
+        if with_frame and wsum > 0:
+            self.update_splat_frame(i, fsum / wsum, frames)
 
     @ti.func
     def update_splat_frame(self, i, f, axes):
@@ -441,12 +443,10 @@ class Simulation:
             self.cut_plane(cut.point, cut.normal, cut.radius)
         self.env.update_tools(self.time, h)
         self.env.move_handle(h, remaining)
-        self.solver.match_clusters(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS,
-                                   self._cluster_spread)
-        self._converge = False
         fracture = self.fracture_enabled and self._fracturing
-        gx, gy, gz = self._gravity
-        self.solver.integrate_splats(h, gx, gy, gz, int(fracture), int(frames))
+        self.solver.substep(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS, self._cluster_spread,
+                            *self._gravity, int(fracture), int(frames))
+        self._converge = False
         self.env.resolve_pieces(h)
         self.time += h
         if fracture and self.state.topology_dirty[None]:  # reading the flag syncs: only when it can be set
