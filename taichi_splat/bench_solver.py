@@ -9,6 +9,11 @@ sphere on the ground under gravity; K = N / 50 clusters (overlap 2). Figures are
 medians over the repeats. "steps/s" runs substeps=1 (every step also updates the
 splat frames); "frames/s" runs frames of FRAME_SUBSTEPS substeps of the same h
 (frames updated on the last substep only), "sub/s" is FRAME_SUBSTEPS * frames/s.
+
+The NumPy reference is the classical point method (no disk moments, no splat
+frames), so "x numpy" compares the splat step with a smaller computation; "point
+st/s" times the Taichi solver on the same clusters as point primitives, which is
+the reference's own computation ("x numpy same step").
 """
 import argparse
 import time
@@ -34,24 +39,37 @@ def _median_time(fn, repeats):
     return float(np.median(times))
 
 
+def _use_material(sim, mode, plastic):
+    """Same compiled kernels for every case: the material is data (per-object fields)."""
+    sim.model.obj_mode[0] = MODES[mode]
+    sim.model.obj_plastic[0] = int(plastic)
+    sim.reset()
+    sim.step(5)
+    sim.dt, sim.substeps = H, 1
+
+
+def _step_time(sim, steps, repeats):
+    return _median_time(lambda: (sim.step(steps), sim.state.position.to_numpy()[:1]), repeats) / steps
+
+
 def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
     mesh, _ = geometry.load_mesh("sphere", size=0.5)
     splats = geometry.sample_splats(mesh, count=n)
     n = len(splats)
     k = max(1, n // splats_per_cluster)
-    body = Body.from_splats(splats, k, area=mesh.area, material=Material(mode="quadratic", plastic=True))
+    material = Material(mode="quadratic", plastic=True)
+    body = Body.from_splats(splats, k, area=mesh.area, material=material)
     sim = Simulation([body], Environment(ground=-0.45), dt=H, substeps=1)
+    points_body = Body(splats, body.clustering, material=material, primitive="points", area=mesh.area)
+    points_sim = Simulation([points_body], Environment(ground=-0.45), dt=H, substeps=1)
     m = sim.model
     mem = reference.Memberships(m.host_rest_position, m.host_mass, m.host_mem_splat, m.host_mem_cluster, m.k)
     rows = []
     for mode, plastic in CASES:
-        # Same compiled kernels: the material is data (per-object fields).
-        m.obj_mode[0] = MODES[mode]
-        m.obj_plastic[0] = int(plastic)
-        sim.reset()
-        sim.step(5)
-        sim.dt, sim.substeps = H, 1
-        ti_time = _median_time(lambda: (sim.step(steps), sim.state.position.to_numpy()[:1]), repeats) / steps
+        _use_material(sim, mode, plastic)
+        ti_time = _step_time(sim, steps, repeats)
+        _use_material(points_sim, mode, plastic)
+        points_time = _step_time(points_sim, steps, repeats)
         sim.dt, sim.substeps = FRAME_SUBSTEPS * H, FRAME_SUBSTEPS
         frames = max(1, steps // FRAME_SUBSTEPS)
         frame_time = _median_time(lambda: (sim.step(frames), sim.state.position.to_numpy()[:1]), repeats) / frames
@@ -65,7 +83,9 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
         rows.append({"n": n, "k": m.k, "memberships": m.m, "mode": mode + ("+plastic" if plastic else ""),
                      "steps_per_s": 1.0 / ti_time, "us_per_membership": 1e6 * ti_time / m.m,
                      "frames_per_s": 1.0 / frame_time, "substeps_per_s_in_frames": FRAME_SUBSTEPS / frame_time,
-                     "numpy_steps_per_s": 1.0 / np_time, "speedup": np_time / ti_time})
+                     "points_steps_per_s": 1.0 / points_time,
+                     "numpy_steps_per_s": 1.0 / np_time, "speedup": np_time / ti_time,
+                     "speedup_same_step": np_time / points_time})
     return rows
 
 
@@ -80,13 +100,14 @@ def main(argv=None):
     print(f"arch={runtime.current_arch()}  (one step = one substep; one frame = {FRAME_SUBSTEPS} substeps; "
           f"medians of {args.repeats} repeats)")
     print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'frames/s':>9} {'sub/s':>8} "
-          f"{'numpy st/s':>10} {'x numpy':>8}")
+          f"{'numpy st/s':>10} {'x numpy':>8} {'point st/s':>10} {'x numpy same step':>17}")
     for n in [int(s) for s in args.sizes.split(",")]:
         steps = max(10, int(args.steps * 20000 / max(n, 20000)))
         for r in bench_size(n, args.repeats, steps):
             print(f"{r['n']:>7} {r['k']:>5} {r['memberships']:>7} {r['mode']:<18} {r['steps_per_s']:>9.1f} "
                   f"{r['us_per_membership']:>8.4f} {r['frames_per_s']:>9.1f} {r['substeps_per_s_in_frames']:>8.1f} "
-                  f"{r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f}", flush=True)
+                  f"{r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f} {r['points_steps_per_s']:>10.1f} "
+                  f"{r['speedup_same_step']:>17.1f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -47,3 +47,18 @@ def test_compare_quick(tmp_path):
     assert "field_bytes" in d["sim"]["splats"][res["modes"][0]]
     md = (tmp_path / "compare.md").read_text()
     assert "points/splats" in md and "Machine:" in md
+
+
+def test_solver_benchmark_rows():
+    """The solver benchmark times the splat step, the same clusters as points (the
+    NumPy reference's own computation) and the NumPy step, for every case."""
+    from taichi_splat import bench_solver
+    rows = bench_solver.bench_size(1500, repeats=1, steps=3, numpy_repeats=1)
+    assert [r["mode"] for r in rows] == ["rigid", "quadratic", "quadratic+plastic"]
+    for r in rows:
+        assert r["n"] > 1000 and r["k"] == r["n"] // 50 and r["memberships"] > r["n"]
+        for key in ("steps_per_s", "points_steps_per_s", "numpy_steps_per_s", "frames_per_s",
+                    "speedup", "speedup_same_step", "us_per_membership"):
+            assert np.isfinite(r[key]) and r[key] > 0, key
+        assert np.isclose(r["speedup"], r["steps_per_s"] / r["numpy_steps_per_s"])
+        assert np.isclose(r["speedup_same_step"], r["points_steps_per_s"] / r["numpy_steps_per_s"])
