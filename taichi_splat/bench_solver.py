@@ -3,6 +3,7 @@ solver against the vectorised NumPy float64 reference (taichi_splat/reference.py
 of the same step, in one process.
 
     python -m taichi_splat.bench_solver [--sizes 10000,50000,200000] [--repeats 5]
+    python -m taichi_splat.bench_solver --interactive 50000   # simulate + render frames/s
 
 One step here is one substep (match clusters, integrate splats, contact) of a
 sphere on the ground under gravity; K = N / 50 clusters (overlap 2). Figures are
@@ -89,14 +90,57 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
     return rows
 
 
+INTERACTIVE_CASES = [("rigid", False), ("linear", False), ("quadratic", True)]
+
+
+def interactive_fps(n=50000, substeps=(1, 4), frames=30, repeats=5, width=640, height=480):
+    """Frames per second of what a live view pays per frame: `substeps` substeps of
+    the step, the splat render at width x height and the uint8 frame read back."""
+    from .render import Camera, SplatRenderer
+    mesh, _ = geometry.load_mesh("sphere", size=0.5)
+    splats = geometry.sample_splats(mesh, count=n)
+    body = Body.from_splats(splats, max(1, len(splats) // 50), area=mesh.area,
+                            material=Material(mode="quadratic", plastic=True))
+    sim = Simulation([body], Environment(ground=-0.45), dt=1 / 60, substeps=1)
+    renderer = SplatRenderer(width, height, sim.num_splats)
+    cam = Camera.framing(*mesh.bounds, aspect=width / height)
+    fields = sim.render_fields()
+
+    def frame():
+        sim.step(1)
+        renderer.render(cam, *fields[:6], n=fields[6])
+        renderer.to_numpy()
+
+    rows = []
+    for mode, plastic in INTERACTIVE_CASES:
+        for sub in substeps:
+            sim.model.obj_mode[0] = MODES[mode]
+            sim.model.obj_plastic[0] = int(plastic)
+            sim.reset()
+            sim.substeps = sub
+            frame()
+            t = _median_time(lambda: [frame() for _ in range(frames)], repeats) / frames
+            rows.append({"n": sim.num_splats, "mode": mode + ("+plastic" if plastic else ""), "substeps": sub,
+                         "ms_per_frame": 1e3 * t, "fps": 1.0 / t})
+    return rows
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="10000,20000,50000,200000")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--arch", default=None)
+    ap.add_argument("--interactive", type=int, metavar="N", default=0,
+                    help="instead: frames/s of step + render + frame read-back with N splats")
     args = ap.parse_args(argv)
     runtime.init(args.arch)
+    if args.interactive:
+        print(f"arch={runtime.current_arch()}  simulate + render 640x480 + read back, medians of {args.repeats}")
+        print(f"{'N':>7} {'mode':<18} {'substeps':>8} {'ms/frame':>9} {'fps':>6}")
+        for r in interactive_fps(args.interactive, repeats=args.repeats):
+            print(f"{r['n']:>7} {r['mode']:<18} {r['substeps']:>8} {r['ms_per_frame']:>9.1f} {r['fps']:>6.1f}", flush=True)
+        return
     print(f"arch={runtime.current_arch()}  (one step = one substep; one frame = {FRAME_SUBSTEPS} substeps; "
           f"medians of {args.repeats} repeats)")
     print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'frames/s':>9} {'sub/s':>8} "

@@ -62,3 +62,12 @@ def test_solver_benchmark_rows():
             assert np.isfinite(r[key]) and r[key] > 0, key
         assert np.isclose(r["speedup"], r["steps_per_s"] / r["numpy_steps_per_s"])
         assert np.isclose(r["speedup_same_step"], r["points_steps_per_s"] / r["numpy_steps_per_s"])
+
+
+def test_interactive_fps_rows():
+    from taichi_splat import bench_solver
+    rows = bench_solver.interactive_fps(1500, substeps=(1, 2), frames=2, repeats=1, width=64, height=48)
+    assert [(r["mode"], r["substeps"]) for r in rows] == [(m, s) for m in ("rigid", "linear", "quadratic+plastic")
+                                                         for s in (1, 2)]
+    assert all(r["n"] > 1000 and np.isfinite(r["fps"]) and r["fps"] > 0 and
+               np.isclose(r["fps"] * r["ms_per_frame"], 1e3) for r in rows)
