@@ -56,11 +56,21 @@ class Grabber:
 
 @dataclasses.dataclass
 class Cut:
-    """Cut along a plane (or a disk of `radius` on it, 0 = infinite) at `time`."""
+    """A cut at `time`: along a plane through `point` (or a disk of `radius` on it,
+    0 = the whole plane); or, with `blade_end` and `sweep`, by a blade whose edge
+    runs from `point` to `blade_end` and moves by `sweep` over `duration` seconds
+    (0: at once), cutting the surface the edge sweeps as it goes."""
     time: float
     point: tuple
-    normal: tuple
+    normal: tuple | None = None
     radius: float = 0.0
+    blade_end: tuple | None = None
+    sweep: tuple | None = None
+    duration: float = 0.0
+
+    @property
+    def is_blade(self) -> bool:
+        return self.blade_end is not None
 
 
 @ti.data_oriented

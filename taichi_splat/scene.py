@@ -136,10 +136,13 @@ GRABBER = {"point": Key("vec3", required=True, help="grab centre at start"),
            "start": Key("float", 0.0, "grab time", 0.0, 1e6),
            "end": Key("float", 1e9, "release time", 0.0, 1e9),
            "keyframes": Key("keyframes", required=True, help="[[t, x, y, z], ...] handle positions")}
-CUT = {"time": Key("float", 0.0, "when the cut happens, seconds", 0.0, 1e6),
-       "point": Key("vec3", required=True, help="a point on the cut plane"),
-       "normal": Key("vec3", required=True, help="plane normal"),
-       "radius": Key("float", 0.0, "blade radius around point; 0 = the whole plane", 0.0, 1e6)}
+CUT = {"time": Key("float", 0.0, "when the cut happens (a blade: starts), seconds", 0.0, 1e6),
+       "point": Key("vec3", required=True, help="a point on the cut plane; for a blade, one end of its edge"),
+       "normal": Key("vec3", None, "plane normal (a plane or disk cut)"),
+       "radius": Key("float", 0.0, "disk radius around point; 0 = the whole plane", 0.0, 1e6),
+       "blade_end": Key("vec3", None, "other end of a blade's edge (a blade cut, with sweep)"),
+       "sweep": Key("vec3", None, "how far the blade's edge moves; it cuts the surface it sweeps"),
+       "duration": Key("float", 0.0, "seconds the blade's sweep takes; 0 = at once", 0.0, 1e6)}
 TOOLS = {"probes": Key("tables", [], "kinematic sphere probes", schema=PROBE),
          "grabbers": Key("tables", [], "scripted grabbers", schema=GRABBER),
          "cuts": Key("tables", [], "timed cuts", schema=CUT)}
@@ -274,6 +277,18 @@ def parse_scene(data: dict, src: str = "<scene>", base_dir: Path | None = None) 
         pin = obj["pin"]
         if (pin["box_min"] is None) != (pin["box_max"] is None):
             raise InputError(f"{src}: {where}.pin needs both box_min and box_max")
+    for i, cut in enumerate(scene["tools"]["cuts"]):
+        blade = cut["blade_end"] is not None or cut["sweep"] is not None
+        if blade == (cut["normal"] is not None) or (blade and (cut["blade_end"] is None or cut["sweep"] is None)):
+            raise InputError(f"{src}: tools.cuts[{i}] needs either 'normal' (a plane cut) or both 'blade_end' and "
+                             f"'sweep' (a blade cut), not both")
+        if blade:
+            edge = np.subtract(cut["blade_end"], cut["point"])
+            if np.linalg.norm(np.cross(edge, cut["sweep"])) <= 1e-12 * max(np.linalg.norm(edge) * np.linalg.norm(cut["sweep"]), 1e-300):
+                raise InputError(f"{src}: tools.cuts[{i}]: blade_end - point = {tuple(edge.tolist())} and sweep = "
+                                 f"{cut['sweep']} must be non-zero and not parallel")
+        elif not np.linalg.norm(cut["normal"]) > 0:
+            raise InputError(f"{src}: tools.cuts[{i}].normal = {cut['normal']} must be non-zero")
     total = sum(o["count"] * o["repeat"] for o in scene["objects"] if o["spacing"] is None)
     if total > MAX_TOTAL_SPLATS:
         raise InputError(f"{src}: the objects ask for {total} splats in all, above the limit of {MAX_TOTAL_SPLATS}")
@@ -386,7 +401,8 @@ def build_environment(config: dict):
         boxes=[Box(b["centre"], b["half_extents"]) for b in env["boxes"]],
         probes=[Probe(p["radius"], p["keyframes"]) for p in tools["probes"]],
         grabbers=[Grabber(g["point"], g["radius"], g["start"], g["end"], g["keyframes"]) for g in tools["grabbers"]],
-        cuts=[Cut(c["time"], c["point"], c["normal"], c["radius"]) for c in tools["cuts"]],
+        cuts=[Cut(c["time"], c["point"], c["normal"], c["radius"], c["blade_end"], c["sweep"], c["duration"])
+              for c in tools["cuts"]],
         piece_collisions=env["piece_collisions"])
 
 

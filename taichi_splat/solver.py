@@ -352,10 +352,15 @@ class Solver:
 
     @ti.kernel
     def cut_memberships(self, point: ti.types.vector(3, ti.f32), normal: ti.types.vector(3, ti.f32),
-                        radius: ti.f32) -> ti.i32:
+                        radius: ti.f32, edge: ti.types.vector(3, ti.f32), sweep: ti.types.vector(3, ti.f32),
+                        blade: ti.i32) -> ti.i32:
         """Remove memberships whose splat and cluster centre lie on opposite sides
-        of the plane; with radius > 0, only where the crossing is within radius of point."""
+        of the plane; with radius > 0, only where the crossing is within radius of
+        point; with `blade`, only where it lies in the parallelogram point + s edge
+        + u sweep (0 <= s, u <= 1) that a blade edge sweeps (normal: edge x sweep)."""
         removed = 0
+        ee, es, ss = edge.dot(edge), edge.dot(sweep), sweep.dot(sweep)
+        gram = ee * ss - es * es
         for j in range(self.model.membership_capacity):
             if j < self.state.cluster_offset[self.model.k] and self.state.mem_active[j]:
                 x = self.state.position[self.state.mem_splat[j]]
@@ -365,7 +370,13 @@ class Solver:
                 if dx * dc < 0:
                     t = dx / (dx - dc)
                     crossing = x + t * (c - x)
-                    if radius <= 0 or (crossing - point).norm() <= radius:
+                    inside = radius <= 0 or (crossing - point).norm() <= radius
+                    if blade:
+                        rel = crossing - point
+                        s_ = (ss * rel.dot(edge) - es * rel.dot(sweep)) / gram
+                        u_ = (ee * rel.dot(sweep) - es * rel.dot(edge)) / gram
+                        inside = 0.0 <= s_ <= 1.0 and 0.0 <= u_ <= 1.0
+                    if inside:
                         self.state.mem_active[j] = 0
                         removed += 1
         if removed > 0:
@@ -398,6 +409,7 @@ class Simulation:
         self.time = 0.0
         self.steps = 0
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
+        self._blades = []  # [cut, fraction of its sweep done] of blade cuts under way
         self._converge = True  # next substep iterates the rotations to convergence
         self._cluster_spread = runtime.parallel_spread(self.model.k)
 
@@ -440,7 +452,11 @@ class Simulation:
     def _substep(self, h: float, remaining: int = 1, frames: bool = True) -> None:
         while self._pending_cuts and self._pending_cuts[0].time <= self.time + 1e-9:
             cut = self._pending_cuts.pop(0)
-            self.cut_plane(cut.point, cut.normal, cut.radius)
+            if cut.is_blade:
+                self._blades.append([cut, 0.0])
+            else:
+                self.cut_plane(cut.point, cut.normal, cut.radius)
+        self._advance_blades(h)
         self.env.update_tools(self.time, h)
         self.env.move_handle(h, remaining)
         fracture = self.fracture_enabled and self._fracturing
@@ -457,6 +473,7 @@ class Simulation:
         self.env.reset()
         self.time, self.steps = 0.0, 0
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
+        self._blades = []
         self._converge = True
 
     def converge_rotations(self) -> None:
@@ -471,11 +488,40 @@ class Simulation:
         norm = float(np.linalg.norm(normal))
         if not norm > 0:
             raise InputError("cut.normal must be a non-zero vector")
+        zero = ti.Vector([0.0, 0.0, 0.0])
         removed = self.solver.cut_memberships(ti.Vector(np.asarray(point, np.float32)),
-                                              ti.Vector(normal / norm), float(radius))
+                                              ti.Vector(normal / norm), float(radius), zero, zero, 0)
         if removed:
             self.refresh_topology(cut=(np.asarray(point, np.float64), normal / norm))
         return int(removed)
+
+    def cut_blade(self, start, end, sweep) -> int:
+        """Cut now what a blade edge from `start` to `end` sweeps when it moves by
+        `sweep` (the parallelogram start + s (end - start) + u sweep, 0 <= s, u <= 1).
+        Returns memberships removed."""
+        start, end, sweep = (np.asarray(a, np.float64).reshape(3) for a in (start, end, sweep))
+        edge = end - start
+        normal = np.cross(edge, sweep)
+        norm = float(np.linalg.norm(normal))
+        if not (np.isfinite(normal).all() and norm > 1e-12 * max(float(np.dot(edge, edge) * np.dot(sweep, sweep)), 1e-300) ** 0.5):
+            raise InputError("cut blade: the edge (point to blade_end) and the sweep must be non-zero and not parallel")
+        f32 = lambda a: ti.Vector(np.asarray(a, np.float32))  # noqa: E731
+        removed = self.solver.cut_memberships(f32(start), f32(normal / norm), 0.0, f32(edge), f32(sweep), 1)
+        if removed:
+            self.refresh_topology(cut=(start, normal / norm))
+        return int(removed)
+
+    def _advance_blades(self, h: float) -> None:
+        """Blade cuts under way cut everything their edge has swept so far (not only
+        this substep's band: a membership that moved into the trail is cut too)."""
+        for blade in list(self._blades):
+            cut, done = blade
+            reach = 1.0 if cut.duration <= 0 else min(1.0, (self.time + h - cut.time) / cut.duration)
+            if reach > done:
+                self.cut_blade(cut.point, cut.blade_end, reach * np.asarray(cut.sweep, np.float64))
+                blade[1] = reach
+            if reach >= 1.0:
+                self._blades.remove(blade)
 
     def set_fracture(self, enabled: bool) -> None:
         self.fracture_enabled = bool(enabled)

@@ -371,6 +371,50 @@ def test_cut_plane_splits_body_in_two(fracture):
     assert procrustes_residual(x[right].astype(np.float64), rest[right]) < 0.05
 
 
+def test_blade_cut_splits_only_what_it_sweeps():
+    """A blade edge swept through a body splits it in two along the swept plane; a
+    sweep that stops halfway makes an incision (memberships cut, one piece); a slow
+    sweep (duration) cuts progressively and splits the body once it is through."""
+    from taichi_splat.contact import Cut
+    mat = Material(mode="linear", alpha=0.5, beta=0.3, damping=1.0)
+    bodies = [sphere_body((3.0 * o, 0, 0), mat) for o in range(3)]
+    edge = lambda x: ((x, 1.0, -1.0), (x, 1.0, 1.0))  # noqa: E731  above the body, along z
+    cuts = [Cut(0.1, edge(0.0)[0], blade_end=edge(0.0)[1], sweep=(0, -2.0, 0)),            # through
+            Cut(0.1, edge(3.0)[0], blade_end=edge(3.0)[1], sweep=(0, -1.0, 0)),            # to the middle
+            Cut(0.1, edge(6.0)[0], blade_end=edge(6.0)[1], sweep=(0, -2.0, 0), duration=0.4)]
+    sim = Simulation(bodies, Environment(ground=None, cuts=cuts), dt=1 / 60, substeps=2, gravity=(0, 0, 0))
+
+    def cut_count():
+        total = np.bincount(sim.model.host_object[sim.model.host_mem_splat], minlength=3)
+        ms, _ = sim.state.active_memberships()
+        return total - np.bincount(sim.model.host_object[ms], minlength=3)
+
+    sim.step(3)
+    assert sim.body_pieces() == [1, 1, 1] and not cut_count().any()
+    sim.step(15)  # t = 0.3: the slow blade is halfway down
+    mid = cut_count()
+    assert sim.body_pieces() == [2, 1, 1], sim.body_pieces()
+    assert mid[1] > 0 and mid[2] > 0
+    sim.step(24)  # t = 0.7: the slow blade is through
+    end = cut_count()
+    assert sim.body_pieces() == [2, 1, 2], sim.body_pieces()
+    assert end[2] > mid[2] and end[1] == mid[1] and end[0] == mid[0]
+    # The pieces of the cut bodies are the two sides of the swept plane.
+    labels = sim.state.splat_pieces()
+    for o, x_plane in ((0, 0.0), (2, 6.0)):
+        sl = body_slice(sim, o)
+        side = sim.model.host_rest_position[sl, 0] > x_plane
+        assert len(np.intersect1d(labels[sl][side], labels[sl][~side])) == 0
+    # The incision reaches down to the body's middle only: splats well below it keep
+    # all their clusters.
+    sl = body_slice(sim, 1)
+    before = np.bincount(sim.model.host_mem_splat, minlength=sim.model.n)[sl]
+    now = np.bincount(sim.state.host_mem_splat, minlength=sim.model.n)[sl]
+    low = sim.model.host_rest_position[sl, 1] < -0.35  # memberships reach about a cluster across
+    assert (now < before).any() and not (now < before)[low].any()
+    assert np.isfinite(sim.positions()).all()
+
+
 # ---------------------------------------------------------------------- 5. stability and moments
 def test_stability_large_step_impact_inverted():
     """dt = 1/30 with one substep for 2000 steps: a high-speed impact on the ground,
