@@ -68,9 +68,39 @@ class Cut:
     sweep: tuple | None = None
     duration: float = 0.0
 
+    def __post_init__(self):
+        problem = cut_problem(self.point, self.normal, self.radius, self.blade_end, self.sweep, self.duration)
+        if problem:
+            raise InputError(f"cut at time {self.time}: {problem}")
+
     @property
     def is_blade(self) -> bool:
         return self.blade_end is not None
+
+
+def cut_problem(point, normal, radius, blade_end, sweep, duration) -> str | None:
+    """What is wrong with a cut's keys (None when nothing): the one check that scene
+    files and Cut objects share."""
+    blade = blade_end is not None or sweep is not None
+    if blade == (normal is not None):
+        return "needs either 'normal' (a plane cut) or both 'blade_end' and 'sweep' (a blade cut), not both"
+    if blade:
+        if blade_end is None or sweep is None:
+            return "a blade cut needs both 'blade_end' and 'sweep'"
+        if radius > 0:
+            return f"'radius' = {radius} applies to plane cuts only; a blade cuts what its edge sweeps"
+        edge = np.subtract(np.asarray(blade_end, np.float64), np.asarray(point, np.float64))
+        sweep = np.asarray(sweep, np.float64)
+        cross = float(np.linalg.norm(np.cross(edge, sweep)))
+        if not (np.isfinite(cross) and cross > 1e-3 * np.linalg.norm(edge) * np.linalg.norm(sweep) > 0):
+            return (f"blade_end - point = {tuple(edge.tolist())} and sweep = {tuple(sweep.tolist())} "
+                    f"must be non-zero and not (nearly) parallel")
+    else:
+        if not np.linalg.norm(np.asarray(normal, np.float64)) > 0:
+            return f"normal = {tuple(normal)} must be non-zero"
+        if duration > 0:
+            return f"'duration' = {duration} applies to blade cuts only; a plane cut happens at once"
+    return None
 
 
 @ti.data_oriented
@@ -131,7 +161,6 @@ class Environment:
             bc[i], bh[i] = b.centre, b.half_extents
         self.box_centre.from_numpy(bc)
         self.box_half.from_numpy(bh)
-        self.counts.from_numpy(np.array([self.n_planes, self.n_spheres, self.n_boxes, len(self.probes)], np.int32))
 
     def attach(self, model, state):
         """Bind to a model/state (called by Simulation) and allocate per-splat tool data."""
@@ -149,7 +178,7 @@ class Environment:
         self._grab_active = False
         self._scripted_grab = None
         self._snap_handle = False
-        self.n_probes = len(self.probes)
+        self.counts.from_numpy(np.array([self.n_planes, self.n_spheres, self.n_boxes, len(self.probes)], np.int32))
         self.probe_radius.from_numpy(np.array([p.radius for p in self.probes] + [0.0] * (MAX_PROBES - len(self.probes)),
                                               np.float32))
         self._probe_prev = [p.position(0.0) for p in self.probes]

@@ -60,16 +60,17 @@ def current_arch() -> str | None:
 
 
 # Taichi 1.7's CPU runtime hands a range-for to its threads in blocks of 512
-# iterations (ti.loop_config(block_dim=...) does not change that there), so a
-# loop over a few hundred clusters runs on one core. Such loops run over
-# `count * spread` iterations and skip all but every spread-th.
+# iterations (neither ti.loop_config(block_dim=...) nor cpu_block_dim_adaptive=False
+# changes that; measured), so a loop over a few hundred clusters runs on one core.
+# Such loops run over `count * spread` iterations and skip all but every spread-th.
 CPU_BLOCK_ITERATIONS = 512
 CPU_BLOCKS_WANTED = 8
 
 
 def parallel_spread(count: int) -> int:
     """Stretch factor that gives a short CPU range-for of `count` iterations enough
-    blocks to keep every core busy; 1 on GPU arches and for long loops."""
-    if _current_arch not in (None, "cpu") or count <= 0:
+    blocks to keep every core busy; 1 on a GPU and for long loops."""
+    on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)  # also after a GPU request fell back
+    if not on_cpu or count <= 0:
         return 1
     return max(1, -(-CPU_BLOCK_ITERATIONS * CPU_BLOCKS_WANTED // count))

@@ -277,18 +277,12 @@ def parse_scene(data: dict, src: str = "<scene>", base_dir: Path | None = None) 
         pin = obj["pin"]
         if (pin["box_min"] is None) != (pin["box_max"] is None):
             raise InputError(f"{src}: {where}.pin needs both box_min and box_max")
+    from .contact import cut_problem
     for i, cut in enumerate(scene["tools"]["cuts"]):
-        blade = cut["blade_end"] is not None or cut["sweep"] is not None
-        if blade == (cut["normal"] is not None) or (blade and (cut["blade_end"] is None or cut["sweep"] is None)):
-            raise InputError(f"{src}: tools.cuts[{i}] needs either 'normal' (a plane cut) or both 'blade_end' and "
-                             f"'sweep' (a blade cut), not both")
-        if blade:
-            edge = np.subtract(cut["blade_end"], cut["point"])
-            if np.linalg.norm(np.cross(edge, cut["sweep"])) <= 1e-12 * max(np.linalg.norm(edge) * np.linalg.norm(cut["sweep"]), 1e-300):
-                raise InputError(f"{src}: tools.cuts[{i}]: blade_end - point = {tuple(edge.tolist())} and sweep = "
-                                 f"{cut['sweep']} must be non-zero and not parallel")
-        elif not np.linalg.norm(cut["normal"]) > 0:
-            raise InputError(f"{src}: tools.cuts[{i}].normal = {cut['normal']} must be non-zero")
+        problem = cut_problem(cut["point"], cut["normal"], cut["radius"], cut["blade_end"], cut["sweep"],
+                              cut["duration"])
+        if problem:
+            raise InputError(f"{src}: tools.cuts[{i}]: {problem}")
     total = sum(o["count"] * o["repeat"] for o in scene["objects"] if o["spacing"] is None)
     if total > MAX_TOTAL_SPLATS:
         raise InputError(f"{src}: the objects ask for {total} splats in all, above the limit of {MAX_TOTAL_SPLATS}")

@@ -16,7 +16,7 @@ import numpy as np
 import taichi as ti
 
 from . import runtime
-from .contact import Environment
+from .contact import Environment, cut_problem
 from .errors import InputError
 from .model import MODES, Body, Model
 from .state import State
@@ -149,13 +149,14 @@ class Solver:
                 fracture_on: ti.i32, frames: ti.i32):
         """One substep in two parallel loops (one kernel launch): shape matching of
         every cluster (one thread per cluster; `spread`: see runtime.parallel_spread),
-        then one pass over the splats."""
+        then one pass over the splats. Both loops take every stored membership
+        as active: anything that deactivates one (tears, cuts) rebuilds the
+        memberships before the next substep (refresh_topology)."""
         for t in range(self.model.k * spread):
             if t % spread == 0:
                 self.match_cluster(t // spread, h, iterations)
-        gravity = ti.Vector([gx, gy, gz])
         for i in range(self.model.n):
-            self.integrate_splat(i, h, gravity, fracture_on, frames)
+            self.integrate_splat(i, h, ti.Vector([gx, gy, gz]), fracture_on, frames)
 
     @ti.func
     def match_cluster(self, c, h, iterations):
@@ -164,7 +165,8 @@ class Solver:
         quadratic basis, whose lift of S_p q0 is a linear map of the lift of q0),
         A = A0 S_p^-1 and A q = A0 q0: the sums run over the unchanging rest
         offsets q0, and S_p enters only through the rigid part R q = R S_p q0.
-        The goal matrix stored acts on the rest lift q~0.
+        The goal matrix stored acts on the uncentred rest lift [q0, quad(q0)];
+        the centring of the quadratic terms is in the per-cluster goal offset.
 
         One pass: with y = x - ref (ref: last centre, so y is small) and d the
         new centre minus ref, sum w m (x - cm) q~^T = sum w m y q~^T - d (sum w m q~)^T,
@@ -304,10 +306,12 @@ class Solver:
 
     @ti.func
     def update_splat_frame(self, i, f, axes):
-        """Frame rotation = rotation of F; with `axes`, ellipse axes F t r and normal F^-T n0 (METHOD.md 5)."""
+        """Frame rotation = rotation of F, and the disk moment R_i M_i it turns (for
+        the next matching); with `axes`, ellipse axes F t r and normal F^-T n0 (METHOD.md 5)."""
         qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS)
         self.state.rotation[i] = qr
-        self.state.splat_moment[i] = quat_to_matrix(qr) @ self.model.moment[i]
+        if self.model.obj_moments[self.model.object_id[i]]:
+            self.state.splat_moment[i] = quat_to_matrix(qr) @ self.model.moment[i]
         if axes:
             self.update_splat_axes(i, f, qr)
 
@@ -352,15 +356,14 @@ class Solver:
 
     @ti.kernel
     def cut_memberships(self, point: ti.types.vector(3, ti.f32), normal: ti.types.vector(3, ti.f32),
-                        radius: ti.f32, edge: ti.types.vector(3, ti.f32), sweep: ti.types.vector(3, ti.f32),
-                        blade: ti.i32) -> ti.i32:
+                        radius: ti.f32, dual_edge: ti.types.vector(3, ti.f32),
+                        dual_sweep: ti.types.vector(3, ti.f32), blade: ti.i32) -> ti.i32:
         """Remove memberships whose splat and cluster centre lie on opposite sides
         of the plane; with radius > 0, only where the crossing is within radius of
         point; with `blade`, only where it lies in the parallelogram point + s edge
-        + u sweep (0 <= s, u <= 1) that a blade edge sweeps (normal: edge x sweep)."""
+        + u sweep (0 <= s, u <= 1) a blade edge sweeps, s and u being the crossing's
+        dot products with the dual vectors of edge and sweep."""
         removed = 0
-        ee, es, ss = edge.dot(edge), edge.dot(sweep), sweep.dot(sweep)
-        gram = ee * ss - es * es
         for j in range(self.model.membership_capacity):
             if j < self.state.cluster_offset[self.model.k] and self.state.mem_active[j]:
                 x = self.state.position[self.state.mem_splat[j]]
@@ -372,9 +375,7 @@ class Solver:
                     crossing = x + t * (c - x)
                     inside = radius <= 0 or (crossing - point).norm() <= radius
                     if blade:
-                        rel = crossing - point
-                        s_ = (ss * rel.dot(edge) - es * rel.dot(sweep)) / gram
-                        u_ = (ee * rel.dot(sweep) - es * rel.dot(edge)) / gram
+                        s_, u_ = (crossing - point).dot(dual_edge), (crossing - point).dot(dual_sweep)
                         inside = 0.0 <= s_ <= 1.0 and 0.0 <= u_ <= 1.0
                     if inside:
                         self.state.mem_active[j] = 0
@@ -477,8 +478,10 @@ class Simulation:
         self._converge = True
 
     def converge_rotations(self) -> None:
-        """Iterate the cluster rotations to convergence at the next substep (after the
-        state was set from outside, when last step's rotations are no warm start)."""
+        """After the state was set from outside: re-centre the clusters on the new
+        positions and iterate their rotations to convergence at the next substep
+        (last step's rotations are no warm start then)."""
+        self.state.recentre()
         self._converge = True
 
     # ------------------------------------------------------------------ topology
@@ -498,17 +501,22 @@ class Simulation:
     def cut_blade(self, start, end, sweep) -> int:
         """Cut now what a blade edge from `start` to `end` sweeps when it moves by
         `sweep` (the parallelogram start + s (end - start) + u sweep, 0 <= s, u <= 1).
-        Returns memberships removed."""
+        Returns memberships removed. Each call rebuilds the memberships' rest data
+        when it cuts (tens of ms for tens of thousands of memberships)."""
         start, end, sweep = (np.asarray(a, np.float64).reshape(3) for a in (start, end, sweep))
+        problem = cut_problem(start, None, 0.0, end, sweep, 0.0)
+        if problem:
+            raise InputError(f"cut blade: {problem}")
         edge = end - start
         normal = np.cross(edge, sweep)
-        norm = float(np.linalg.norm(normal))
-        if not (np.isfinite(normal).all() and norm > 1e-12 * max(float(np.dot(edge, edge) * np.dot(sweep, sweep)), 1e-300) ** 0.5):
-            raise InputError("cut blade: the edge (point to blade_end) and the sweep must be non-zero and not parallel")
+        normal /= np.linalg.norm(normal)
+        ee, es, ss = edge @ edge, edge @ sweep, sweep @ sweep
+        gram = ee * ss - es * es  # float64 here: the kernel only takes dot products
         f32 = lambda a: ti.Vector(np.asarray(a, np.float32))  # noqa: E731
-        removed = self.solver.cut_memberships(f32(start), f32(normal / norm), 0.0, f32(edge), f32(sweep), 1)
+        removed = self.solver.cut_memberships(f32(start), f32(normal), 0.0, f32((ss * edge - es * sweep) / gram),
+                                              f32((ee * sweep - es * edge) / gram), 1)
         if removed:
-            self.refresh_topology(cut=(start, normal / norm))
+            self.refresh_topology(cut=(start, normal))
         return int(removed)
 
     def _advance_blades(self, h: float) -> None:

@@ -124,8 +124,22 @@ class State:
         self.proxy_radius.from_numpy(rest["proxy_radius"].astype(np.float32))
         self.host_mem_splat, self.host_mem_cluster = mem_splat, mem_cluster
         self.cluster_mass = rest["mass"]
+        self.host_mem_mass_weight = rest["weight"] * m.host_mass[mem_splat]
         self._label_pieces()
         self.topology_dirty[None] = 0
+
+    def recentre(self) -> None:
+        """Cluster centres from the current positions, in float64: the next matching
+        sums offsets from them, so they must be near the true centres (after the
+        positions were set from outside)."""
+        x = self.position.to_numpy().astype(np.float64)[self.host_mem_splat]
+        wm, cl, k = self.host_mem_mass_weight, self.host_mem_cluster, self.model.k
+        cm = self.cm.to_numpy().astype(np.float64)
+        mass = np.bincount(cl, wm, k)
+        live = mass > 0
+        for d in range(3):
+            cm[live, d] = np.bincount(cl, wm * x[:, d], k)[live] / mass[live]
+        self.cm.from_numpy(cm.astype(np.float32))
 
     def _label_pieces(self) -> None:
         """Connected components of the cluster graph (clusters sharing a splat)."""

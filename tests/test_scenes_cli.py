@@ -115,13 +115,15 @@ BAD_SCENES = [
     ("[[objects]]\nshape = 'sphere'\n[[tools.probes]]\nradius = 0.1\nkeyframes = [[1.0, 0, 0, 0], [0.0, 0, 0, 0]]\n",
      "sorted by time"),
     ("[[objects]]\nshape = 'sphere'\n[[tools.cuts]]\npoint = [0, 0, 0]\n",
-     "tools.cuts[0] needs either 'normal' (a plane cut) or both 'blade_end' and 'sweep'"),
+     "tools.cuts[0]: needs either 'normal' (a plane cut) or both 'blade_end' and 'sweep'"),
     ("[[objects]]\nshape = 'sphere'\n[[tools.cuts]]\npoint = [0, 0, 0]\nnormal = [1, 0, 0]\nsweep = [0, 1, 0]\n",
-     "tools.cuts[0] needs either 'normal'"),
+     "tools.cuts[0]: needs either 'normal'"),
     ("[[objects]]\nshape = 'sphere'\n[[tools.cuts]]\npoint = [0, 0, 0]\nblade_end = [0, 0, 1]\nsweep = [0, 0, 2]\n",
-     "must be non-zero and not parallel"),
+     "tools.cuts[0]: blade_end - point = (0.0, 0.0, 1.0) and sweep = (0.0, 0.0, 2.0) must be non-zero and not"),
+    ("[[objects]]\nshape = 'sphere'\n[[tools.cuts]]\npoint = [0, 0, 0]\nnormal = [1, 0, 0]\nduration = 1.0\n",
+     "tools.cuts[0]: 'duration' = 1.0 applies to blade cuts only"),
     ("[[objects]]\nshape = 'sphere'\n[[tools.cuts]]\npoint = [0, 0, 0]\nnormal = [0, 0, 0]\n",
-     "tools.cuts[0].normal = (0.0, 0.0, 0.0) must be non-zero"),
+     "tools.cuts[0]: normal = (0.0, 0.0, 0.0) must be non-zero"),
 ]
 
 

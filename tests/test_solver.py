@@ -415,6 +415,22 @@ def test_blade_cut_splits_only_what_it_sweeps():
     assert np.isfinite(sim.positions()).all()
 
 
+@pytest.mark.parametrize("kw,message", [
+    (dict(blade_end=(1, 0, 0)), "a blade cut needs both 'blade_end' and 'sweep'"),
+    (dict(sweep=(0, 1, 0)), "a blade cut needs both"),
+    (dict(normal=(1, 0, 0), blade_end=(1, 0, 0), sweep=(0, 1, 0)), "needs either 'normal'"),
+    (dict(blade_end=(1, 0, 0), sweep=(1, 1e-5, 0)), "not (nearly) parallel"),
+    (dict(blade_end=(1, 0, 0), sweep=(0, 1, 0), radius=0.2), "'radius' = 0.2 applies to plane cuts only"),
+    (dict(normal=(0, 1, 0), duration=0.5), "'duration' = 0.5 applies to blade cuts only"),
+])
+def test_bad_cuts_are_refused_when_made(kw, message):
+    from taichi_splat.contact import Cut
+    from taichi_splat.errors import InputError
+    with pytest.raises(InputError, match=None) as exc:
+        Cut(0.5, (0, 0, 0), **kw)
+    assert message in str(exc.value) and "cut at time 0.5" in str(exc.value)
+
+
 # ---------------------------------------------------------------------- 5. stability and moments
 def test_stability_large_step_impact_inverted():
     """dt = 1/30 with one substep for 2000 steps: a high-speed impact on the ground,
