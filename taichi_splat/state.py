@@ -11,7 +11,11 @@ from scipy.sparse.csgraph import connected_components
 
 from .model import Model, _field_bytes
 
+vec3 = ti.types.vector(3, ti.f32)
 vec6 = ti.types.vector(6, ti.f32)
+vec9 = ti.types.vector(9, ti.f32)
+mat3 = ti.types.matrix(3, 3, ti.f32)
+mat9 = ti.types.matrix(9, 9, ti.f32)
 
 
 @ti.data_oriented
@@ -74,25 +78,82 @@ class State:
         """Back to the model's rest state, intact memberships, no plastic flow."""
         m = self.model
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-        self.position.from_numpy(f32(m.host_rest_position))
-        self.velocity.from_numpy(f32(m.host_velocity))
-        self.rotation.from_numpy(np.tile(np.array([1, 0, 0, 0], np.float32), (m.n, 1)))
-        self.splat_moment.from_numpy(f32(m.host_moment))
-        self.axis_u.from_numpy(f32(m.host_tangent_u * m.host_radius[:, None]))
-        self.axis_v.from_numpy(f32(m.host_tangent_v * m.host_radius[:, None]))
-        self.normal.from_numpy(f32(m.host_normal))
-        self.interior_color.from_numpy(f32(np.asarray([b.interior_color for b in m.bodies])[m.host_object]))
-        self.pinned.from_numpy(m.host_pinned.astype(np.int32))
-        self.pin_target.from_numpy(f32(m.host_rest_position))
-        self.cluster_rotation.from_numpy(np.tile(np.array([1, 0, 0, 0], np.float32), (m.k, 1)))
-        self.plastic.from_numpy(np.tile(np.eye(3, dtype=np.float32), (m.k, 1, 1)))
-        self.cluster_push.fill(0)
+        self._load_splats(f32(m.host_rest_position), f32(m.host_velocity), f32(m.host_moment),
+                          f32(m.host_tangent_u * m.host_radius[:, None]), f32(m.host_tangent_v * m.host_radius[:, None]),
+                          f32(m.host_normal), f32(np.asarray([b.interior_color for b in m.bodies])[m.host_object]),
+                          np.ascontiguousarray(m.host_pinned, np.int32))
         self.host_mem_splat = m.host_mem_splat.copy()
         self.host_mem_cluster = m.host_mem_cluster.copy()
         self.upload_memberships(self.host_mem_splat, self.host_mem_cluster)
-        self.cm.from_numpy(self.rest_cm.to_numpy())
-        self.cm_ref.from_numpy(self.rest_cm.to_numpy())
-        self.goal_offset.fill(0)
+        self._reset_clusters()
+
+    # One kernel per group instead of a from_numpy per field: each from_numpy
+    # compiles its own small kernel (~30 ms), which made setting up a
+    # simulation take seconds.
+    @ti.kernel
+    def _load_splats(self, position: ti.types.ndarray(dtype=vec3, ndim=1), velocity: ti.types.ndarray(dtype=vec3, ndim=1),
+                     moment: ti.types.ndarray(dtype=mat3, ndim=1), axis_u: ti.types.ndarray(dtype=vec3, ndim=1),
+                     axis_v: ti.types.ndarray(dtype=vec3, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
+                     interior: ti.types.ndarray(dtype=vec3, ndim=1), pinned: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+        for i in range(self.model.n):
+            self.position[i] = position[i]
+            self.pin_target[i] = position[i]
+            self.velocity[i] = velocity[i]
+            self.rotation[i] = ti.Vector([1.0, 0.0, 0.0, 0.0])
+            self.splat_moment[i] = moment[i]
+            self.axis_u[i] = axis_u[i]
+            self.axis_v[i] = axis_v[i]
+            self.normal[i] = normal[i]
+            self.interior_color[i] = interior[i]
+            self.pinned[i] = pinned[i]
+
+    @ti.kernel
+    def _reset_clusters(self):
+        for c in range(self.model.k):
+            self.cluster_rotation[c] = ti.Vector([1.0, 0.0, 0.0, 0.0])
+            self.plastic[c] = ti.Matrix.identity(ti.f32, 3)
+            self.cluster_push[c] = ti.Vector([0.0, 0.0, 0.0])
+            self.cm[c] = self.rest_cm[c]
+            self.cm_ref[c] = self.rest_cm[c]
+            self.goal_offset[c] = ti.Vector([0.0, 0.0, 0.0])
+
+    @ti.kernel
+    def _load_memberships(self, count: ti.i32, splat: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                          cluster: ti.types.ndarray(dtype=ti.i32, ndim=1), weight: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                          rest: ti.types.ndarray(dtype=vec3, ndim=1), mass_weight: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                          splat_mem: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+        """Memberships 0..count-1 sorted by cluster; splat_mem: their indices in splat order."""
+        for j in range(self.model.membership_capacity):
+            live = j < count
+            self.mem_splat[j] = splat[j] if live else 0
+            self.mem_cluster[j] = cluster[j] if live else 0
+            self.mem_weight[j] = weight[j] if live else 0.0
+            self.mem_rest[j] = rest[j] if live else ti.Vector([0.0, 0.0, 0.0])
+            self.mem_mass_weight[j] = mass_weight[j] if live else 0.0
+            self.mem_active[j] = 1 if live else 0
+            jj = splat_mem[j] if live else 0
+            self.splat_mem[j] = jj
+            self.smem_cluster[j] = cluster[jj] if live else 0
+            self.smem_weight[j] = weight[jj] if live else 0.0
+            self.smem_rest[j] = rest[jj] if live else ti.Vector([0.0, 0.0, 0.0])
+
+    @ti.kernel
+    def _load_cluster_rest(self, cluster_offset: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                           splat_offset: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                           rest_cm: ti.types.ndarray(dtype=vec3, ndim=1), aqq_inv: ti.types.ndarray(dtype=mat3, ndim=1),
+                           aqq9_inv: ti.types.ndarray(dtype=mat9, ndim=1), quad_mean: ti.types.ndarray(dtype=vec6, ndim=1),
+                           lift_sum: ti.types.ndarray(dtype=vec9, ndim=1), proxy: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+        for c in range(self.model.k + 1):
+            self.cluster_offset[c] = cluster_offset[c]
+            if c < self.model.k:
+                self.rest_cm[c] = rest_cm[c]
+                self.aqq_inv[c] = aqq_inv[c]
+                self.aqq9_inv[c] = aqq9_inv[c]
+                self.quad_mean[c] = quad_mean[c]
+                self.rest_lift_sum[c] = lift_sum[c]
+                self.proxy_radius[c] = proxy[c]
+        for i in range(self.model.n + 1):
+            self.splat_mem_offset[i] = splat_offset[i]
 
     def upload_memberships(self, mem_splat: np.ndarray, mem_cluster: np.ndarray) -> None:
         """Sort memberships by cluster, build both CSR indexes, recompute rest data."""
@@ -100,28 +161,19 @@ class State:
         order = np.lexsort((mem_splat, mem_cluster))
         mem_splat, mem_cluster = mem_splat[order], mem_cluster[order]
         count = len(mem_splat)
-        cap = m.membership_capacity
         rest = m.rest_data(mem_splat, mem_cluster)
-        pad = lambda a, dt: np.concatenate([a, np.zeros(cap - count, dt)]).astype(dt)  # noqa: E731
-        self.mem_splat.from_numpy(pad(mem_splat, np.int32))
-        self.mem_cluster.from_numpy(pad(mem_cluster, np.int32))
-        self.mem_weight.from_numpy(pad(rest["weight"], np.float32))
-        self.mem_rest.from_numpy(np.concatenate([rest["q"], np.zeros((cap - count, 3))]).astype(np.float32))
-        self.mem_mass_weight.from_numpy(pad(rest["weight"] * m.host_mass[mem_splat], np.float32))
-        self.mem_active.from_numpy(pad(np.ones(count, np.int32), np.int32))
-        self.cluster_offset.from_numpy(np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))]).astype(np.int32))
+        i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
+        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
         by_splat = np.argsort(mem_splat, kind="stable")
-        self.splat_mem.from_numpy(pad(by_splat, np.int32))
-        self.smem_cluster.from_numpy(pad(mem_cluster[by_splat], np.int32))
-        self.smem_weight.from_numpy(pad(rest["weight"][by_splat], np.float32))
-        self.smem_rest.from_numpy(np.concatenate([rest["q"][by_splat], np.zeros((cap - count, 3))]).astype(np.float32))
-        self.splat_mem_offset.from_numpy(np.concatenate([[0], np.cumsum(np.bincount(mem_splat, minlength=m.n))]).astype(np.int32))
-        self.rest_cm.from_numpy(rest["cm"].astype(np.float32))
-        self.aqq_inv.from_numpy(rest["aqq_inv"].astype(np.float32))
-        self.aqq9_inv.from_numpy(rest["aqq9_inv"].astype(np.float32))
-        self.quad_mean.from_numpy(rest["quad_mean"].astype(np.float32))
-        self.rest_lift_sum.from_numpy(rest["lift_sum"].astype(np.float32))
-        self.proxy_radius.from_numpy(rest["proxy_radius"].astype(np.float32))
+        # Arrays of at least one row: a zero-length ndarray argument is refused.
+        nonempty = lambda a: a if len(a) else np.zeros((1,) + a.shape[1:], a.dtype)  # noqa: E731
+        self._load_memberships(count, nonempty(i32(mem_splat)), nonempty(i32(mem_cluster)), nonempty(f32(rest["weight"])),
+                               nonempty(f32(rest["q"])), nonempty(f32(rest["weight"] * m.host_mass[mem_splat])),
+                               nonempty(i32(by_splat)))
+        self._load_cluster_rest(i32(np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))])),
+                                i32(np.concatenate([[0], np.cumsum(np.bincount(mem_splat, minlength=m.n))])),
+                                f32(rest["cm"]), f32(rest["aqq_inv"]), f32(rest["aqq9_inv"]), f32(rest["quad_mean"]),
+                                f32(rest["lift_sum"]), f32(rest["proxy_radius"]))
         self.host_mem_splat, self.host_mem_cluster = mem_splat, mem_cluster
         self.cluster_mass = rest["mass"]
         self.host_mem_mass_weight = rest["weight"] * m.host_mass[mem_splat]
