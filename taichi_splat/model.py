@@ -10,6 +10,9 @@ import dataclasses
 import numpy as np
 import taichi as ti
 
+_vec3 = ti.types.vector(3, ti.f32)
+_mat3 = ti.types.matrix(3, 3, ti.f32)
+
 from . import runtime
 from .clustering import Clustering, cluster_splats
 from .errors import InputError
@@ -253,33 +256,51 @@ class Model:
 
     def _upload(self) -> None:
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-        self.rest_position.from_numpy(f32(self.host_rest_position))
-        self.rest_normal.from_numpy(f32(self.host_normal))
-        self.rest_tangent_u.from_numpy(f32(self.host_tangent_u))
-        self.rest_tangent_v.from_numpy(f32(self.host_tangent_v))
-        self.radius.from_numpy(f32(self.host_radius))
-        self.mass.from_numpy(f32(self.host_mass))
-        self.moment.from_numpy(f32(self.host_moment))
-        self.object_id.from_numpy(self.host_object)
-        self.color.from_numpy(f32(self.host_color))
-        self.cluster_object.from_numpy(self.host_cluster_object)
+        i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
+        self._load_splats(f32(self.host_rest_position), f32(self.host_normal), f32(self.host_tangent_u),
+                          f32(self.host_tangent_v), f32(self.host_radius), f32(self.host_mass), f32(self.host_moment),
+                          i32(self.host_object), f32(self.host_color), i32(self.host_cluster_object))
         mats = [b.material for b in self.bodies]
-        put = lambda field, values, dt=np.float32: field.from_numpy(np.asarray(values, dt))  # noqa: E731
-        put(self.obj_mode, [MODES[m.mode] for m in mats], np.int32)
-        put(self.obj_points, [PRIMITIVES[b.primitive] for b in self.bodies], np.int32)
-        put(self.obj_alpha, [m.alpha for m in mats])
-        put(self.obj_beta, [m.beta for m in mats])
-        put(self.obj_damping, [m.damping for m in mats])
-        put(self.obj_plastic, [int(m.plastic and m.mode != "rigid") for m in mats], np.int32)
-        put(self.obj_yield, [m.yield_ for m in mats])
-        put(self.obj_creep, [m.creep for m in mats])
-        put(self.obj_max_plastic, [m.max_plastic for m in mats])
-        put(self.obj_fracture, [m.fracture for m in mats])
-        put(self.obj_moments, [int(m.moments and b.primitive == "splats") for m, b in zip(mats, self.bodies)], np.int32)
-        put(self.obj_volume, [int(m.volume_preserve) for m in mats], np.int32)
-        put(self.obj_friction, [m.friction for m in mats])
-        put(self.obj_restitution, [m.restitution for m in mats])
-        put(self.obj_interior, [b.interior_color for b in self.bodies])
+        ints = [[MODES[m.mode] for m in mats], [PRIMITIVES[b.primitive] for b in self.bodies],
+                [int(m.plastic and m.mode != "rigid") for m in mats],
+                [int(m.moments and b.primitive == "splats") for m, b in zip(mats, self.bodies)],
+                [int(m.volume_preserve) for m in mats]]
+        floats = [[m.alpha for m in mats], [m.beta for m in mats], [m.damping for m in mats], [m.yield_ for m in mats],
+                  [m.creep for m in mats], [m.max_plastic for m in mats], [m.fracture for m in mats],
+                  [m.friction for m in mats], [m.restitution for m in mats]]
+        self._load_materials(i32(np.array(ints).T), f32(np.array(floats).T), f32([b.interior_color for b in self.bodies]))
+
+    # One kernel per group instead of a from_numpy per field (each compiles its own kernel).
+    @ti.kernel
+    def _load_splats(self, position: ti.types.ndarray(dtype=_vec3, ndim=1), normal: ti.types.ndarray(dtype=_vec3, ndim=1),
+                     tangent_u: ti.types.ndarray(dtype=_vec3, ndim=1), tangent_v: ti.types.ndarray(dtype=_vec3, ndim=1),
+                     radius: ti.types.ndarray(dtype=ti.f32, ndim=1), mass: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                     moment: ti.types.ndarray(dtype=_mat3, ndim=1), object_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     color: ti.types.ndarray(dtype=_vec3, ndim=1), cluster_object: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+        for i in range(self.n):
+            self.rest_position[i] = position[i]
+            self.rest_normal[i] = normal[i]
+            self.rest_tangent_u[i] = tangent_u[i]
+            self.rest_tangent_v[i] = tangent_v[i]
+            self.radius[i] = radius[i]
+            self.mass[i] = mass[i]
+            self.moment[i] = moment[i]
+            self.object_id[i] = object_id[i]
+            self.color[i] = color[i]
+        for c in range(self.k):
+            self.cluster_object[c] = cluster_object[c]
+
+    @ti.kernel
+    def _load_materials(self, ints: ti.types.ndarray(dtype=ti.i32, ndim=2), floats: ti.types.ndarray(dtype=ti.f32, ndim=2),
+                        interior: ti.types.ndarray(dtype=_vec3, ndim=1)):
+        """Columns in the order of _upload's lists."""
+        for o in range(self.n_objects):
+            self.obj_mode[o], self.obj_points[o], self.obj_plastic[o] = ints[o, 0], ints[o, 1], ints[o, 2]
+            self.obj_moments[o], self.obj_volume[o] = ints[o, 3], ints[o, 4]
+            self.obj_alpha[o], self.obj_beta[o], self.obj_damping[o] = floats[o, 0], floats[o, 1], floats[o, 2]
+            self.obj_yield[o], self.obj_creep[o], self.obj_max_plastic[o] = floats[o, 3], floats[o, 4], floats[o, 5]
+            self.obj_fracture[o], self.obj_friction[o], self.obj_restitution[o] = floats[o, 6], floats[o, 7], floats[o, 8]
+            self.obj_interior[o] = interior[o]
 
     def rest_data(self, mem_splat: np.ndarray, mem_cluster: np.ndarray) -> dict:
         return cluster_rest_data(self.host_rest_position, self.host_mass, self.host_moment, mem_splat, mem_cluster,
