@@ -10,13 +10,17 @@ import dataclasses
 import numpy as np
 import taichi as ti
 
-_vec3 = ti.types.vector(3, ti.f32)
-_mat3 = ti.types.matrix(3, 3, ti.f32)
-
 from . import runtime
 from .clustering import Clustering, cluster_splats
 from .errors import InputError
 from .geometry import Splats
+
+# Taichi element types of the simulation's fields, shared by model, state and solver.
+vec3 = ti.types.vector(3, ti.f32)
+vec6 = ti.types.vector(6, ti.f32)
+vec9 = ti.types.vector(9, ti.f32)
+mat3 = ti.types.matrix(3, 3, ti.f32)
+mat9 = ti.types.matrix(9, 9, ti.f32)
 
 MODES = {"rigid": 0, "linear": 1, "quadratic": 2}
 PRIMITIVES = {"splats": 0, "points": 1}
@@ -142,8 +146,9 @@ def cluster_rest_data(rest_pos, mass, moment, mem_splat, mem_cluster, k, *, mome
     cm = np.stack([np.bincount(mem_cluster, wm * rest_pos[mem_splat, d], k) for d in range(3)], 1) / safe[:, None]
     q = rest_pos[mem_splat] - cm[mem_cluster]
     quad = quadratic_terms(q)
-    mu = np.stack([np.bincount(mem_cluster, wm * quad[:, d], k) for d in range(6)], 1) / safe[:, None]
-    mu *= centred[:, None]
+    lift = np.concatenate([q, quad], axis=1)
+    lift_sum = np.stack([np.bincount(mem_cluster, wm * lift[:, d], k) for d in range(9)], 1)
+    mu = lift_sum[:, 3:] / safe[:, None] * centred[:, None]
     qt = np.concatenate([q, quad - mu[mem_cluster]], axis=1)
     aqq9 = np.zeros((k, 9, 9))
     np.add.at(aqq9, mem_cluster, wm[:, None, None] * qt[:, :, None] * qt[:, None, :])
@@ -151,10 +156,8 @@ def cluster_rest_data(rest_pos, mass, moment, mem_splat, mem_cluster, k, *, mome
     np.add.at(mom, mem_cluster, weight[:, None, None] * moment[mem_splat])
     aqq9[:, :3, :3] += mom * moments_on[:, None, None]
     aqq3 = aqq9[:, :3, :3]
-    lift = np.concatenate([q, quad], axis=1)
-    lift_sum = np.stack([np.bincount(mem_cluster, wm * lift[:, d], k) for d in range(9)], 1)
     proxy = np.sqrt(np.bincount(mem_cluster, wm * np.einsum("md,md->m", q, q), k) / safe)
-    return {"weight": weight, "mass": cmass, "cm": cm, "quad_mean": mu, "q": q, "lift_sum": lift_sum,
+    return {"weight": weight, "mass_weight": wm, "mass": cmass, "cm": cm, "quad_mean": mu, "q": q, "lift_sum": lift_sum,
             "aqq_inv": stable_inverse(aqq3), "aqq9_inv": stable_inverse(aqq9, rel_tol=1e-4), "proxy_radius": proxy}
 
 
@@ -272,11 +275,11 @@ class Model:
 
     # One kernel per group instead of a from_numpy per field (each compiles its own kernel).
     @ti.kernel
-    def _load_splats(self, position: ti.types.ndarray(dtype=_vec3, ndim=1), normal: ti.types.ndarray(dtype=_vec3, ndim=1),
-                     tangent_u: ti.types.ndarray(dtype=_vec3, ndim=1), tangent_v: ti.types.ndarray(dtype=_vec3, ndim=1),
+    def _load_splats(self, position: ti.types.ndarray(dtype=vec3, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
+                     tangent_u: ti.types.ndarray(dtype=vec3, ndim=1), tangent_v: ti.types.ndarray(dtype=vec3, ndim=1),
                      radius: ti.types.ndarray(dtype=ti.f32, ndim=1), mass: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                     moment: ti.types.ndarray(dtype=_mat3, ndim=1), object_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     color: ti.types.ndarray(dtype=_vec3, ndim=1), cluster_object: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+                     moment: ti.types.ndarray(dtype=mat3, ndim=1), object_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     color: ti.types.ndarray(dtype=vec3, ndim=1), cluster_object: ti.types.ndarray(dtype=ti.i32, ndim=1)):
         for i in range(self.n):
             self.rest_position[i] = position[i]
             self.rest_normal[i] = normal[i]
@@ -292,7 +295,7 @@ class Model:
 
     @ti.kernel
     def _load_materials(self, ints: ti.types.ndarray(dtype=ti.i32, ndim=2), floats: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                        interior: ti.types.ndarray(dtype=_vec3, ndim=1)):
+                        interior: ti.types.ndarray(dtype=vec3, ndim=1)):
         """Columns in the order of _upload's lists."""
         for o in range(self.n_objects):
             self.obj_mode[o], self.obj_points[o], self.obj_plastic[o] = ints[o, 0], ints[o, 1], ints[o, 2]

@@ -18,12 +18,9 @@ import taichi as ti
 from . import runtime
 from .contact import Environment, cut_problem
 from .errors import InputError
-from .model import MODES, Body, Model
+from .model import MODES, Body, Model, mat3, vec6
 from .state import State
 
-vec6 = ti.types.vector(6, ti.f32)
-mat3 = ti.types.matrix(3, 3, ti.f32)
-mat9 = ti.types.matrix(9, 9, ti.f32)
 
 ROTATION_ITERATIONS = 6        # per cluster per substep, warm-started
 CONVERGE_ITERATIONS = 40       # first substep after a reset or a state/topology change

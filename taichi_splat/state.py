@@ -9,13 +9,7 @@ import taichi as ti
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from .model import Model, _field_bytes
-
-vec3 = ti.types.vector(3, ti.f32)
-vec6 = ti.types.vector(6, ti.f32)
-vec9 = ti.types.vector(9, ti.f32)
-mat3 = ti.types.matrix(3, 3, ti.f32)
-mat9 = ti.types.matrix(9, 9, ti.f32)
+from .model import Model, _field_bytes, mat3, mat9, vec3, vec6, vec9
 
 
 @ti.data_oriented
@@ -168,7 +162,7 @@ class State:
         # Arrays of at least one row: a zero-length ndarray argument is refused.
         nonempty = lambda a: a if len(a) else np.zeros((1,) + a.shape[1:], a.dtype)  # noqa: E731
         self._load_memberships(count, nonempty(i32(mem_splat)), nonempty(i32(mem_cluster)), nonempty(f32(rest["weight"])),
-                               nonempty(f32(rest["q"])), nonempty(f32(rest["weight"] * m.host_mass[mem_splat])),
+                               nonempty(f32(rest["q"])), nonempty(f32(rest["mass_weight"])),
                                nonempty(i32(by_splat)))
         self._load_cluster_rest(i32(np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))])),
                                 i32(np.concatenate([[0], np.cumsum(np.bincount(mem_splat, minlength=m.n))])),
@@ -176,7 +170,7 @@ class State:
                                 f32(rest["lift_sum"]), f32(rest["proxy_radius"]))
         self.host_mem_splat, self.host_mem_cluster = mem_splat, mem_cluster
         self.cluster_mass = rest["mass"]
-        self.host_mem_mass_weight = rest["weight"] * m.host_mass[mem_splat]
+        self.host_mem_mass_weight = rest["mass_weight"]
         self._label_pieces()
         self.topology_dirty[None] = 0
 
@@ -187,10 +181,9 @@ class State:
         x = self.position.to_numpy().astype(np.float64)[self.host_mem_splat]
         wm, cl, k = self.host_mem_mass_weight, self.host_mem_cluster, self.model.k
         cm = self.cm.to_numpy().astype(np.float64)
-        mass = np.bincount(cl, wm, k)
-        live = mass > 0
+        live = self.cluster_mass > 0
         for d in range(3):
-            cm[live, d] = np.bincount(cl, wm * x[:, d], k)[live] / mass[live]
+            cm[live, d] = np.bincount(cl, wm * x[:, d], k)[live] / self.cluster_mass[live]
         self.cm.from_numpy(cm.astype(np.float32))
 
     def _label_pieces(self) -> None:
