@@ -26,13 +26,23 @@ MODES = {"rigid": 0, "linear": 1, "quadratic": 2}
 PRIMITIVES = {"splats": 0, "points": 1}
 
 
+# The substep at which `alpha` is the fraction of the way to the goal per substep
+# (30 frames/s, 4 substeps). Other substeps get the same stiffness (see step_factors).
+REFERENCE_SUBSTEP = 1.0 / 120.0
+
+
 @dataclasses.dataclass
 class Material:
-    """Per-object simulation parameters (METHOD.md sections 4 and 6)."""
+    """Per-object simulation parameters (METHOD.md sections 4 and 6).
+
+    Stiffness and damping are rates, not per-substep fractions, so a material
+    behaves the same at any frame rate and substep count (see `step_factors`)."""
     mode: str = "linear"            # rigid | linear | quadratic
-    alpha: float = 0.5              # stiffness: fraction of the way to the goal per step
+    alpha: float = 0.5              # stiffness: fraction of the way to the goal per 1/120 s substep
     beta: float = 0.5               # deformable share of the goal (linear/quadratic)
-    damping: float = 0.5            # global velocity damping rate, 1/s
+    solid: float = 0.5              # share of the goal from the whole piece (top of the cluster hierarchy)
+    damping: float = 4.0            # decay rate of deformation velocity (relative to the piece's rigid motion), 1/s
+    drag: float = 0.0               # decay rate of all velocity (air drag), 1/s
     density: float = 1.0            # mass per unit surface area
     plastic: bool = False
     yield_: float = 0.05            # c_yield
@@ -49,7 +59,8 @@ class Material:
     def validate(self, where: str = "material") -> None:
         if self.mode not in MODES:
             raise InputError(f"{where}.mode: unknown mode {self.mode!r}; allowed: {', '.join(MODES)}")
-        checks = {"alpha": (0.0, 1.0, False), "beta": (0.0, 1.0, True), "damping": (0.0, 1e4, True),
+        checks = {"alpha": (0.0, 1.0, False), "beta": (0.0, 1.0, True), "solid": (0.0, 1.0, True),
+                  "damping": (0.0, 1e4, True), "drag": (0.0, 1e4, True),
                   "density": (0.0, 1e12, False), "yield_": (0.0, 1e3, True), "creep": (0.0, 1e6, True),
                   "max_plastic": (0.0, 1e3, True), "fracture": (0.0, 1e6, True), "thickness": (0.0, 1e6, True),
                   "friction": (0.0, 10.0, True), "restitution": (0.0, 1.0, True)}
@@ -60,6 +71,43 @@ class Material:
                 bound = "[" if lo_ok else "("
                 raise InputError(f"{where}.{name.rstrip('_')}: {value!r} is out of range; "
                                  f"allowed: {bound}{lo:g}, {hi:g}]")
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "Material":
+        """A named starting point (PRESETS), with any field overridden."""
+        if name not in PRESETS:
+            raise InputError(f"material.preset: unknown preset {name!r}; allowed: {', '.join(PRESETS)}")
+        return cls(**{**PRESETS[name], **overrides})
+
+    def step_factors(self, h: float) -> tuple[float, float, float]:
+        """(pull, damp, drag) per substep of length h.
+
+        pull: the fraction of the way to the goal. alpha is that fraction at
+        REFERENCE_SUBSTEP; it stands for the stiffness k = alpha / ((1 - alpha) h0^2)
+        (per unit mass), and a substep of length h pulls k h^2 / (1 + k h^2), the
+        compliant (XPBD-style, implicit) form: the same spring at any h, and a full
+        projection (1) for alpha = 1 and in rigid mode. damp, drag: 1 - exp(-rate h)."""
+        if self.mode == "rigid" or self.alpha >= 1.0:
+            pull = 1.0
+        else:
+            kh2 = self.alpha * h * h
+            pull = kh2 / (kh2 + (1.0 - self.alpha) * REFERENCE_SUBSTEP ** 2)
+        return pull, float(-np.expm1(-self.damping * h)), float(-np.expm1(-self.drag * h))
+
+    def solid_share(self) -> float:
+        """Share of the whole-piece goal: all of it in rigid mode (a rigid body)."""
+        return 1.0 if self.mode == "rigid" else float(self.solid)
+
+
+# Named materials users can start from (README: sag and recovery measured for each).
+PRESETS = {
+    "rubber": dict(mode="linear", alpha=0.5, beta=0.3, solid=0.5, damping=3.0, restitution=0.5),
+    "soft_tissue": dict(mode="quadratic", alpha=0.3, beta=0.6, solid=0.4, damping=6.0, restitution=0.1,
+                        friction=0.8),
+    "clay": dict(mode="linear", alpha=0.5, beta=0.5, solid=0.5, damping=8.0, plastic=True, yield_=0.02,
+                 creep=10.0, max_plastic=0.8, restitution=0.0, friction=0.8),
+    "rigid": dict(mode="rigid", damping=0.0, restitution=0.3),
+}
 
 
 @dataclasses.dataclass
@@ -154,11 +202,44 @@ def cluster_rest_data(rest_pos, mass, moment, mem_splat, mem_cluster, k, *, mome
     np.add.at(aqq9, mem_cluster, wm[:, None, None] * qt[:, :, None] * qt[:, None, :])
     mom = np.zeros((k, 3, 3))
     np.add.at(mom, mem_cluster, weight[:, None, None] * moment[mem_splat])
-    aqq9[:, :3, :3] += mom * moments_on[:, None, None]
+    mom *= moments_on[:, None, None]
+    aqq9[:, :3, :3] += mom
     aqq3 = aqq9[:, :3, :3]
     proxy = np.sqrt(np.bincount(mem_cluster, wm * np.einsum("md,md->m", q, q), k) / safe)
     return {"weight": weight, "mass_weight": wm, "mass": cmass, "cm": cm, "quad_mean": mu, "q": q, "lift_sum": lift_sum,
-            "aqq_inv": stable_inverse(aqq3), "aqq9_inv": stable_inverse(aqq9, rel_tol=1e-4), "proxy_radius": proxy}
+            "aqq_inv": stable_inverse(aqq3), "aqq9_inv": scale_free_inverse9(aqq9, proxy), "proxy_radius": proxy,
+            "moment": mom}
+
+
+def scale_free_inverse9(aqq9: np.ndarray, radius: np.ndarray, rel_tol: float = 1e-4) -> np.ndarray:
+    """(pseudo-)inverse of the 9x9 quadratic A_qq, with its eigenvalue cut made on
+    offsets in units of the cluster radius: the matrix mixes length^2 and length^4
+    entries, so a cut on it as it stands would depend on the unit of length."""
+    length = np.where(radius > 0, radius, 1.0)[:, None]
+    d = np.concatenate([np.repeat(1.0 / length, 3, 1), np.repeat(1.0 / length ** 2, 6, 1)], axis=1)
+    normalised = d[:, :, None] * aqq9 * d[:, None, :]
+    return d[:, :, None] * stable_inverse(normalised, rel_tol=rel_tol) * d[:, None, :]
+
+
+def piece_rest_data(rest_pos, mass, moment, piece_of, n_pieces):
+    """Rest data of the top level of the hierarchy: one cluster per piece holding
+    all of its splats at full mass (float64). Splats with piece -1 (in no cluster)
+    are left out. Returns offsets q of every splat from its piece's centre, the
+    piece masses, A_qq inverses and disk-moment sums."""
+    live = piece_of >= 0
+    p = np.where(live, piece_of, 0)
+    m = np.where(live, mass, 0.0)
+    pmass = np.bincount(p, m, n_pieces)
+    safe = np.maximum(pmass, 1e-300)
+    cm = np.stack([np.bincount(p, m * rest_pos[:, d], n_pieces) for d in range(3)], 1) / safe[:, None]
+    q = np.where(live[:, None], rest_pos - cm[p], 0.0)
+    aqq = np.zeros((n_pieces, 3, 3))
+    np.add.at(aqq, p, m[:, None, None] * q[:, :, None] * q[:, None, :])
+    mom = np.zeros((n_pieces, 3, 3))
+    np.add.at(mom, p, np.where(live[:, None, None], moment, 0.0))
+    aqq += mom
+    radius = np.sqrt(np.trace(aqq - mom, axis1=1, axis2=2) / safe)
+    return {"q": q, "cm": cm, "mass": pmass, "aqq_inv": stable_inverse(aqq), "moment": mom, "radius": radius}
 
 
 @ti.data_oriented
@@ -200,6 +281,8 @@ class Model:
         self.host_color = cat(lambda b: b.splats.colors if b.splats.colors is not None
                               else np.tile(np.asarray(b.color, np.float64), (len(b.splats), 1)))
         self.host_moment = self._splat_moments()
+        moments_on = np.array([b.material.moments and b.primitive == "splats" for b in bodies])[self.host_object]
+        self.host_moment_used = self.host_moment * moments_on[:, None, None]
         # Initial memberships, sorted by cluster (global splat and cluster indices).
         mem_splat, mem_cluster = [], []
         for b, s0, c0 in zip(bodies, self.splat_start, self.cluster_start):
@@ -245,6 +328,13 @@ class Model:
         self.obj_friction = ti.field(ti.f32, no)
         self.obj_restitution = ti.field(ti.f32, no)
         self.obj_interior = ti.Vector.field(3, ti.f32, no)
+        self.obj_solid = ti.field(ti.f32, no)        # share of the whole-piece goal
+        # Per-substep factors of the current substep length (set_substep): pull to
+        # the goal, deformation damping, drag.
+        self.obj_pull = ti.field(ti.f32, no)
+        self.obj_damp = ti.field(ti.f32, no)
+        self.obj_drag = ti.field(ti.f32, no)
+        self.substep_length = None
         self._upload()
 
     def _splat_moments(self) -> np.ndarray:
@@ -270,7 +360,7 @@ class Model:
                 [int(m.volume_preserve) for m in mats]]
         floats = [[m.alpha for m in mats], [m.beta for m in mats], [m.damping for m in mats], [m.yield_ for m in mats],
                   [m.creep for m in mats], [m.max_plastic for m in mats], [m.fracture for m in mats],
-                  [m.friction for m in mats], [m.restitution for m in mats]]
+                  [m.friction for m in mats], [m.restitution for m in mats], [m.solid_share() for m in mats]]
         self._load_materials(i32(np.array(ints).T), f32(np.array(floats).T), f32([b.interior_color for b in self.bodies]))
 
     # One kernel per group instead of a from_numpy per field (each compiles its own kernel).
@@ -304,10 +394,26 @@ class Model:
             self.obj_yield[o], self.obj_creep[o], self.obj_max_plastic[o] = floats[o, 3], floats[o, 4], floats[o, 5]
             self.obj_fracture[o], self.obj_friction[o], self.obj_restitution[o] = floats[o, 6], floats[o, 7], floats[o, 8]
             self.obj_interior[o] = interior[o]
+            self.obj_solid[o] = floats[o, 9]
+
+    def set_substep(self, h: float) -> None:
+        """Per-substep stiffness and damping factors for substeps of length h."""
+        if h != self.substep_length:
+            factors = np.array([b.material.step_factors(h) for b in self.bodies], np.float32)
+            self._load_substep_factors(factors)
+            self.substep_length = h
+
+    @ti.kernel
+    def _load_substep_factors(self, factors: ti.types.ndarray(dtype=ti.f32, ndim=2)):
+        for o in range(self.n_objects):
+            self.obj_pull[o], self.obj_damp[o], self.obj_drag[o] = factors[o, 0], factors[o, 1], factors[o, 2]
 
     def rest_data(self, mem_splat: np.ndarray, mem_cluster: np.ndarray) -> dict:
         return cluster_rest_data(self.host_rest_position, self.host_mass, self.host_moment, mem_splat, mem_cluster,
                                  self.k, moments_on=self.cluster_moments_on, centred=self.cluster_centred)
+
+    def piece_rest(self, rest_pos: np.ndarray, piece_of: np.ndarray, n_pieces: int) -> dict:
+        return piece_rest_data(rest_pos, self.host_mass, self.host_moment_used, piece_of, n_pieces)
 
     def field_bytes(self) -> dict[str, int]:
         """Bytes of every Taichi field the model owns."""

@@ -31,24 +31,43 @@ class Key:
     required: bool = False
 
 
-MATERIAL = {
-    "mode": Key("str", "linear", "shape matching mode", choices=("rigid", "linear", "quadratic")),
-    "alpha": Key("float", 0.5, "stiffness: fraction of the way to the goal per substep", 1e-6, 1.0),
-    "beta": Key("float", 0.5, "deformable share of the goal (linear/quadratic)", 0.0, 1.0),
-    "damping": Key("float", 0.5, "global velocity damping rate, 1/s", 0.0, 1e4),
-    "density": Key("float", 1.0, "mass per unit area", 1e-9, 1e9),
-    "plastic": Key("bool", False, "plastic flow (Mueller 2005 sec. 4.4)"),
-    "yield": Key("float", 0.05, "c_yield", 0.0, 1e3),
-    "creep": Key("float", 5.0, "c_creep, 1/s", 0.0, 1e6),
-    "max_plastic": Key("float", 0.6, "c_max", 0.0, 1e3),
-    "fracture": Key("float", 0.0, "eps_frac; 0 disables fracture", 0.0, 1e6),
-    "moments": Key("bool", True, "disk second moments in A_pq/A_qq (splats)"),
-    "thickness": Key("float", 0.0, "shell thickness for the moments; 0 = splat spacing", 0.0, 1e6),
-    "centred_quadratic": Key("bool", True, "centre the quadratic terms (conserves momentum)"),
-    "volume_preserve": Key("bool", True, "divide A by cbrt(det A)"),
-    "friction": Key("float", 0.5, "Coulomb friction coefficient", 0.0, 10.0),
-    "restitution": Key("float", 0.2, "normal restitution", 0.0, 1.0),
-}
+def _material_schema() -> dict:
+    """Material keys: defaults are those of the preset named by `preset` (or of
+    Material, the default elastic solid), so every default lives in model.py."""
+    from .model import PRESETS, Material
+    d = Material()
+    help_ = {
+        "mode": ("str", "shape matching mode", dict(choices=("rigid", "linear", "quadratic"))),
+        "alpha": ("float", "stiffness: fraction of the way to the goal per 1/120 s substep (the same "
+                  "material at any substep); 1 = as stiff as the step allows", dict(lo=1e-6, hi=1.0)),
+        "beta": ("float", "deformable share of the goal (linear/quadratic)", dict(lo=0.0, hi=1.0)),
+        "solid": ("float", "share of the goal from the whole piece, the top level of the cluster hierarchy "
+                  "(keeps the object a solid; rigid mode: 1)", dict(lo=0.0, hi=1.0)),
+        "damping": ("float", "decay rate of motion relative to the piece's rigid motion, 1/s", dict(lo=0.0, hi=1e4)),
+        "drag": ("float", "decay rate of all motion (air drag), 1/s", dict(lo=0.0, hi=1e4)),
+        "density": ("float", "mass per unit area", dict(lo=1e-9, hi=1e9)),
+        "plastic": ("bool", "plastic flow (Mueller 2005 sec. 4.4, and of the piece's rest shape)", {}),
+        "yield": ("float", "c_yield: strain (clusters) or offset / piece radius (pieces) where flow starts",
+                  dict(lo=0.0, hi=1e3)),
+        "creep": ("float", "c_creep, 1/s", dict(lo=0.0, hi=1e6)),
+        "max_plastic": ("float", "c_max", dict(lo=0.0, hi=1e3)),
+        "fracture": ("float", "eps_frac; 0 disables fracture", dict(lo=0.0, hi=1e6)),
+        "moments": ("bool", "disk second moments in A_pq/A_qq (splats)", {}),
+        "thickness": ("float", "shell thickness for the moments; 0 = splat spacing", dict(lo=0.0, hi=1e6)),
+        "centred_quadratic": ("bool", "centre the quadratic terms (conserves momentum)", {}),
+        "volume_preserve": ("bool", "divide A by cbrt(det A)", {}),
+        "friction": ("float", "Coulomb friction coefficient", dict(lo=0.0, hi=10.0)),
+        "restitution": ("float", "normal restitution", dict(lo=0.0, hi=1.0)),
+    }
+    out = {"preset": Key("str", None, "start from a named material (then the keys below override it)",
+                         choices=tuple(PRESETS))}
+    for name, (kind, text, extra) in help_.items():
+        value = getattr(d, "yield_" if name == "yield" else name)
+        out[name] = Key(kind, None, f"{text}; default {value!r}", **extra)
+    return out
+
+
+MATERIAL = _material_schema()
 
 PIN = {
     "below": Key("float", None, "pin splats whose height (y) is below this, in world units"),
@@ -62,15 +81,19 @@ OBJECT = {
     "name": Key("str", "object", "label"),
     "shape": Key("str", None, "procedural shape", choices=("sphere", "box", "torus", "capsule", "blob")),
     "mesh": Key("str", None, "mesh file, relative to the scene file (any format trimesh reads)"),
-    "size": Key("float", 0.5, "radius / half extent of a procedural shape", 1e-6, 1e6),
+    "size": Key("float", None, "a shape's radius / half extent (default 0.5); a mesh is scaled so that its "
+                "largest half extent is this (default: the file's own units)", 1e-6, 1e6),
+    "recentre": Key("bool", True, "move a mesh's bounding-box centre to the origin (then position places it)"),
+    "above_ground": Key("float", None, "move the object up or down so its lowest point is this high above the "
+                        "ground (0: resting on it)", 0.0, 1e6),
     "position": Key("vec3", (0.0, 0.0, 0.0), "translation"),
     "rotation": Key("vec3", (0.0, 0.0, 0.0), "rotation, XYZ Euler angles in degrees"),
     "scale": Key("float", 1.0, "uniform scale of a mesh", 1e-9, 1e9),
     "count": Key("int", 3000, "target splat count (ignored when spacing is set)", 8, 4_000_000),
     "spacing": Key("float", None, "target splat spacing, world units", 1e-7, 1e6),
     "coverage": Key("float", 0.999, "covered fraction the radii must reach", 0.5, 1.0),
-    "clusters": Key("int", None, "K; default from clusters_per_area", 1, 1_000_000),
-    "clusters_per_area": Key("float", 40.0, "cluster density when clusters is not set", 1e-6, 1e9),
+    "clusters": Key("int", None, "K; default: splats / splats_per_cluster", 1, 1_000_000),
+    "splats_per_cluster": Key("int", 80, "cluster size when clusters is not set", 4, 1_000_000),
     "overlap": Key("float", 2.0, "join clusters within (1 + overlap) * own distance", 0.0, 100.0),
     "primitive": Key("str", "splats", "splats, or points (classical shape matching)", choices=("splats", "points")),
     "color": Key("color", (0.85, 0.45, 0.40), "surface colour, RGB in [0, 1]"),
@@ -157,6 +180,7 @@ SCHEMA = {
 }
 
 MAX_TOTAL_SPLATS = 4_000_000
+DEFAULT_SHAPE_SIZE = 0.5
 
 
 def _is_number(v) -> bool:
@@ -311,11 +335,18 @@ def euler_matrix(degrees) -> np.ndarray:
 
 
 @functools.lru_cache(maxsize=32)
-def _sampled(source: str, size: float, scale: float, count: int | None, spacing: float | None,
-             coverage: float, seed: int):
+def _sampled(source: str, size: float | None, scale: float, count: int | None, spacing: float | None,
+             coverage: float, seed: int, recentre: bool = True):
     """Splats of a shape or mesh, in its own frame (cached: copies share samples)."""
     from . import geometry
-    mesh, label = geometry.load_mesh(source, size=size, seed=seed)
+    is_shape = source in geometry.SHAPES
+    mesh, label = geometry.load_mesh(source, size=size if is_shape and size else DEFAULT_SHAPE_SIZE, seed=seed)
+    if not is_shape and (recentre or size):
+        mesh = mesh.copy()
+        if recentre:
+            mesh.apply_translation(-mesh.bounds.mean(axis=0))
+        if size:
+            mesh.apply_scale(size / (0.5 * float(np.max(mesh.extents))))
     if scale != 1.0:
         mesh = mesh.copy()
         mesh.apply_scale(scale)
@@ -325,7 +356,6 @@ def _sampled(source: str, size: float, scale: float, count: int | None, spacing:
 
 
 def build_bodies(config: dict):
-    from .clustering import clusters_for_area
     from .model import Body, Material
     bodies = []
     seed0 = config["scene"]["seed"]
@@ -334,15 +364,17 @@ def build_bodies(config: dict):
         source = obj["shape"] or obj["mesh"]
         try:
             splats, area = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
-                                    obj["coverage"], seed)
+                                    obj["coverage"], seed, obj["recentre"])
         except InputError as exc:  # name the scene file and the object too
             raise InputError(f"{config['source']}: objects[{i}]: {exc}") from None
-        k = obj["clusters"] or clusters_for_area(area, obj["clusters_per_area"], len(splats))
+        k = obj["clusters"] or int(np.clip(round(len(splats) / obj["splats_per_cluster"]), 1, max(1, len(splats) // 4)))
         if k > len(splats):
             raise InputError(f"{config['source']}: objects[{i}].clusters = {k} exceeds the splat count {len(splats)}")
-        mat = obj["material"]
+        mat = dict(obj["material"])
+        preset = mat.pop("preset")
         # Scene keys are Material's fields ('yield' is a Python keyword there: yield_).
-        material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
+        given = {("yield_" if key == "yield" else key): value for key, value in mat.items() if value is not None}
+        material = Material.preset(preset, **given) if preset else Material(**given)
         rng = np.random.default_rng(seed + 7919 * i)
         clustering_cache = None
         for copy in range(obj["repeat"]):
@@ -352,6 +384,10 @@ def build_bodies(config: dict):
             transform = euler_matrix(obj["rotation"])
             transform[:3, 3] = np.asarray(obj["position"]) + offset
             placed = splats.transformed(transform)
+            if obj["above_ground"] is not None:
+                ground = config["environment"]["ground"]
+                placed = placed.transformed(_translation([0.0, ground + obj["above_ground"]
+                                                          - float(placed.positions[:, 1].min()), 0.0]))
             placed.colors = np.tile(np.asarray(obj["color"], np.float32), (len(placed), 1))
             if clustering_cache is None:
                 body = Body.from_splats(placed, k, overlap=obj["overlap"], seed=seed, area=area)
@@ -367,6 +403,12 @@ def build_bodies(config: dict):
             body.pinned = _pinned(obj["pin"], placed.positions, config["source"], f"objects[{i}].pin")
             bodies.append(body)
     return bodies
+
+
+def _translation(offset) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, 3] = offset
+    return out
 
 
 def _pinned(pin: dict, x: np.ndarray, src: str, where: str):

@@ -22,10 +22,12 @@ from .model import MODES, Body, Model, mat3, vec6
 from .state import State
 
 
-ROTATION_ITERATIONS = 6        # per cluster per substep, warm-started
-CONVERGE_ITERATIONS = 40       # first substep after a reset or a state/topology change
-SPLAT_ROTATION_ITERATIONS = 1  # per splat per substep, warm-started: F changes little per substep
-MAX_VOLUME_SCALE = 1.5      # bound on the volume-preserving rescale of A
+ROTATION_ITERATIONS = 16       # at most, per cluster per substep, warm-started (stops when converged)
+CONVERGE_ITERATIONS = 80       # at most, first substep after a reset or a state/topology change
+ROTATION_TOLERANCE = 2.0e-6    # radians: an update below this ends the rotation extraction
+SPLAT_ROTATION_ITERATIONS = 8  # per drawn splat frame, warm-started
+MAX_VOLUME_SCALE = 1.5
+CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)      # bound on the volume-preserving rescale of A
 
 
 # ---------------------------------------------------------------------- math helpers
@@ -46,26 +48,31 @@ def quat_mul(a, b):
 
 
 @ti.func
-def extract_rotation(a, q, iterations):
-    """Rotation of `a` as a unit quaternion, refined from `q` (Mueller et al. 2016).
+def extract_rotation(a, q, iterations, disk_trace):
+    """Rotation of `a + R M` as a unit quaternion, refined from `q` (Mueller et al. 2016),
+    R being the current iterate and M a symmetric disk-moment sum of trace `disk_trace`:
+    R M adds no torque, only tr(M) to the denominator (METHOD.md section 4).
 
-    Always a proper rotation (det +1), finite for degenerate and inverted `a`."""
+    Stops when the update is below ROTATION_TOLERANCE (radians) or after
+    `iterations`. Always a proper rotation (det +1), finite for degenerate and
+    inverted `a`."""
     for _ in range(iterations):
         r = quat_to_matrix(q)
         omega = ti.Vector([0.0, 0.0, 0.0])
-        dots = 0.0
+        dots = disk_trace
         for k in ti.static(range(3)):
             rk = ti.Vector([r[0, k], r[1, k], r[2, k]])
             ak = ti.Vector([a[0, k], a[1, k], a[2, k]])
             omega += rk.cross(ak)
             dots += rk.dot(ak)
-        omega /= ti.abs(dots) + 1.0e-9
-        if omega.norm_sqr() > 1.0e-18:
-            # Rotate by omega: (1, omega / 2) normalised turns by 2 atan(|omega| / 2), which
-            # equals |omega| to second order and never overshoots; no sin/cos per iteration.
-            dq = ti.Vector([1.0, 0.5 * omega[0], 0.5 * omega[1], 0.5 * omega[2]])
-            q = quat_mul(dq, q)
-            q /= q.norm() + 1.0e-30
+        omega /= ti.abs(dots) + 1.0e-30
+        if omega.norm_sqr() < ROTATION_TOLERANCE ** 2:
+            break
+        # Rotate by omega: (1, omega / 2) normalised turns by 2 atan(|omega| / 2), which
+        # equals |omega| to second order and never overshoots; no sin/cos per iteration.
+        dq = ti.Vector([1.0, 0.5 * omega[0], 0.5 * omega[1], 0.5 * omega[2]])
+        q = quat_mul(dq, q)
+        q /= q.norm() + 1.0e-30
     return q
 
 
@@ -145,15 +152,27 @@ class Solver:
     def substep(self, h: ti.f32, iterations: ti.i32, spread: ti.i32, gx: ti.f32, gy: ti.f32, gz: ti.f32,
                 fracture_on: ti.i32, frames: ti.i32):
         """One substep in two parallel loops (one kernel launch): shape matching of
-        every cluster (one thread per cluster; `spread`: see runtime.parallel_spread),
-        then one pass over the splats. Both loops take every stored membership
-        as active: anything that deactivates one (tears, cuts) rebuilds the
-        memberships before the next substep (refresh_topology)."""
-        for t in range(self.model.k * spread):
+        every cluster and of every piece (the top level of the hierarchy; one thread
+        each; `spread`: see runtime.parallel_spread), then one pass over the splats.
+        Both loops take every stored membership as active: anything that
+        deactivates one (tears, cuts) rebuilds the memberships before the next
+        substep (refresh_topology)."""
+        k = self.model.k
+        for t in range((k + self.state.piece_capacity) * spread):
             if t % spread == 0:
-                self.match_cluster(t // spread, h, iterations)
+                c = t // spread
+                if c < k:
+                    self.match_cluster(c, h, iterations)
+                else:
+                    self.match_piece(c - k, iterations)
         for i in range(self.model.n):
             self.integrate_splat(i, h, ti.Vector([gx, gy, gz]), fracture_on, frames)
+
+    @ti.func
+    def needs_local_goals(self, o):
+        """Rigid objects move with their piece alone; their clusters only mark
+        where fracture would tear and where cuts separate."""
+        return self.model.obj_solid[o] < 1.0 or self.model.obj_fracture[o] > 0
 
     @ti.func
     def match_cluster(self, c, h, iterations):
@@ -164,6 +183,7 @@ class Solver:
         offsets q0, and S_p enters only through the rigid part R q = R S_p q0.
         The goal matrix stored acts on the uncentred rest lift [q0, quad(q0)];
         the centring of the quadratic terms is in the per-cluster goal offset.
+        The disk moments enter as R_c M_c (cluster rotation, rest moment sum).
 
         One pass: with y = x - ref (ref: last centre, so y is small) and d the
         new centre minus ref, sum w m (x - cm) q~^T = sum w m y q~^T - d (sum w m q~)^T,
@@ -173,144 +193,263 @@ class Solver:
         o = self.model.cluster_object[c]
         start, end = self.state.cluster_offset[c], self.state.cluster_offset[c + 1]
         ref = self.state.cm[c]
+        full = self.needs_local_goals(o)
         quadratic = self.model.obj_mode[o] == 2
-        moments = self.model.obj_moments[o]
         msum = 0.0
         ysum = ti.Vector([0.0, 0.0, 0.0])
         apq9 = ti.Matrix.zero(ti.f32, 3, 9)
-        moment = mat3(0.0)
         for j in range(start, end):
             i = self.state.mem_splat[j]
             wm = self.state.mem_mass_weight[j]
-            q0 = self.state.mem_rest[j]
             y = wm * (self.state.position[i] - ref)
             msum += wm
             ysum += y
-            for r in ti.static(range(3)):
-                for k in ti.static(range(3)):
-                    apq9[r, k] += y[r] * q0[k]
-            if quadratic:
-                quad = quadratic_terms(q0)
-                for r in ti.static(range(3)):
-                    for k in ti.static(range(6)):
-                        apq9[r, 3 + k] += y[r] * quad[k]
-            if moments:
-                moment += self.state.mem_weight[j] * self.state.splat_moment[i]
-        if msum > 0:
-            d = ysum / msum
-            apq9 -= d.outer_product(self.state.rest_lift_sum[c])
-            for r in ti.static(range(3)):
-                for k in ti.static(range(3)):
-                    apq9[r, k] += moment[r, k]
-            apq0 = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)])
-            sp = self.state.plastic[c]
-            qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations)
-            rot = quat_to_matrix(qr)
-            rot_sp = rot @ sp
-            a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
-            det = a_lin.determinant()
-            scale = 1.0
-            if self.model.obj_volume[o] and det > 1.0e-12:
-                scale = volume_scale(det)
-            a_lin *= scale
-            mode = self.model.obj_mode[o]
-            beta = self.model.obj_beta[o]
-            goal = ti.Matrix.zero(ti.f32, 3, 9)
-            offset = d
-            for r in ti.static(range(3)):
-                for k in ti.static(range(3)):
-                    goal[r, k] = rot_sp[r, k]
-            if mode == 1:
+            if full:
+                q0 = self.state.mem_rest[j]
                 for r in ti.static(range(3)):
                     for k in ti.static(range(3)):
-                        goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot_sp[r, k]
-            elif mode == 2:
-                a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
-                # The quadratic fit's linear block is ill-determined on thin
-                # clusters; its volume correction uses the linear fit's det.
-                mean = self.state.quad_mean[c]
-                for r in ti.static(range(3)):
-                    for k in ti.static(range(9)):
-                        if ti.static(k < 3):
-                            goal[r, k] = beta * scale * a9[r, k] + (1 - beta) * rot_sp[r, k]
-                        else:
-                            goal[r, k] = beta * a9[r, k]
-                            offset[r] -= goal[r, k] * mean[k - 3]  # centring, folded into the offset
-            if self.model.obj_plastic[o]:
-                self.state.plastic[c] = plastic_flow(rot.transpose() @ a_lin @ safe_inverse3(sp), sp, h,
-                                                     self.model.obj_yield[o], self.model.obj_creep[o],
-                                                     self.model.obj_max_plastic[o])
+                        apq9[r, k] += y[r] * q0[k]
+                if quadratic:
+                    quad = quadratic_terms(q0)
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(6)):
+                            apq9[r, 3 + k] += y[r] * quad[k]
+        if msum > 0:
+            d = ysum / msum
             self.state.cm[c] = ref + d
             self.state.cm_ref[c] = ref
-            self.state.goal_offset[c] = offset
-            self.state.cluster_rotation[c] = qr
-            self.state.goal_matrix[c] = goal
+            if full:
+                self.cluster_goal(c, o, h, iterations, d, apq9)
+
+    @ti.func
+    def cluster_goal(self, c, o, h, iterations, d, apq9):
+        """Rotation, goal matrix and plastic flow of cluster c from its A_pq sums."""
+        apq9 -= d.outer_product(self.state.rest_lift_sum[c])
+        moment = mat3(0.0)
+        if self.model.obj_moments[o]:
+            moment = self.state.rest_moment[c]
+        apq0 = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)])
+        sp = self.state.plastic[c]
+        disk = moment @ sp.transpose()
+        qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations, disk.trace())
+        rot = quat_to_matrix(qr)
+        disk_term = rot @ moment
+        apq0 += disk_term
+        for r in ti.static(range(3)):
+            for k in ti.static(range(3)):
+                apq9[r, k] += disk_term[r, k]
+        rot_sp = rot @ sp
+        a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
+        det = a_lin.determinant()
+        scale = 1.0
+        if self.model.obj_volume[o] and det > 1.0e-12:
+            scale = volume_scale(det)
+        a_lin *= scale
+        mode = self.model.obj_mode[o]
+        beta = self.model.obj_beta[o]
+        goal = ti.Matrix.zero(ti.f32, 3, 9)
+        offset = d
+        for r in ti.static(range(3)):
+            for k in ti.static(range(3)):
+                goal[r, k] = rot_sp[r, k]
+        if mode == 1:
+            for r in ti.static(range(3)):
+                for k in ti.static(range(3)):
+                    goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot_sp[r, k]
+        elif mode == 2:
+            a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
+            # The whole quadratic map is scaled (by the linear fit's volume factor:
+            # the quadratic fit's linear block is ill-determined on thin clusters);
+            # scaling only its linear block would make the goals exert a torque.
+            mean = self.state.quad_mean[c]
+            for r in ti.static(range(3)):
+                for k in ti.static(range(9)):
+                    if ti.static(k < 3):
+                        goal[r, k] = beta * scale * a9[r, k] + (1 - beta) * rot_sp[r, k]
+                    else:
+                        goal[r, k] = beta * scale * a9[r, k]
+                        offset[r] -= goal[r, k] * mean[k - 3]  # centring, folded into the offset
+        if self.model.obj_plastic[o]:
+            self.state.plastic[c] = plastic_flow(rot.transpose() @ a_lin @ safe_inverse3(sp), sp, h,
+                                                 self.model.obj_yield[o], self.model.obj_creep[o],
+                                                 self.model.obj_max_plastic[o])
+        self.state.goal_offset[c] = offset
+        self.state.cluster_rotation[c] = qr
+        self.state.goal_matrix[c] = goal
+
+    @ti.func
+    def match_piece(self, p, iterations):
+        """Shape matching of piece p as one cluster of all its splats (the top of
+        the hierarchy: it keeps the object a solid, whatever the number of
+        clusters), and its rigid motion (centre velocity, angular velocity) for the
+        damping. Offsets are summed from ref (last centre) as in match_cluster.
+
+        The fit weighs a splat held by something immovable (the ground, an
+        obstacle, a probe, a pin, a grabber: `contact`) CONTACT_WEIGHT times its
+        mass, as PBD scales the mass of constrained particles: the piece's goal then
+        follows its supports instead of pulling them back in, so a resting object
+        stands on them instead of sinking around a few contact splats. Without
+        contact the weights are the masses and the goals and the damping conserve
+        linear and angular momentum."""
+        start, end = self.state.piece_offset[p], self.state.piece_offset[p + 1]
+        if end > start:
+            o = self.state.piece_object[p]
+            ref = self.state.piece_cm[p]
+            wsum = 0.0
+            yw = ti.Vector([0.0, 0.0, 0.0])
+            qw = ti.Vector([0.0, 0.0, 0.0])
+            vw = ti.Vector([0.0, 0.0, 0.0])
+            lw = ti.Vector([0.0, 0.0, 0.0])   # sum w y x v
+            ayq = mat3(0.0)
+            aqq = mat3(0.0)
+            ayy = mat3(0.0)
+            for jj in range(start, end):
+                i = self.state.piece_order[jj]
+                w = self.model.mass[i] * (1.0 + CONTACT_WEIGHT * self.state.contact[i])
+                y = self.state.position[i] - ref
+                v = self.state.velocity[i]
+                q = self.state.piece_rest[i]
+                wy, wq = w * y, w * q
+                wsum += w
+                yw += wy
+                qw += wq
+                vw += w * v
+                lw += wy.cross(v)
+                ayq += wy.outer_product(q)
+                aqq += wq.outer_product(q)
+                ayy += wy.outer_product(y)
+            d = yw / wsum
+            qbar = qw / wsum
+            moment = self.state.piece_moment[p]
+            apq = ayq - wsum * d.outer_product(qbar)
+            qr = extract_rotation(apq, self.state.piece_rotation[p], iterations, moment.trace())
+            rot = quat_to_matrix(qr)
+            goal = rot
+            if self.model.obj_mode[o] != 0:
+                a_lin = (apq + rot @ moment) @ safe_inverse3(aqq - wsum * qbar.outer_product(qbar) + moment)
+                det = a_lin.determinant()
+                if self.model.obj_volume[o] and det > 1.0e-12:
+                    a_lin *= volume_scale(det)
+                beta = self.model.obj_beta[o]
+                goal = beta * a_lin + (1 - beta) * rot
+            # Rigid motion (same weights): v_cm and omega = I^-1 L about the centre;
+            # held splats dominate it, so the damping also stills bouncing on a support.
+            spread = ayy - wsum * d.outer_product(d)
+            inertia = spread.trace() * ti.Matrix.identity(ti.f32, 3) - spread
+            ang = lw - d.cross(vw)
+            omega = ti.Vector([0.0, 0.0, 0.0])
+            if ti.abs(inertia.determinant()) > 1.0e-20 * ti.pow(inertia.trace(), 3.0):
+                omega = inertia.inverse() @ ang
+            self.state.piece_cm[p] = ref + d
+            self.state.piece_qbar[p] = qbar
+            self.state.piece_rotation[p] = qr
+            self.state.piece_goal[p] = goal
+            self.state.piece_velocity[p] = vw / wsum
+            self.state.piece_omega[p] = omega
 
     @ti.func
     def integrate_splat(self, i, h, gravity, fracture_on, frames):
-        """Splat i: averaged goal, fracture test, integration, contact (contact.py),
-        and its frame: the rotation (for the disk term of the next matching), with
-        `frames` also the ellipse axes and normal."""
+        """Splat i: its goal blended over the two levels (the mean of its clusters'
+        goals, and its piece's), fracture test, damping, integration, contact
+        (contact.py), plastic flow of its piece rest offset, and with `frames` its
+        frame (rotation, ellipse axes and normal)."""
         o = self.model.object_id[i]
         x = self.state.position[i]
         gsum = ti.Vector([0.0, 0.0, 0.0])
         fsum = mat3(0.0)
         wsum = 0.0
         points = self.model.obj_points[o]
-        # The splat rotation (disk term of match_cluster) is kept current every
-        # substep; the ellipse axes and normal are drawn once per frame (`frames`).
-        with_frame = not points and (frames or self.model.obj_moments[o])
+        with_frame = not points and frames
         tear = fracture_on and self.model.obj_fracture[o] > 0
         quadratic = self.model.obj_mode[o] == 2
+        solid = self.model.obj_solid[o]
         start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
-        for jj in range(start, end):
-            c = self.state.smem_cluster[jj]
-            w = self.state.smem_weight[jj]
-            q0 = self.state.smem_rest[jj]
-            goal_m = self.state.goal_matrix[c]
-            jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
-            d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
-            if quadratic:
+        if self.needs_local_goals(o):
+            for jj in range(start, end):
+                c = self.state.smem_cluster[jj]
+                w = self.state.smem_weight[jj]
+                q0 = self.state.smem_rest[jj]
+                goal_m = self.state.goal_matrix[c]
+                jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
+                d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
+                if quadratic:
+                    if with_frame:
+                        # The quadratic terms are homogeneous of degree 2, so their
+                        # value is half their Jacobian times q0 (Euler).
+                        quad_jac = quadratic_part_jacobian(goal_m, q0)
+                        d += 0.5 * (quad_jac @ q0)
+                        jac += quad_jac
+                    else:
+                        quad = quadratic_terms(q0)
+                        for r in ti.static(range(3)):
+                            for k in ti.static(range(6)):
+                                d[r] += goal_m[r, 3 + k] * quad[k]
+                if tear:
+                    self.mem_goal[self.state.splat_mem[jj]] = x + d
+                gsum += w * d
+                wsum += w
                 if with_frame:
-                    # The quadratic terms are homogeneous of degree 2, so their
-                    # value is half their Jacobian times q0 (Euler).
-                    quad_jac = quadratic_part_jacobian(goal_m, q0)
-                    d += 0.5 * (quad_jac @ q0)
-                    jac += quad_jac
-                else:
-                    quad = quadratic_terms(q0)
-                    for r in ti.static(range(3)):
-                        for k in ti.static(range(6)):
-                            d[r] += goal_m[r, 3 + k] * quad[k]
-            if tear:
-                self.mem_goal[self.state.splat_mem[jj]] = x + d
-            gsum += w * d
-            wsum += w
-            if with_frame:
-                fsum += w * jac
+                    fsum += w * jac
         disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
+        frame = mat3(0.0)
         if wsum > 0:
             disp = gsum / wsum
+            frame = fsum / wsum
         if tear:
             self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
-        v = self.state.velocity[i] + self.model.obj_alpha[o] * disp / h + h * gravity
-        v *= ti.max(0.0, 1.0 - self.model.obj_damping[o] * h)
-        x, v = self.env.contact_splat(i, o, x + h * v, v)
+        v = self.state.velocity[i]
+        p = self.state.splat_piece[i]
+        if p >= 0:
+            cm = self.state.piece_cm[p]
+            piece_goal = self.state.piece_goal[p]
+            rest = self.state.piece_rest[i] - self.state.piece_qbar[p]
+            piece_disp = piece_goal @ rest + cm - x
+            if wsum > 0:
+                disp = (1.0 - solid) * disp + solid * piece_disp
+                frame = (1.0 - solid) * frame + solid * piece_goal
+            else:
+                disp, frame = piece_disp, piece_goal
+            # Damping of the motion relative to the piece's rigid motion: conserves
+            # linear and angular momentum, leaves a spinning or falling body alone.
+            rigid_v = self.state.piece_velocity[p] + self.state.piece_omega[p].cross(x - cm)
+            v += self.model.obj_damp[o] * (rigid_v - v)
+            if self.state.piece_plastic[p]:
+                self.piece_plastic_flow(i, p, o, x - cm, rest, h)
+        v += self.model.obj_pull[o] * disp / h + h * gravity
+        v *= 1.0 - self.model.obj_drag[o]
+        free = x + h * v
+        x, v = self.env.contact_splat(i, o, free, v)
+        self.state.contact[i] = 1 if (x - free).norm_sqr() > 0 or self.state.pinned[i] else 0
         self.state.velocity[i] = v
         self.state.position[i] = x
-        if with_frame and wsum > 0:
-            self.update_splat_frame(i, fsum / wsum, frames)
+        if with_frame and (wsum > 0 or p >= 0):
+            self.update_splat_frame(i, frame)
 
     @ti.func
-    def update_splat_frame(self, i, f, axes):
-        """Frame rotation = rotation of F, and the disk moment R_i M_i it turns (for
-        the next matching); with `axes`, ellipse axes F t r and normal F^-T n0 (METHOD.md 5)."""
-        qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS)
+    def piece_plastic_flow(self, i, p, o, offset, rest, h):
+        """Plastic flow of the top level: where splat i has left its place in the
+        rotated rest shape by more than c_yield times the piece's radius, its rest
+        offset creeps towards where it is (rate c_creep), at most c_max times the
+        radius from where it started."""
+        radius = self.state.piece_radius[p]
+        rot = quat_to_matrix(self.state.piece_rotation[p])
+        strain = rot.transpose() @ offset - rest
+        if strain.norm() > self.model.obj_yield[o] * radius:
+            q = self.state.piece_rest[i] + ti.min(1.0, h * self.model.obj_creep[o]) * strain
+            origin = self.model.rest_position[i] - self.state.piece_rest_cm[p]
+            flow = q - origin
+            cap = self.model.obj_max_plastic[o] * radius
+            if flow.norm() > cap:
+                q = origin + flow * (cap / flow.norm())
+            self.state.piece_rest[i] = q
+
+    @ti.func
+    def update_splat_frame(self, i, f):
+        """Frame of a drawn splat: rotation of F (warm-started), ellipse axes F t r
+        and normal F^-T n0 (METHOD.md 5)."""
+        qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS, 0.0)
         self.state.rotation[i] = qr
-        if self.model.obj_moments[self.model.object_id[i]]:
-            self.state.splat_moment[i] = quat_to_matrix(qr) @ self.model.moment[i]
-        if axes:
-            self.update_splat_axes(i, f, qr)
+        self.update_splat_axes(i, f, qr)
 
     @ti.func
     def update_splat_axes(self, i, f, qr):
@@ -458,6 +597,7 @@ class Simulation:
         self.env.update_tools(self.time, h)
         self.env.move_handle(h, remaining)
         fracture = self.fracture_enabled and self._fracturing
+        self.model.set_substep(h)
         self.solver.substep(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS, self._cluster_spread,
                             *self._gravity, int(fracture), int(frames))
         self._converge = False

@@ -20,8 +20,7 @@ class State:
         # Splats.
         self.position = ti.Vector.field(3, ti.f32, n)
         self.velocity = ti.Vector.field(3, ti.f32, n)
-        self.rotation = ti.Vector.field(4, ti.f32, n)      # quaternion (w, x, y, z) of the splat frame
-        self.splat_moment = ti.Matrix.field(3, 3, ti.f32, n)  # R_i times the rest moment: the disk term of A_pq
+        self.rotation = ti.Vector.field(4, ti.f32, n)      # quaternion (w, x, y, z) of the splat frame (drawn frames)
         self.axis_u = ti.Vector.field(3, ti.f32, n)        # semi-axes of the (elliptical) splat, world
         self.axis_v = ti.Vector.field(3, ti.f32, n)
         self.normal = ti.Vector.field(3, ti.f32, n)
@@ -50,6 +49,7 @@ class State:
         self.quad_mean = ti.Vector.field(6, ti.f32, k)
         self.rest_lift_sum = ti.Vector.field(9, ti.f32, k)  # sum of w m [q0, quadratic terms of q0]
         self.proxy_radius = ti.field(ti.f32, k)
+        self.rest_moment = ti.Matrix.field(3, 3, ti.f32, k)  # M_c: sum of rest disk moments; enters A_pq as R_c M_c
         self.piece = ti.field(ti.i32, k)
         self.cm = ti.Vector.field(3, ti.f32, k)
         # Goal of a membership: x + (cm_ref - x) + goal_offset + G [q0, quad(q0)]. The small
@@ -62,6 +62,26 @@ class State:
         self.goal_matrix = ti.Matrix.field(3, 9, ti.f32, k)
         self.cluster_push = ti.Vector.field(3, ti.f32, k)  # proxy-collision displacement
         self.topology_dirty = ti.field(ti.i32, ())
+        # Top level of the cluster hierarchy: one cluster per piece (connected cluster
+        # group) holding all of its splats. At most one piece per cluster.
+        self.piece_capacity = k
+        self.splat_piece = ti.field(ti.i32, n)            # -1: in no cluster
+        self.piece_rest = ti.Vector.field(3, ti.f32, n)   # offset from the piece's rest centre (plastic flow moves it)
+        self.piece_order = ti.field(ti.i32, n)            # splats sorted by piece
+        self.piece_offset = ti.field(ti.i32, k + 1)
+        self.piece_object = ti.field(ti.i32, k)
+        self.piece_plastic = ti.field(ti.i32, k)
+        self.piece_moment = ti.Matrix.field(3, 3, ti.f32, k)
+        self.piece_radius = ti.field(ti.f32, k)           # rms rest radius
+        self.piece_cm = ti.Vector.field(3, ti.f32, k)       # centre of the (contact-weighted) fit, match_piece
+        self.contact = ti.field(ti.i32, n)                  # held by an obstacle, probe, pin or grabber last substep
+        self.piece_rest_cm = ti.Vector.field(3, ti.f32, k)  # rest centre the offsets were measured from
+        self.piece_qbar = ti.Vector.field(3, ti.f32, k)   # mean rest offset (non-zero after plastic flow)
+        self.piece_rotation = ti.Vector.field(4, ti.f32, k)
+        self.piece_goal = ti.Matrix.field(3, 3, ti.f32, k)
+        self.piece_velocity = ti.Vector.field(3, ti.f32, k)  # rigid motion of the piece (for damping)
+        self.piece_omega = ti.Vector.field(3, ti.f32, k)
+        self.host_piece_rest_cm = np.zeros((k, 3))
         self.n_pieces = 1
         self.host_mem_splat = model.host_mem_splat.copy()
         self.host_mem_cluster = model.host_mem_cluster.copy()
@@ -72,13 +92,13 @@ class State:
         """Back to the model's rest state, intact memberships, no plastic flow."""
         m = self.model
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-        self._load_splats(f32(m.host_rest_position), f32(m.host_velocity), f32(m.host_moment),
+        self._load_splats(f32(m.host_rest_position), f32(m.host_velocity),
                           f32(m.host_tangent_u * m.host_radius[:, None]), f32(m.host_tangent_v * m.host_radius[:, None]),
                           f32(m.host_normal), f32(np.asarray([b.interior_color for b in m.bodies])[m.host_object]),
                           np.ascontiguousarray(m.host_pinned, np.int32))
         self.host_mem_splat = m.host_mem_splat.copy()
         self.host_mem_cluster = m.host_mem_cluster.copy()
-        self.upload_memberships(self.host_mem_splat, self.host_mem_cluster)
+        self.upload_memberships(self.host_mem_splat, self.host_mem_cluster, plastic_rest=m.host_rest_position)
         self._reset_clusters()
 
     # One kernel per group instead of a from_numpy per field: each from_numpy
@@ -86,7 +106,7 @@ class State:
     # simulation take seconds.
     @ti.kernel
     def _load_splats(self, position: ti.types.ndarray(dtype=vec3, ndim=1), velocity: ti.types.ndarray(dtype=vec3, ndim=1),
-                     moment: ti.types.ndarray(dtype=mat3, ndim=1), axis_u: ti.types.ndarray(dtype=vec3, ndim=1),
+                     axis_u: ti.types.ndarray(dtype=vec3, ndim=1),
                      axis_v: ti.types.ndarray(dtype=vec3, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
                      interior: ti.types.ndarray(dtype=vec3, ndim=1), pinned: ti.types.ndarray(dtype=ti.i32, ndim=1)):
         for i in range(self.model.n):
@@ -94,12 +114,12 @@ class State:
             self.pin_target[i] = position[i]
             self.velocity[i] = velocity[i]
             self.rotation[i] = ti.Vector([1.0, 0.0, 0.0, 0.0])
-            self.splat_moment[i] = moment[i]
             self.axis_u[i] = axis_u[i]
             self.axis_v[i] = axis_v[i]
             self.normal[i] = normal[i]
             self.interior_color[i] = interior[i]
             self.pinned[i] = pinned[i]
+            self.contact[i] = pinned[i]
 
     @ti.kernel
     def _reset_clusters(self):
@@ -110,6 +130,7 @@ class State:
             self.cm[c] = self.rest_cm[c]
             self.cm_ref[c] = self.rest_cm[c]
             self.goal_offset[c] = ti.Vector([0.0, 0.0, 0.0])
+            self.piece_rotation[c] = ti.Vector([1.0, 0.0, 0.0, 0.0])
 
     @ti.kernel
     def _load_memberships(self, count: ti.i32, splat: ti.types.ndarray(dtype=ti.i32, ndim=1),
@@ -136,7 +157,8 @@ class State:
                            splat_offset: ti.types.ndarray(dtype=ti.i32, ndim=1),
                            rest_cm: ti.types.ndarray(dtype=vec3, ndim=1), aqq_inv: ti.types.ndarray(dtype=mat3, ndim=1),
                            aqq9_inv: ti.types.ndarray(dtype=mat9, ndim=1), quad_mean: ti.types.ndarray(dtype=vec6, ndim=1),
-                           lift_sum: ti.types.ndarray(dtype=vec9, ndim=1), proxy: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+                           lift_sum: ti.types.ndarray(dtype=vec9, ndim=1), proxy: ti.types.ndarray(dtype=ti.f32, ndim=1),
+                           moment: ti.types.ndarray(dtype=mat3, ndim=1)):
         for c in range(self.model.k + 1):
             self.cluster_offset[c] = cluster_offset[c]
             if c < self.model.k:
@@ -146,11 +168,14 @@ class State:
                 self.quad_mean[c] = quad_mean[c]
                 self.rest_lift_sum[c] = lift_sum[c]
                 self.proxy_radius[c] = proxy[c]
+                self.rest_moment[c] = moment[c]
         for i in range(self.model.n + 1):
             self.splat_mem_offset[i] = splat_offset[i]
 
-    def upload_memberships(self, mem_splat: np.ndarray, mem_cluster: np.ndarray) -> None:
-        """Sort memberships by cluster, build both CSR indexes, recompute rest data."""
+    def upload_memberships(self, mem_splat: np.ndarray, mem_cluster: np.ndarray, plastic_rest=None) -> None:
+        """Sort memberships by cluster, build both CSR indexes, recompute rest data
+        (of the clusters and of the pieces; `plastic_rest`: the rest positions the
+        pieces' plastic flow has reached, default: read back from the state)."""
         m = self.model
         order = np.lexsort((mem_splat, mem_cluster))
         mem_splat, mem_cluster = mem_splat[order], mem_cluster[order]
@@ -167,11 +192,12 @@ class State:
         self._load_cluster_rest(i32(np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))])),
                                 i32(np.concatenate([[0], np.cumsum(np.bincount(mem_splat, minlength=m.n))])),
                                 f32(rest["cm"]), f32(rest["aqq_inv"]), f32(rest["aqq9_inv"]), f32(rest["quad_mean"]),
-                                f32(rest["lift_sum"]), f32(rest["proxy_radius"]))
+                                f32(rest["lift_sum"]), f32(rest["proxy_radius"]), f32(rest["moment"]))
         self.host_mem_splat, self.host_mem_cluster = mem_splat, mem_cluster
         self.cluster_mass = rest["mass"]
         self.host_mem_mass_weight = rest["mass_weight"]
         self._label_pieces()
+        self._upload_pieces(self.plastic_rest_positions() if plastic_rest is None else plastic_rest)
         self.topology_dirty[None] = 0
 
     def recentre(self) -> None:
@@ -185,6 +211,17 @@ class State:
         for d in range(3):
             cm[live, d] = np.bincount(cl, wm * x[:, d], k)[live] / self.cluster_mass[live]
         self.cm.from_numpy(cm.astype(np.float32))
+        self.piece_cm.from_numpy(self._piece_centres().astype(np.float32))
+
+    def _piece_centres(self) -> np.ndarray:
+        """Current centre of mass of every piece slot (float64)."""
+        m, cap = self.model, self.piece_capacity
+        piece = self.host_splat_piece_slot
+        live = piece >= 0
+        x = self.position.to_numpy().astype(np.float64)
+        mass, idx = np.where(live, m.host_mass, 0.0), np.where(live, piece, 0)
+        total = np.maximum(np.bincount(idx, mass, cap), 1e-300)
+        return np.stack([np.bincount(idx, mass * x[:, d], cap) for d in range(3)], 1) / total[:, None]
 
     def _label_pieces(self) -> None:
         """Connected components of the cluster graph (clusters sharing a splat)."""
@@ -200,6 +237,74 @@ class State:
         self.piece.from_numpy(cluster_labels.astype(np.int32))
         self.host_cluster_piece = cluster_labels
         self.host_splat_piece = labels[: m.n]
+
+    def plastic_rest_positions(self) -> np.ndarray:
+        """Rest positions as the pieces' plastic flow has moved them (float64)."""
+        q = self.piece_rest.to_numpy().astype(np.float64)
+        piece = self.splat_piece.to_numpy()
+        out = self.model.host_rest_position.copy()
+        live = piece >= 0
+        out[live] = q[live] + self.host_piece_rest_cm[piece[live]]
+        return out
+
+    def _upload_pieces(self, plastic_rest: np.ndarray) -> None:
+        """The top level of the hierarchy: a cluster per piece, over all its splats."""
+        m = self.model
+        has_cluster = np.bincount(self.host_mem_splat, minlength=m.n) > 0
+        labels = np.where(has_cluster, self.host_splat_piece, -1)
+        used, piece_of = np.unique(labels[has_cluster], return_inverse=True)
+        splat_piece = np.full(m.n, -1, np.int64)
+        splat_piece[has_cluster] = piece_of
+        p_count = len(used)
+        cap = self.piece_capacity
+        assert p_count <= cap, "a piece without a cluster"
+        rest = m.piece_rest(np.asarray(plastic_rest, np.float64), splat_piece, cap)
+        self.host_piece_rest_cm = rest["cm"]
+        order = np.argsort(np.where(splat_piece >= 0, splat_piece, cap), kind="stable")
+        offset = np.concatenate([[0], np.cumsum(np.bincount(splat_piece[splat_piece >= 0], minlength=cap))])
+        first = order[np.minimum(offset[:-1], max(m.n - 1, 0))]
+        obj = np.where(offset[1:] > offset[:-1], m.host_object[first], 0)
+        plastic = np.array([b.material.plastic and b.material.mode != "rigid" for b in m.bodies])[obj]
+        # A piece keeps the rotation of the piece its first splat was in (warm start
+        # after a split) and starts from its current centre (the reference of its sums).
+        old_piece, old_rot = self.splat_piece.to_numpy(), self.piece_rotation.to_numpy()
+        rot = np.tile([1.0, 0.0, 0.0, 0.0], (cap, 1))
+        was = old_piece[first]
+        inherit = (offset[1:] > offset[:-1]) & (was >= 0)
+        rot[inherit] = old_rot[was[inherit]]
+        rot[np.linalg.norm(rot, axis=1) < 0.5] = [1.0, 0.0, 0.0, 0.0]
+        self.host_splat_piece_slot = splat_piece
+        cm = self._piece_centres()
+        i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
+        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
+        self._load_pieces(i32(splat_piece), f32(rest["q"]), i32(order), i32(offset), i32(obj), i32(plastic),
+                          f32(rest["moment"]), f32(rest["radius"]), f32(rot), f32(cm),
+                          f32(rest["cm"]))
+        self.host_splat_piece_slot = splat_piece
+        self.n_piece_slots = p_count
+
+    @ti.kernel
+    def _load_pieces(self, splat_piece: ti.types.ndarray(dtype=ti.i32, ndim=1), rest: ti.types.ndarray(dtype=vec3, ndim=1),
+                     order: ti.types.ndarray(dtype=ti.i32, ndim=1), offset: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     obj: ti.types.ndarray(dtype=ti.i32, ndim=1), plastic: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     moment: ti.types.ndarray(dtype=mat3, ndim=1),
+                     radius: ti.types.ndarray(dtype=ti.f32, ndim=1), rotation: ti.types.ndarray(dtype=ti.types.vector(4, ti.f32), ndim=1),
+                     cm: ti.types.ndarray(dtype=vec3, ndim=1), rest_cm: ti.types.ndarray(dtype=vec3, ndim=1)):
+        for i in range(self.model.n):
+            self.splat_piece[i] = splat_piece[i]
+            self.piece_rest[i] = rest[i]
+            self.piece_order[i] = order[i]
+        for p in range(self.piece_capacity + 1):
+            self.piece_offset[p] = offset[p]
+            if p < self.piece_capacity:
+                self.piece_object[p] = obj[p]
+                self.piece_plastic[p] = plastic[p]
+                self.piece_moment[p] = moment[p]
+                self.piece_radius[p] = radius[p]
+                self.piece_qbar[p] = ti.Vector([0.0, 0.0, 0.0])
+                self.piece_rotation[p] = rotation[p]
+                self.piece_cm[p] = cm[p]
+                self.piece_rest_cm[p] = rest_cm[p]
 
     def field_bytes(self) -> dict[str, int]:
         return _field_bytes(self)

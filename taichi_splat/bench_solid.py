@@ -1,0 +1,118 @@
+"""Solid-object benchmark: how well default materials keep their shape.
+
+    python -m taichi_splat.bench_solid [--counts 4000,16000] [--objects sphere,...] [--quick]
+
+Each object (procedural shapes and the shared real meshes, scaled so that the
+largest extent is 0.6) is built as a user would: a scene with no material table
+(the default elastic solid) and the default cluster density, resting on the
+ground. It is simulated for 3 s resting on the ground, and 3 s after a drop from
+0.3 above it; "shape error" is what is left after the best rigid fit of the final
+splat positions to the rest positions (metrics.shape_error), in % of the largest
+extent. Variants: the default substeps, 4x as many, and 24 and 60 frames/s
+(30 is the default); the same in rigid mode. Also the wall time per simulated
+second (median over the runs of the case).
+"""
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import runtime
+from .metrics import shape_error
+
+SHARED_MESHES = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
+OBJECTS = {"sphere": "sphere", "capsule": "capsule", "blob": "blob", "torus": "torus",
+           "liver": str(SHARED_MESHES / "sofa_liver2.obj"), "bunny": str(SHARED_MESHES / "sofa_Bunny.stl")}
+VARIANTS = {"default": (4, 30.0), "4x substeps": (16, 30.0), "24 fps": (4, 24.0), "60 fps": (4, 60.0)}
+DROP = 0.3
+SECONDS = 3.0
+
+
+def build_object(source: str, count: int, material: dict | None = None, size: float = 0.3, seed: int = 0,
+                 substeps: int = 4, fps: float = 30.0, extra: dict | None = None):
+    """The simulation of one object placed on the ground, built through the scene
+    format (the user's path)."""
+    from . import scene
+    obj = {"count": count, "size": size, "above_ground": 0.0, **(extra or {})}
+    obj["shape" if source in OBJECTS and OBJECTS[source] == source else "mesh"] = OBJECTS.get(source, source)
+    if material:
+        obj["material"] = dict(material)
+    config = scene.parse_scene({"scene": {"substeps": substeps, "seed": seed}, "render": {"fps": fps},
+                                "objects": [obj]}, f"<{source}>")
+    return scene.build(config).sim
+
+
+def run(sim, drop: float, substeps: int, fps: float, seconds: float = SECONDS) -> dict:
+    """Reset, lift by `drop`, simulate `seconds`; shape error and wall time."""
+    sim.reset()
+    sim.dt, sim.substeps = 1.0 / fps, substeps
+    rest = sim.model.host_rest_position
+    if drop:
+        lifted = (rest + [0.0, drop, 0.0]).astype(np.float32)
+        sim.state.position.from_numpy(lifted)
+        sim.state.pin_target.from_numpy(lifted)
+        sim.converge_rotations()
+    frames = int(round(seconds * fps))
+    start = time.perf_counter()
+    sim.step(frames)
+    x = sim.positions()
+    wall = time.perf_counter() - start
+    error = shape_error(rest, x)
+    if not np.all(np.isfinite(x)):
+        error = {"rms": float("inf"), "max": float("inf")}
+    return {**error, "wall_per_second": wall / seconds}
+
+
+def measure(objects, counts, modes=("default", "rigid"), variants=VARIANTS, progress=print) -> list[dict]:
+    rows = []
+    for name in objects:
+        for count in counts:
+            for mode in modes:
+                sim = build_object(name, count, None if mode == "default" else {"preset": mode})
+                for variant, (substeps, fps) in variants.items():
+                    row = {"object": name, "splats": sim.num_splats, "clusters": sim.model.k, "material": mode,
+                           "variant": variant}
+                    for case, drop in (("rest", 0.0), ("drop", DROP)):
+                        r = run(sim, drop, substeps, fps)
+                        row[f"{case}_rms"], row[f"{case}_max"] = 100 * r["rms"], 100 * r["max"]
+                        row[f"{case}_wall"] = r["wall_per_second"]
+                    rows.append(row)
+                    progress(f"{name:8s} {row['splats']:6d} {mode:8s} {variant:12s} rest {row['rest_rms']:.2f}/"
+                             f"{row['rest_max']:.2f} %  drop {row['drop_rms']:.2f}/{row['drop_max']:.2f} %  "
+                             f"{row['drop_wall']:.2f} s per simulated s")
+    return rows
+
+
+def markdown(rows) -> str:
+    lines = ["| object | splats | clusters | material | variant | rest rms / max % | after drop rms / max % |",
+             "|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['object']} | {r['splats']} | {r['clusters']} | {r['material']} | {r['variant']} | "
+                     f"{r['rest_rms']:.2f} / {r['rest_max']:.2f} | {r['drop_rms']:.2f} / {r['drop_max']:.2f} |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench_solid", description=__doc__.splitlines()[0])
+    ap.add_argument("--objects", default=",".join(OBJECTS))
+    ap.add_argument("--counts", default="4000,16000")
+    ap.add_argument("--modes", default="default,rigid")
+    ap.add_argument("--quick", action="store_true", help="4000 splats, default variant only")
+    ap.add_argument("--out", default="renders/bench")
+    ap.add_argument("--arch", default=None)
+    args = ap.parse_args(argv)
+    runtime.init(args.arch)
+    counts = [4000] if args.quick else [int(c) for c in args.counts.split(",")]
+    variants = {"default": VARIANTS["default"]} if args.quick else VARIANTS
+    rows = measure(args.objects.split(","), counts, tuple(args.modes.split(",")), variants)
+    print(markdown(rows))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "solid.json").write_text(json.dumps(rows, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
