@@ -87,7 +87,10 @@ class Material:
         (per unit mass), and a substep of length h pulls k h^2 / (1 + k h^2), the
         compliant (XPBD-style, implicit) form: the same spring at any h, and a full
         projection (1) for alpha = 1 and in rigid mode. damp, drag: 1 - exp(-rate h)."""
-        if self.mode == "rigid" or self.alpha >= 1.0:
+        if self.mode == "rigid":
+            # A rigid body: positions and velocities projected on the piece's rigid motion.
+            return 1.0, 1.0, float(-np.expm1(-self.drag * h))
+        if self.alpha >= 1.0:
             pull = 1.0
         else:
             kh2 = self.alpha * h * h

@@ -284,18 +284,22 @@ class Solver:
         clusters), and its rigid motion (centre velocity, angular velocity) for the
         damping. Offsets are summed from ref (last centre) as in match_cluster.
 
-        The fit weighs a splat held by something immovable (the ground, an
-        obstacle, a probe, a pin, a grabber: `contact`) CONTACT_WEIGHT times its
-        mass, as PBD scales the mass of constrained particles: the piece's goal then
-        follows its supports instead of pulling them back in, so a resting object
-        stands on them instead of sinking around a few contact splats. Without
-        contact the weights are the masses and the goals and the damping conserve
-        linear and angular momentum."""
+        The goal's shape (rotation, linear map) is the mass-weighted fit; its
+        placement (centre) and the rigid motion weigh a splat held by something
+        immovable (the ground, an obstacle, a probe, a pin, a grabber: `contact`)
+        CONTACT_WEIGHT times its mass, as PBD scales the mass of constrained
+        particles: the goal then follows the supports instead of pulling them back
+        in, so a resting object stands on them instead of sinking around a few
+        contact splats, and the damping stills bouncing on them. Without contact
+        the weights are the masses and the goals and the damping conserve linear
+        and angular momentum."""
         start, end = self.state.piece_offset[p], self.state.piece_offset[p + 1]
         if end > start:
             o = self.state.piece_object[p]
             ref = self.state.piece_cm[p]
-            wsum = 0.0
+            msum, wsum = 0.0, 0.0
+            ym = ti.Vector([0.0, 0.0, 0.0])
+            qm = ti.Vector([0.0, 0.0, 0.0])
             yw = ti.Vector([0.0, 0.0, 0.0])
             qw = ti.Vector([0.0, 0.0, 0.0])
             vw = ti.Vector([0.0, 0.0, 0.0])
@@ -305,28 +309,32 @@ class Solver:
             ayy = mat3(0.0)
             for jj in range(start, end):
                 i = self.state.piece_order[jj]
-                w = self.model.mass[i] * (1.0 + CONTACT_WEIGHT * self.state.contact[i])
+                m = self.model.mass[i]
+                w = m * (1.0 + CONTACT_WEIGHT * self.state.contact[i])
                 y = self.state.position[i] - ref
                 v = self.state.velocity[i]
                 q = self.state.piece_rest[i]
-                wy, wq = w * y, w * q
+                my, mq, wy = m * y, m * q, w * y
+                msum += m
                 wsum += w
+                ym += my
+                qm += mq
                 yw += wy
-                qw += wq
+                qw += w * q
                 vw += w * v
                 lw += wy.cross(v)
-                ayq += wy.outer_product(q)
-                aqq += wq.outer_product(q)
+                ayq += my.outer_product(q)
+                aqq += mq.outer_product(q)
                 ayy += wy.outer_product(y)
-            d = yw / wsum
-            qbar = qw / wsum
+            dm, qbar_m = ym / msum, qm / msum
+            d, qbar = yw / wsum, qw / wsum
             moment = self.state.piece_moment[p]
-            apq = ayq - wsum * d.outer_product(qbar)
+            apq = ayq - msum * dm.outer_product(qbar_m)
             qr = extract_rotation(apq, self.state.piece_rotation[p], iterations, moment.trace())
             rot = quat_to_matrix(qr)
             goal = rot
             if self.model.obj_mode[o] != 0:
-                a_lin = (apq + rot @ moment) @ safe_inverse3(aqq - wsum * qbar.outer_product(qbar) + moment)
+                a_lin = (apq + rot @ moment) @ safe_inverse3(aqq - msum * qbar_m.outer_product(qbar_m) + moment)
                 det = a_lin.determinant()
                 if self.model.obj_volume[o] and det > 1.0e-12:
                     a_lin *= volume_scale(det)
