@@ -464,7 +464,7 @@ def run_scaling(out: Path, quick: bool) -> dict:
                 x, v = sim.positions().astype(np.float64), sim.state.velocities().astype(np.float64)
                 mat = body.material
                 row["numpy_ms_per_step"] = _median_ms(lambda: reference.step(
-                    x, v, mem, mode="quadratic", alpha=mat.alpha, beta=mat.beta, damping=mat.damping, h=1 / 240,
+                    x, v, mem, mode="quadratic", alpha=mat.step_factors(1 / 240)[0], beta=mat.beta, drag=mat.step_factors(1 / 240)[2], h=1 / 240,
                     gravity=(0, -9.81, 0), plastic=(mat.yield_, mat.creep, mat.max_plastic)), 2)
                 row["x_numpy"] = row["numpy_ms_per_step"] / step_ms
             rows.append(row)

@@ -14,6 +14,7 @@ second (median over the runs of the case).
 """
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -22,7 +23,8 @@ import numpy as np
 from . import runtime
 from .metrics import shape_error
 
-SHARED_MESHES = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
+# The project's shared real meshes (../shared/meshes beside the checkout), or TAICHI_SPLAT_MESHES.
+SHARED_MESHES = Path(os.environ.get("TAICHI_SPLAT_MESHES", Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"))
 OBJECTS = {"sphere": "sphere", "capsule": "capsule", "blob": "blob", "torus": "torus",
            "liver": str(SHARED_MESHES / "sofa_liver2.obj"), "bunny": str(SHARED_MESHES / "sofa_Bunny.stl")}
 VARIANTS = {"default": (4, 30.0), "4x substeps": (16, 30.0), "24 fps": (4, 24.0), "60 fps": (4, 60.0)}

@@ -77,8 +77,8 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
         sim.dt, sim.substeps = H, 1
         x, v = sim.positions().astype(np.float64), sim.state.velocities().astype(np.float64)
         mat = body.material
-        np_time = _median_time(lambda: reference.step(x, v, mem, mode=mode, alpha=mat.alpha, beta=mat.beta,
-                                                      damping=mat.damping, h=H, gravity=(0, -9.81, 0),
+        np_time = _median_time(lambda: reference.step(x, v, mem, mode=mode, alpha=mat.step_factors(H)[0], beta=mat.beta,
+                                                      drag=mat.step_factors(H)[2], h=H, gravity=(0, -9.81, 0),
                                                       plastic=(mat.yield_, mat.creep, mat.max_plastic) if plastic else None),
                                numpy_repeats)
         rows.append({"n": n, "k": m.k, "memberships": m.m, "mode": mode + ("+plastic" if plastic else ""),

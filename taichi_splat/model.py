@@ -29,6 +29,7 @@ PRIMITIVES = {"splats": 0, "points": 1}
 # The substep at which `alpha` is the fraction of the way to the goal per substep
 # (30 frames/s, 4 substeps). Other substeps get the same stiffness (see step_factors).
 REFERENCE_SUBSTEP = 1.0 / 120.0
+DEFAULT_SOLID = 0.5
 
 
 @dataclasses.dataclass
@@ -40,7 +41,7 @@ class Material:
     mode: str = "linear"            # rigid | linear | quadratic
     alpha: float = 0.5              # stiffness: fraction of the way to the goal per 1/120 s substep
     beta: float = 0.5               # deformable share of the goal (linear/quadratic)
-    solid: float = 0.5              # share of the goal from the whole piece (top of the cluster hierarchy)
+    solid: float | None = None      # share of the goal from the whole piece (top of the hierarchy); None: 1 if rigid, else 0.5
     damping: float = 4.0            # decay rate of deformation velocity (relative to the piece's rigid motion), 1/s
     drag: float = 0.0               # decay rate of all velocity (air drag), 1/s
     density: float = 1.0            # mass per unit surface area
@@ -59,7 +60,10 @@ class Material:
     def validate(self, where: str = "material") -> None:
         if self.mode not in MODES:
             raise InputError(f"{where}.mode: unknown mode {self.mode!r}; allowed: {', '.join(MODES)}")
-        checks = {"alpha": (0.0, 1.0, False), "beta": (0.0, 1.0, True), "solid": (0.0, 1.0, True),
+        if self.solid is not None and not (isinstance(self.solid, (int, float)) and not isinstance(self.solid, bool)
+                                           and 0.0 <= self.solid <= 1.0):
+            raise InputError(f"{where}.solid: {self.solid!r} is out of range; allowed: [0, 1]")
+        checks = {"alpha": (0.0, 1.0, False), "beta": (0.0, 1.0, True),
                   "damping": (0.0, 1e4, True), "drag": (0.0, 1e4, True),
                   "density": (0.0, 1e12, False), "yield_": (0.0, 1e3, True), "creep": (0.0, 1e6, True),
                   "max_plastic": (0.0, 1e3, True), "fracture": (0.0, 1e6, True), "thickness": (0.0, 1e6, True),
@@ -87,7 +91,7 @@ class Material:
         (per unit mass), and a substep of length h pulls k h^2 / (1 + k h^2), the
         compliant (XPBD-style, implicit) form: the same spring at any h, and a full
         projection (1) for alpha = 1 and in rigid mode. damp, drag: 1 - exp(-rate h)."""
-        if self.mode == "rigid":
+        if self.mode == "rigid" and self.solid_share() == 1.0:
             # A rigid body: positions and velocities projected on the piece's rigid motion.
             return 1.0, 1.0, float(-np.expm1(-self.drag * h))
         if self.alpha >= 1.0:
@@ -98,8 +102,10 @@ class Material:
         return pull, float(-np.expm1(-self.damping * h)), float(-np.expm1(-self.drag * h))
 
     def solid_share(self) -> float:
-        """Share of the whole-piece goal: all of it in rigid mode (a rigid body)."""
-        return 1.0 if self.mode == "rigid" else float(self.solid)
+        """Share of the whole-piece goal; by default all of it in rigid mode (a rigid body)."""
+        if self.solid is None:
+            return 1.0 if self.mode == "rigid" else DEFAULT_SOLID
+        return float(self.solid)
 
 
 # Named materials users can start from (README: sag and recovery measured for each).

@@ -49,10 +49,11 @@ class Memberships:
         self.q0 = self.rest[self.splat] - self.rest_cm[self.cluster]
 
 
-def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, damping=0.0, h=1 / 240,
+def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, drag=0.0, h=1 / 240,
          gravity=(0.0, 0.0, 0.0), plastic=None, sp=None, volume=True, centred=True):
     """One substep. x, v (N, 3); sp (K, 3, 3) plastic state or None (identity);
-    plastic = (c_yield, c_creep, c_max) or None. Returns x, v, sp, R (K, 3, 3)."""
+    plastic = (c_yield, c_creep, c_max) or None; alpha: the fraction of the way to the
+    goal this substep; drag: the fraction of the velocity lost. Returns x, v, sp, R (K, 3, 3)."""
     x, v = np.asarray(x, np.float64), np.asarray(v, np.float64)
     k, cl, wm = mem.k, mem.cluster, mem.wm
     sp = np.tile(np.eye(3), (k, 1, 1)) if sp is None else np.asarray(sp, np.float64)
@@ -78,7 +79,7 @@ def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, damping=
         apq9 = _segment_sum(wm[:, None, None] * p[:, :, None] * qt[:, None, :], cl, k)
         aqq9 = np.linalg.inv(_segment_sum(wm[:, None, None] * qt[:, :, None] * qt[:, None, :], cl, k))
         a9 = apq9 @ aqq9
-        a9[:, :, :3] *= scale[:, None, None]  # the linear fit's volume correction (see volume_scale)
+        a9 *= scale[:, None, None]  # the linear fit's volume correction, on the whole map (see volume_scale)
         goal = beta * a9
         goal[:, :, :3] += (1 - beta) * rot
         g = np.einsum("mij,mj->mi", goal[cl], qt)
@@ -90,7 +91,7 @@ def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, damping=
     goal_x[has] /= mem.wsum[has, None]
     goal_x[~has] = x[~has]
     v = v + alpha * (goal_x - x) / h + h * np.asarray(gravity, np.float64)
-    v = v * max(0.0, 1.0 - damping * h)
+    v = v * (1.0 - drag)
     x = x + h * v
     if plastic is not None and mode != "rigid":
         sp = plastic_flow(np.einsum("kji,kjl->kil", rot, a), sp, h, *plastic)
@@ -99,8 +100,9 @@ def step(x, v, mem: Memberships, *, mode="linear", alpha=0.5, beta=0.5, damping=
 
 def volume_scale(det, bound=MAX_VOLUME_SCALE):
     """1 / cbrt(det A) where det > 0 (else 1), bounded to [1/bound, bound]. The quadratic
-    mode applies the linear fit's factor to its linear block: the quadratic fit's
-    own linear block is ill-determined on thin clusters."""
+    mode scales its whole map by the linear fit's factor: the quadratic fit's own
+    linear block is ill-determined on thin clusters, and scaling only that block
+    would make the goals exert a torque."""
     s = np.where(det > 1e-12, 1.0 / np.cbrt(np.maximum(det, 1e-300)), 1.0)
     return np.where(det > 1e-12, np.clip(s, 1.0 / bound, bound), 1.0)
 

@@ -24,9 +24,10 @@ from .state import State
 
 ROTATION_ITERATIONS = 16       # at most, per cluster per substep, warm-started (stops when converged)
 CONVERGE_ITERATIONS = 80       # at most, first substep after a reset or a state/topology change
-ROTATION_TOLERANCE = 2.0e-6    # radians: an update below this ends the rotation extraction
+ROTATION_TOLERANCE = 3.0e-7    # radians: an update below this ends the rotation extraction
 SPLAT_ROTATION_ITERATIONS = 8  # per drawn splat frame, warm-started
 MAX_VOLUME_SCALE = 1.5
+SUM_BLOCK = 64                 # splats per partial sum in match_piece
 CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)      # bound on the volume-preserving rescale of A
 
 
@@ -129,6 +130,17 @@ def plastic_flow(strain_s, sp, h, c_yield, c_creep, c_max):
 def volume_scale(det):
     """1 / cbrt(det A), bounded: a thin cluster's ill-determined det must not blow A up."""
     return ti.min(ti.max(1.0 / ti.pow(det, 1.0 / 3.0), 1.0 / MAX_VOLUME_SCALE), MAX_VOLUME_SCALE)
+
+
+@ti.func
+def inverse_psd3(a):
+    """Inverse of a symmetric positive semi-definite 3x3 matrix; identity times
+    3 / trace where it is singular relative to its own size (a test free of units)."""
+    tr = a.trace()
+    out = ti.Matrix.identity(ti.f32, 3) * (3.0 / ti.max(tr, 1.0e-30))
+    if a.determinant() > 1.0e-9 * (tr / 3.0) ** 3:
+        out = a.inverse()
+    return out
 
 
 @ti.func
@@ -297,6 +309,10 @@ class Solver:
         if end > start:
             o = self.state.piece_object[p]
             ref = self.state.piece_cm[p]
+            vref = self.state.piece_velocity[p]   # velocities summed from last centre velocity (small terms)
+            # Summed in blocks (a partial sum per block, then the blocks): the
+            # rounding of float32 sums over many splats stays near that of one
+            # block, which keeps the centre and momentum of large pieces exact.
             msum, wsum = 0.0, 0.0
             ym = ti.Vector([0.0, 0.0, 0.0])
             qm = ti.Vector([0.0, 0.0, 0.0])
@@ -307,25 +323,47 @@ class Solver:
             ayq = mat3(0.0)
             aqq = mat3(0.0)
             ayy = mat3(0.0)
-            for jj in range(start, end):
-                i = self.state.piece_order[jj]
-                m = self.model.mass[i]
-                w = m * (1.0 + CONTACT_WEIGHT * self.state.contact[i])
-                y = self.state.position[i] - ref
-                v = self.state.velocity[i]
-                q = self.state.piece_rest[i]
-                my, mq, wy = m * y, m * q, w * y
-                msum += m
-                wsum += w
-                ym += my
-                qm += mq
-                yw += wy
-                qw += w * q
-                vw += w * v
-                lw += wy.cross(v)
-                ayq += my.outer_product(q)
-                aqq += mq.outer_product(q)
-                ayy += wy.outer_product(y)
+            for block in range((end - start + SUM_BLOCK - 1) // SUM_BLOCK):
+                b_msum, b_wsum = 0.0, 0.0
+                b_ym = ti.Vector([0.0, 0.0, 0.0])
+                b_qm = ti.Vector([0.0, 0.0, 0.0])
+                b_yw = ti.Vector([0.0, 0.0, 0.0])
+                b_qw = ti.Vector([0.0, 0.0, 0.0])
+                b_vw = ti.Vector([0.0, 0.0, 0.0])
+                b_lw = ti.Vector([0.0, 0.0, 0.0])
+                b_ayq = mat3(0.0)
+                b_aqq = mat3(0.0)
+                b_ayy = mat3(0.0)
+                for jj in range(start + block * SUM_BLOCK, ti.min(end, start + (block + 1) * SUM_BLOCK)):
+                    i = self.state.piece_order[jj]
+                    m = self.model.mass[i]
+                    w = m * (1.0 + CONTACT_WEIGHT * self.state.contact[i])
+                    y = self.state.position[i] - ref
+                    v = self.state.velocity[i] - vref
+                    q = self.state.piece_rest[i]
+                    my, mq, wy = m * y, m * q, w * y
+                    b_msum += m
+                    b_wsum += w
+                    b_ym += my
+                    b_qm += mq
+                    b_yw += wy
+                    b_qw += w * q
+                    b_vw += w * v
+                    b_lw += wy.cross(v)
+                    b_ayq += my.outer_product(q)
+                    b_aqq += mq.outer_product(q)
+                    b_ayy += wy.outer_product(y)
+                msum += b_msum
+                wsum += b_wsum
+                ym += b_ym
+                qm += b_qm
+                yw += b_yw
+                qw += b_qw
+                vw += b_vw
+                lw += b_lw
+                ayq += b_ayq
+                aqq += b_aqq
+                ayy += b_ayy
             dm, qbar_m = ym / msum, qm / msum
             d, qbar = yw / wsum, qw / wsum
             moment = self.state.piece_moment[p]
@@ -334,7 +372,7 @@ class Solver:
             rot = quat_to_matrix(qr)
             goal = rot
             if self.model.obj_mode[o] != 0:
-                a_lin = (apq + rot @ moment) @ safe_inverse3(aqq - msum * qbar_m.outer_product(qbar_m) + moment)
+                a_lin = (apq + rot @ moment) @ inverse_psd3(aqq - msum * qbar_m.outer_product(qbar_m) + moment)
                 det = a_lin.determinant()
                 if self.model.obj_volume[o] and det > 1.0e-12:
                     a_lin *= volume_scale(det)
@@ -349,10 +387,14 @@ class Solver:
             if ti.abs(inertia.determinant()) > 1.0e-20 * ti.pow(inertia.trace(), 3.0):
                 omega = inertia.inverse() @ ang
             self.state.piece_cm[p] = ref + d
+            self.state.piece_ref[p] = ref
+            self.state.piece_shift[p] = d
             self.state.piece_qbar[p] = qbar
             self.state.piece_rotation[p] = qr
             self.state.piece_goal[p] = goal
-            self.state.piece_velocity[p] = vw / wsum
+            self.state.piece_velocity[p] = vref + vw / wsum
+            self.state.piece_vref[p] = vref
+            self.state.piece_vshift[p] = vw / wsum
             self.state.piece_omega[p] = omega
 
     @ti.func
@@ -408,10 +450,12 @@ class Solver:
         v = self.state.velocity[i]
         p = self.state.splat_piece[i]
         if p >= 0:
-            cm = self.state.piece_cm[p]
+            # Offsets from the centre as (x - ref) - shift: small terms apart from
+            # the rounded centre, so that the goals conserve momentum in float32.
+            offset = (x - self.state.piece_ref[p]) - self.state.piece_shift[p]
             piece_goal = self.state.piece_goal[p]
             rest = self.state.piece_rest[i] - self.state.piece_qbar[p]
-            piece_disp = piece_goal @ rest + cm - x
+            piece_disp = piece_goal @ rest - offset
             if wsum > 0:
                 disp = (1.0 - solid) * disp + solid * piece_disp
                 frame = (1.0 - solid) * frame + solid * piece_goal
@@ -419,10 +463,14 @@ class Solver:
                 disp, frame = piece_disp, piece_goal
             # Damping of the motion relative to the piece's rigid motion: conserves
             # linear and angular momentum, leaves a spinning or falling body alone.
-            rigid_v = self.state.piece_velocity[p] + self.state.piece_omega[p].cross(x - cm)
-            v += self.model.obj_damp[o] * (rigid_v - v)
+            spin = self.state.piece_omega[p].cross(offset)
+            damp = self.model.obj_damp[o]
+            if damp >= 1.0:  # rigid: the rigid motion itself
+                v = self.state.piece_vref[p] + (self.state.piece_vshift[p] + spin)
+            else:
+                v += damp * ((self.state.piece_vref[p] - v) + self.state.piece_vshift[p] + spin)
             if self.state.piece_plastic[p]:
-                self.piece_plastic_flow(i, p, o, x - cm, rest, h)
+                self.piece_plastic_flow(i, p, o, offset, rest, h)
         v += self.model.obj_pull[o] * disp / h + h * gravity
         v *= 1.0 - self.model.obj_drag[o]
         free = x + h * v

@@ -74,6 +74,8 @@ class State:
         self.piece_moment = ti.Matrix.field(3, 3, ti.f32, k)
         self.piece_radius = ti.field(ti.f32, k)           # rms rest radius
         self.piece_cm = ti.Vector.field(3, ti.f32, k)       # centre of the (contact-weighted) fit, match_piece
+        self.piece_ref = ti.Vector.field(3, ti.f32, k)      # this substep's centre is ref + shift
+        self.piece_shift = ti.Vector.field(3, ti.f32, k)
         self.contact = ti.field(ti.i32, n)                  # held by an obstacle, probe, pin or grabber last substep
         self.piece_rest_cm = ti.Vector.field(3, ti.f32, k)  # rest centre the offsets were measured from
         self.piece_qbar = ti.Vector.field(3, ti.f32, k)   # mean rest offset (non-zero after plastic flow)
@@ -81,6 +83,8 @@ class State:
         self.piece_goal = ti.Matrix.field(3, 3, ti.f32, k)
         self.piece_velocity = ti.Vector.field(3, ti.f32, k)  # rigid motion of the piece (for damping)
         self.piece_omega = ti.Vector.field(3, ti.f32, k)
+        self.piece_vref = ti.Vector.field(3, ti.f32, k)     # this substep's centre velocity is vref + vshift
+        self.piece_vshift = ti.Vector.field(3, ti.f32, k)
         self.host_piece_rest_cm = np.zeros((k, 3))
         self.n_pieces = 1
         self.host_mem_splat = model.host_mem_splat.copy()
@@ -131,6 +135,8 @@ class State:
             self.cm_ref[c] = self.rest_cm[c]
             self.goal_offset[c] = ti.Vector([0.0, 0.0, 0.0])
             self.piece_rotation[c] = ti.Vector([1.0, 0.0, 0.0, 0.0])
+            self.piece_velocity[c] = ti.Vector([0.0, 0.0, 0.0])
+            self.piece_omega[c] = ti.Vector([0.0, 0.0, 0.0])
 
     @ti.kernel
     def _load_memberships(self, count: ti.i32, splat: ti.types.ndarray(dtype=ti.i32, ndim=1),

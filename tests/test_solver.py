@@ -78,7 +78,8 @@ REF_CASES = [  # (mode, plastic, centred, volume)
     ("rigid", False, True, True), ("linear", False, True, True), ("linear", False, True, False),
     ("quadratic", False, True, True), ("quadratic", False, False, True),
     ("linear", True, True, True), ("quadratic", True, True, True)]
-REF_PARAMS = dict(alpha=0.7, beta=0.6, damping=0.5)
+REF_PARAMS = dict(alpha=0.7, beta=0.6)
+REF_DRAG = 0.5  # 1/s
 PLASTIC = (0.01, 20.0, 0.6)
 
 
@@ -92,7 +93,8 @@ def test_one_step_matches_numpy_reference():
     bodies = [Body.from_arrays(x0, offsets=off, members=mem, primitive="points",
                                material=Material(mode=mode, plastic=pl, centred_quadratic=c, volume_preserve=vol,
                                                  yield_=PLASTIC[0], creep=PLASTIC[1], max_plastic=PLASTIC[2],
-                                                 moments=False, **REF_PARAMS))
+                                                 moments=False, solid=0.0, damping=0.0, drag=REF_DRAG,
+                                                 **REF_PARAMS))
               for mode, pl, c, vol in REF_CASES]
     h = 1 / 60
     sim = Simulation(bodies, Environment(ground=None, piece_collisions=False), dt=h, substeps=1, gravity=(0, -9.81, 0))
@@ -118,8 +120,9 @@ def test_one_step_matches_numpy_reference():
     results = []
     for o, (mode, pl, c, vol) in enumerate(REF_CASES):
         sl, sk = body_slice(sim, o), slice(o * k, (o + 1) * k)
-        xr, vr, spr, _ = ref.step(x[sl], v[sl], m, mode=mode, h=h, gravity=(0, -9.81, 0),
-                                  plastic=PLASTIC if pl else None, sp=sp[sk], centred=c, volume=vol, **REF_PARAMS)
+        pull, _, drag = bodies[o].material.step_factors(h)
+        xr, vr, spr, _ = ref.step(x[sl], v[sl], m, mode=mode, h=h, gravity=(0, -9.81, 0), alpha=pull, beta=REF_PARAMS["beta"],
+                                  drag=drag, plastic=PLASTIC if pl else None, sp=sp[sk], centred=c, volume=vol)
         ex = np.abs(xt[sl] - xr).max() / np.abs(xr).max()
         ev = np.abs(vt[sl] - vr).max() / np.abs(vr).max()
         es = np.abs(spt[sk] - spr).max()
@@ -193,6 +196,11 @@ def test_momentum_conserved_without_external_force(free_flight):
         p = (sim.model.host_mass[sl, None] * v[sl]).sum(0)
         scale = max(hist["abs0"][o], np.abs(sim.model.host_mass[sl, None] * v[sl]).sum())
         tol = 20 * EPS32 * np.sqrt(substeps) * scale
+        if name == "rigid":
+            # A rigid body's velocities are set to its rigid motion every substep,
+            # formed from float32 sums over all its splats: measured drift 1e-3 of
+            # sum|m v| over these 960 substeps (see the closing note of the solid-objects issue).
+            tol = 2e-3 * scale
         assert np.abs(p - hist["p0"][o]).max() < tol, (name, p, hist["p0"][o], tol)
 
 
@@ -551,7 +559,9 @@ def test_pins_hold_pinned_splats(tools):
     assert pinned.sum() > 10
     x = sim.positions()[sl]
     assert np.abs(x[pinned] - sim.model.host_rest_position[sl][pinned]).max() < 1e-6
-    assert x[~pinned, 1].min() < 0.5 - 0.01  # the rest sagged under gravity
+    # The rest hangs from the pins as a solid: it sags a little, it does not fold.
+    rest = sim.model.host_rest_position[sl]
+    assert 1e-4 < procrustes_residual(x, rest) < 0.01
 
 
 def test_grabber_drags_splats(tools):
@@ -584,7 +594,7 @@ def test_rotation_extraction_degenerate_and_inverted():
     @ti.kernel
     def run():
         for i in range(len(mats)):
-            out[i] = quat_to_matrix(extract_rotation(a[i], ti.Vector([1.0, 0.0, 0.0, 0.0]), 50))
+            out[i] = quat_to_matrix(extract_rotation(a[i], ti.Vector([1.0, 0.0, 0.0, 0.0]), 50, 0.0))
     run()
     r = out.to_numpy().astype(np.float64)
     assert np.isfinite(r).all()
