@@ -274,6 +274,19 @@ def validate(data: dict, schema: dict, where: str, src: str) -> dict:
     return out
 
 
+def _resolved_material(mat: dict) -> dict:
+    """The material table with every key filled in from its preset (or the default
+    material); 'preset' kept for reference."""
+    from .model import Material
+    # Scene keys are Material's fields ('yield' is a Python keyword there: yield_).
+    given = {("yield_" if key == "yield" else key): value for key, value in mat.items()
+             if value is not None and key != "preset"}
+    material = Material.preset(mat["preset"], **given) if mat.get("preset") else Material(**given)
+    out = {("yield" if key == "yield_" else key): value for key, value in dataclasses.asdict(material).items()}
+    out["preset"] = mat.get("preset")
+    return out
+
+
 def load_scene_dict(path: str | Path) -> dict:
     path = Path(path)
     if not path.exists():
@@ -298,6 +311,7 @@ def parse_scene(data: dict, src: str = "<scene>", base_dir: Path | None = None) 
             if not mesh_path.is_absolute() and base_dir is not None:
                 mesh_path = base_dir / mesh_path
             obj["mesh"] = str(mesh_path)
+        obj["material"] = _resolved_material(obj["material"])
         pin = obj["pin"]
         if (pin["box_min"] is None) != (pin["box_max"] is None):
             raise InputError(f"{src}: {where}.pin needs both box_min and box_max")
@@ -372,9 +386,7 @@ def build_bodies(config: dict):
             raise InputError(f"{config['source']}: objects[{i}].clusters = {k} exceeds the splat count {len(splats)}")
         mat = dict(obj["material"])
         preset = mat.pop("preset")
-        # Scene keys are Material's fields ('yield' is a Python keyword there: yield_).
-        given = {("yield_" if key == "yield" else key): value for key, value in mat.items() if value is not None}
-        material = Material.preset(preset, **given) if preset else Material(**given)
+        material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
         rng = np.random.default_rng(seed + 7919 * i)
         clustering_cache = None
         for copy in range(obj["repeat"]):
