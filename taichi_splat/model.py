@@ -6,6 +6,7 @@ or cutting (cluster centres of mass, A_qq inverses) is recomputed by
 `cluster_rest_data` and lives in the State.
 """
 import dataclasses
+import math
 
 import numpy as np
 import taichi as ti
@@ -39,10 +40,10 @@ class Material:
     Stiffness and damping are rates, not per-substep fractions, so a material
     behaves the same at any frame rate and substep count (see `step_factors`)."""
     mode: str = "linear"            # rigid | linear | quadratic
-    alpha: float = 0.5              # stiffness: fraction of the way to the goal per 1/120 s substep
+    alpha: float = 0.5              # stiffness: fraction of the way to the goal per 1/120 s substep (a frequency, see step_factors)
     beta: float = 0.5               # deformable share of the goal (linear/quadratic)
     solid: float | None = None      # share of the goal from the whole piece (top of the hierarchy); None: 1 if rigid, else 0.5
-    damping: float = 4.0            # decay rate of deformation velocity (relative to the piece's rigid motion), 1/s
+    damping: float = 20.0           # decay rate of deformation velocity (relative to the piece's rigid motion), 1/s
     drag: float = 0.0               # decay rate of all velocity (air drag), 1/s
     density: float = 1.0            # mass per unit surface area
     plastic: bool = False
@@ -87,19 +88,29 @@ class Material:
         """(pull, damp, drag) per substep of length h.
 
         pull: the fraction of the way to the goal. alpha is that fraction at
-        REFERENCE_SUBSTEP; it stands for the stiffness k = alpha / ((1 - alpha) h0^2)
-        (per unit mass), and a substep of length h pulls k h^2 / (1 + k h^2), the
-        compliant (XPBD-style, implicit) form: the same spring at any h, and a full
-        projection (1) for alpha = 1 and in rigid mode. damp, drag: 1 - exp(-rate h)."""
+        REFERENCE_SUBSTEP h0. It stands for the angular frequency w of a mode that
+        lies wholly outside the goal space, w h0 = 2 asin(sqrt(alpha) / 2): the
+        update v += pull (g - x) / h, x += h v (symplectic Euler) oscillates at
+        exactly w when pull = 4 sin^2(w h / 2). So a substep of any length h pulls
+        4 sin^2(w h / 2), capped at 1 (a full projection; reached at w h = pi/3):
+        the same wobble period at any substep count and frame rate, where the
+        compliant form k h^2 / (1 + k h^2) was 30 % slower at h0 than at h0 / 4.
+        damp, drag: 1 - exp(-rate h), exact for any h."""
         if self.mode == "rigid" and self.solid_share() == 1.0:
             # A rigid body: positions and velocities projected on the piece's rigid motion.
             return 1.0, 1.0, float(-np.expm1(-self.drag * h))
-        if self.alpha >= 1.0:
-            pull = 1.0
-        else:
-            kh2 = self.alpha * h * h
-            pull = kh2 / (kh2 + (1.0 - self.alpha) * REFERENCE_SUBSTEP ** 2)
-        return pull, float(-np.expm1(-self.damping * h)), float(-np.expm1(-self.drag * h))
+        return self.pull(h), float(-np.expm1(-self.damping * h)), float(-np.expm1(-self.drag * h))
+
+    def frequency(self) -> float:
+        """Angular frequency (rad/s) of a mode wholly outside the goal space."""
+        return 2.0 * math.asin(math.sqrt(self.alpha) / 2.0) / REFERENCE_SUBSTEP
+
+    def pull(self, h: float) -> float:
+        """Fraction of the way to the goal per substep of length h (see step_factors)."""
+        half_angle = 0.5 * self.frequency() * h
+        if half_angle >= math.pi / 6.0:
+            return 1.0
+        return min(1.0, 4.0 * math.sin(half_angle) ** 2)
 
     def solid_share(self) -> float:
         """Share of the whole-piece goal; by default all of it in rigid mode (a rigid body)."""
@@ -110,10 +121,10 @@ class Material:
 
 # Named materials users can start from (README: sag and recovery measured for each).
 PRESETS = {
-    "rubber": dict(mode="linear", alpha=0.5, beta=0.3, solid=0.5, damping=3.0, restitution=0.5),
-    "soft_tissue": dict(mode="quadratic", alpha=0.3, beta=0.6, solid=0.4, damping=6.0, restitution=0.1,
+    "rubber": dict(mode="linear", alpha=0.5, beta=0.3, solid=0.5, damping=5.0, restitution=0.5),
+    "soft_tissue": dict(mode="quadratic", alpha=0.3, beta=0.6, solid=0.4, damping=30.0, restitution=0.1,
                         friction=0.8),
-    "clay": dict(mode="linear", alpha=0.5, beta=0.5, solid=0.5, damping=8.0, plastic=True, yield_=0.02,
+    "clay": dict(mode="linear", alpha=0.5, beta=0.5, solid=0.5, damping=40.0, plastic=True, yield_=0.02,
                  creep=10.0, max_plastic=0.8, restitution=0.0, friction=0.8),
     "rigid": dict(mode="rigid", damping=0.0, restitution=0.3),
 }
