@@ -21,7 +21,11 @@ class SceneRenderer:
         w, h = resolution or built.resolution
         env = cfg["environment"]
         ground = env["ground"] if (env["ground_enabled"] and cfg["render"]["checker_floor"]) else None
-        shading = Shading(background=cfg["render"]["background"], ground_y=ground)
+        # The floor's checker and fade follow the objects' size: the same look in any unit of length.
+        x, ids = built.sim.model.host_rest_position, built.sim.model.host_object
+        size = max(max(float(np.ptp(x[ids == o], axis=0).max()) for o in np.unique(ids)), 1e-9)
+        shading = Shading(background=cfg["render"]["background"], ground_y=ground,
+                          checker_size=0.25 * size, ground_fade=30.0 * size)
         sim = built.sim
         self.sim, self.camera = sim, built.camera
         ss = supersample or cfg["render"]["supersample"]

@@ -85,7 +85,8 @@ OBJECT = {
                 "largest half extent is this (default: the file's own units)", 1e-6, 1e6),
     "recentre": Key("bool", True, "move a mesh's bounding-box centre to the origin (then position places it)"),
     "above_ground": Key("float", None, "move the object up or down so its lowest point is this high above the "
-                        "ground (0: resting on it)", 0.0, 1e6),
+                        "ground (0: resting on it); unset, an unpinned object placed partly under the ground "
+                        "is lifted to rest on it", 0.0, 1e6),
     "position": Key("vec3", (0.0, 0.0, 0.0), "translation"),
     "rotation": Key("vec3", (0.0, 0.0, 0.0), "rotation, XYZ Euler angles in degrees"),
     "scale": Key("float", 1.0, "uniform scale of a mesh", 1e-9, 1e9),
@@ -396,10 +397,13 @@ def build_bodies(config: dict):
             transform = euler_matrix(obj["rotation"])
             transform[:3, 3] = np.asarray(obj["position"]) + offset
             placed = splats.transformed(transform)
+            ground, lowest = config["environment"]["ground"], float(placed.positions[:, 1].min())
             if obj["above_ground"] is not None:
-                ground = config["environment"]["ground"]
-                placed = placed.transformed(_translation([0.0, ground + obj["above_ground"]
-                                                          - float(placed.positions[:, 1].min()), 0.0]))
+                placed = placed.transformed(_translation([0.0, ground + obj["above_ground"] - lowest, 0.0]))
+            elif config["environment"]["ground_enabled"] and lowest < ground and not _has_pins(obj["pin"]):
+                # Placed partly under the ground (e.g. a recentred mesh at the default
+                # position): the ground would fling it into the air; rest it on the ground.
+                placed = placed.transformed(_translation([0.0, ground - lowest, 0.0]))
             placed.colors = np.tile(np.asarray(obj["color"], np.float32), (len(placed), 1))
             if clustering_cache is None:
                 body = Body.from_splats(placed, k, overlap=obj["overlap"], seed=seed, area=area)
@@ -415,6 +419,10 @@ def build_bodies(config: dict):
             body.pinned = _pinned(obj["pin"], placed.positions, config["source"], f"objects[{i}].pin")
             bodies.append(body)
     return bodies
+
+
+def _has_pins(pin: dict) -> bool:
+    return any(value is not None for value in pin.values())
 
 
 def _translation(offset) -> np.ndarray:
@@ -470,7 +478,8 @@ def build(config: dict, *, arch: str | None = None, resolution=None, frames: int
     lo, hi = x.min(0), x.max(0)
     res = tuple(resolution or render["resolution"])
     cam_cfg = config["camera"]
-    camera = Camera.framing(lo, hi, fov_y=cam_cfg["fov"], aspect=res[0] / res[1])
+    frame_lo, frame_hi = motion_bounds(config, sim.model)
+    camera = Camera.framing(frame_lo, frame_hi, fov_y=cam_cfg["fov"], aspect=res[0] / res[1])
     if cam_cfg["target"] is not None:
         camera.target = np.asarray(cam_cfg["target"], np.float64)
     if cam_cfg["position"] is not None:
@@ -482,6 +491,37 @@ def build(config: dict, *, arch: str | None = None, resolution=None, frames: int
                                                       else Path(config["source"]).stem))
     return BuiltScene(config, sim, camera, n_frames, render["fps"], res, output, (lo, hi),
                       any(b.primitive == "points" for b in bodies))
+
+
+def motion_bounds(config: dict, model):
+    """A box that holds the objects over the whole scene, not only at frame 0, for
+    the default camera: each object where it starts; landed on the ground (when
+    gravity pulls it down); carried by its initial velocity over the duration
+    (horizontally, as if sliding); and dragged by every grabber keyframe."""
+    env, gravity = config["environment"], np.asarray(config["scene"]["gravity"], np.float64)
+    duration = config["render"]["duration"]
+    x, object_id = model.host_rest_position, model.host_object
+    boxes, starts = [], []
+    for o, body in enumerate(model.bodies):  # one body per object copy
+        xo = x[object_id == o]
+        if not len(xo):
+            continue
+        lo, hi = xo.min(0), xo.max(0)
+        starts.append((lo, hi))
+        boxes.append((lo, hi))
+        if env["ground_enabled"] and gravity[1] < 0 and lo[1] > env["ground"]:
+            drop = np.array([0.0, env["ground"] - lo[1], 0.0])
+            boxes.append((lo + drop, hi + drop))
+        slide = np.asarray(body.velocity, np.float64) * duration
+        slide[1] = 0.0
+        if np.any(slide):
+            boxes.append((lo + slide, hi + slide))
+    for g in config["tools"]["grabbers"]:
+        for _, position in g["keyframes"]:
+            pull = np.asarray(position, np.float64) - np.asarray(g["point"], np.float64)
+            boxes.extend((lo + pull, hi + pull) for lo, hi in starts)
+    lows, highs = zip(*boxes) if boxes else ([x.min(0)], [x.max(0)])
+    return np.min(lows, axis=0), np.max(highs, axis=0)
 
 
 def _slug(name: str) -> str:
