@@ -281,8 +281,11 @@ class Environment:
     @ti.func
     def contact_splat(self, i, o, x, v):
         """Position and velocity of splat i (object o) after contact with obstacles
-        and probes, pins, grabbing; called by the solver's per-splat pass."""
+        and probes, pins, grabbing, and whether it is held (by an obstacle, a pin
+        or a grabber: these anchor its piece's fit; a moving probe only pushes);
+        called by the solver's per-splat pass."""
         e, mu = self.model.obj_restitution[o], self.model.obj_friction[o]
+        start = x
         zero = ti.Vector([0.0, 0.0, 0.0])
         n_planes, n_spheres, n_boxes, n_probes = self.counts[0], self.counts[1], self.counts[2], self.counts[3]
         for p in range(n_planes):
@@ -315,6 +318,7 @@ class Environment:
                 nrm[axis] = 1.0 if local[axis] >= 0 else -1.0
                 x += depth * nrm
                 v = self._bounce(v, nrm, zero, e, mu)
+        held = 1 if (x - start).norm_sqr() > 0 else 0
         for k in range(n_probes):
             off = x - self.probe_pos[k]
             r = self.probe_radius[k]
@@ -326,13 +330,15 @@ class Environment:
         if self.state.pinned[i]:
             x = self.state.pin_target[i]
             v = zero
+            held = 1
         if self.grabbed[i]:
             target = self.handle[None] + self.grab_offset[i]
             x = target
             v = self.handle_vel[None]
+            held = 1
         if self.dropped[i]:
             v = zero
-        return x, v
+        return x, v, held
 
     @ti.kernel
     def push_apart_pieces(self, spread: ti.i32):

@@ -28,7 +28,7 @@ ROTATION_TOLERANCE = 3.0e-7    # radians: an update below this ends the rotation
 SPLAT_ROTATION_ITERATIONS = 8  # per drawn splat frame, warm-started
 MAX_VOLUME_SCALE = 1.5
 SUM_BLOCK = 64                 # splats per partial sum in match_piece
-CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)      # bound on the volume-preserving rescale of A
+CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)
 
 
 # ---------------------------------------------------------------------- math helpers
@@ -474,8 +474,8 @@ class Solver:
         v += self.model.obj_pull[o] * disp / h + h * gravity
         v *= 1.0 - self.model.obj_drag[o]
         free = x + h * v
-        x, v = self.env.contact_splat(i, o, free, v)
-        self.state.contact[i] = 1 if (x - free).norm_sqr() > 0 or self.state.pinned[i] else 0
+        x, v, held = self.env.contact_splat(i, o, free, v)
+        self.state.contact[i] = held
         self.state.velocity[i] = v
         self.state.position[i] = x
         if with_frame and (wsum > 0 or p >= 0):

@@ -76,7 +76,7 @@ class State:
         self.piece_cm = ti.Vector.field(3, ti.f32, k)       # centre of the (contact-weighted) fit, match_piece
         self.piece_ref = ti.Vector.field(3, ti.f32, k)      # this substep's centre is ref + shift
         self.piece_shift = ti.Vector.field(3, ti.f32, k)
-        self.contact = ti.field(ti.i32, n)                  # held by an obstacle, probe, pin or grabber last substep
+        self.contact = ti.field(ti.i32, n)                  # held by an obstacle, pin or grabber last substep (not a probe)
         self.piece_rest_cm = ti.Vector.field(3, ti.f32, k)  # rest centre the offsets were measured from
         self.piece_qbar = ti.Vector.field(3, ti.f32, k)   # mean rest offset (non-zero after plastic flow)
         self.piece_rotation = ti.Vector.field(4, ti.f32, k)
