@@ -8,9 +8,10 @@ largest extent is 0.6) is built as a user would: a scene with no material table
 ground. It is simulated for 3 s resting on the ground, and 3 s after a drop from
 0.3 above it; "shape error" is what is left after the best rigid fit of the final
 splat positions to the rest positions (metrics.shape_error), in % of the largest
-extent. Variants: the default substeps, 4x as many, and 24 and 60 frames/s
-(30 is the default); the same in rigid mode. Also the wall time per simulated
-second (median over the runs of the case).
+extent. Also the sag (loss of height, resting) and the bounce (highest rebound
+of the lowest point, in % of the drop). Variants: the default substeps, 4x as
+many, and 24 and 60 frames/s (30 is the default); the same in rigid mode and in
+any preset (--modes). Also the wall time per simulated second.
 """
 import argparse
 import json
@@ -57,14 +58,25 @@ def run(sim, drop: float, substeps: int, fps: float, seconds: float = SECONDS) -
         sim.state.pin_target.from_numpy(lifted)
         sim.converge_rotations()
     frames = int(round(seconds * fps))
-    start = time.perf_counter()
-    sim.step(frames)
+    ground = float(rest[:, 1].min())
+    height = float(np.ptp(rest[:, 1]))
+    touched, bounce, wall = False, 0.0, 0.0
+    for _ in range(frames):
+        start = time.perf_counter()
+        sim.step(1)
+        wall += time.perf_counter() - start
+        lowest = float(sim.state.position.to_numpy()[:, 1].min()) - ground
+        if lowest < 1e-3 * height:
+            touched = True
+        elif touched:
+            bounce = max(bounce, lowest)
     x = sim.positions()
-    wall = time.perf_counter() - start
     error = shape_error(rest, x)
     if not np.all(np.isfinite(x)):
         error = {"rms": float("inf"), "max": float("inf")}
-    return {**error, "wall_per_second": wall / seconds}
+    # sag: loss of height at the end (resting); bounce: highest rebound of the lowest point, over the drop
+    return {**error, "sag": 1.0 - float(np.ptp(x[:, 1])) / height, "bounce": bounce / drop if drop else 0.0,
+            "wall_per_second": wall / seconds}
 
 
 def measure(objects, counts, modes=("default", "rigid"), variants=VARIANTS, progress=print) -> list[dict]:
@@ -80,20 +92,56 @@ def measure(objects, counts, modes=("default", "rigid"), variants=VARIANTS, prog
                         r = run(sim, drop, substeps, fps)
                         row[f"{case}_rms"], row[f"{case}_max"] = 100 * r["rms"], 100 * r["max"]
                         row[f"{case}_wall"] = r["wall_per_second"]
+                        row[f"{case}_sag"], row[f"{case}_bounce"] = 100 * r["sag"], 100 * r["bounce"]
                     rows.append(row)
                     progress(f"{name:8s} {row['splats']:6d} {mode:8s} {variant:12s} rest {row['rest_rms']:.2f}/"
-                             f"{row['rest_max']:.2f} %  drop {row['drop_rms']:.2f}/{row['drop_max']:.2f} %  "
-                             f"{row['drop_wall']:.2f} s per simulated s")
+                             f"{row['rest_max']:.2f} % sag {row['rest_sag']:.2f} %  drop {row['drop_rms']:.2f}/"
+                             f"{row['drop_max']:.2f} % bounce {row['drop_bounce']:.0f} %  "
+                             f"{row['drop_wall']:.2f} s per simulated s", flush=True)
     return rows
 
 
 def markdown(rows) -> str:
-    lines = ["| object | splats | clusters | material | variant | rest rms / max % | after drop rms / max % |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| object | splats | clusters | material | variant | resting rms / max % | sag % "
+             "| 3 s after a drop rms / max % | bounce % of the drop |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['object']} | {r['splats']} | {r['clusters']} | {r['material']} | {r['variant']} | "
-                     f"{r['rest_rms']:.2f} / {r['rest_max']:.2f} | {r['drop_rms']:.2f} / {r['drop_max']:.2f} |")
+                     f"{r['rest_rms']:.2f} / {r['rest_max']:.2f} | {r['rest_sag']:.2f} | "
+                     f"{r['drop_rms']:.2f} / {r['drop_max']:.2f} | {r['drop_bounce']:.0f} |")
     return "\n".join(lines)
+
+
+STRIP_TIMES = ((0.0, "rest"), (0.3, "impact"), (1.4, "after the drop"), (2.0, "pressed"), (3.0, "after the press"))
+
+
+def picture_strip(path, source: str = "liver", count: int = 8000, resolution=(320, 240)) -> Path:
+    """A picture strip of one object with the default material: at rest 0.3 above the
+    ground, at impact, after the drop, pressed by a probe (not drawn), after the press."""
+    import imageio.v3 as iio
+
+    from . import scene
+    from .pipeline import SceneRenderer
+    obj = {"count": count, "size": 0.3, "above_ground": DROP}
+    obj["shape" if OBJECTS.get(source) == source else "mesh"] = OBJECTS.get(source, source)
+    probe = {"radius": 0.12, "keyframes": [[0.0, 0.0, 1.2, 0.0], [1.5, 0.0, 0.9, 0.0], [2.0, 0.0, 0.5, 0.0],
+                                           [2.4, 0.0, 1.2, 0.0]]}
+    config = scene.parse_scene({"render": {"resolution": list(resolution)}, "objects": [obj],
+                                "tools": {"probes": [probe]}}, f"<strip {source}>")
+    built = scene.build(config)
+    renderer = SceneRenderer(built)
+    frames, done = [], 0
+    for t, _ in STRIP_TIMES:
+        target = int(round(t * built.fps))
+        built.sim.step(target - done)
+        done = target
+        frames.append(renderer.render())
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    partial = path.with_name(f".{path.name}.partial.png")
+    iio.imwrite(partial, np.concatenate(frames, axis=1))
+    partial.replace(path)
+    return path
 
 
 def main(argv=None) -> int:
@@ -104,8 +152,13 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="4000 splats, default variant only")
     ap.add_argument("--out", default="renders/bench")
     ap.add_argument("--arch", default=None)
+    ap.add_argument("--strip", metavar="PNG", help="only write the picture strip (liver: rest, impact, after "
+                    "the drop, pressed, after the press) to this file")
     args = ap.parse_args(argv)
     runtime.init(args.arch)
+    if args.strip:
+        print(picture_strip(args.strip))
+        return 0
     counts = [4000] if args.quick else [int(c) for c in args.counts.split(",")]
     variants = {"default": VARIANTS["default"]} if args.quick else VARIANTS
     rows = measure(args.objects.split(","), counts, tuple(args.modes.split(",")), variants)

@@ -75,6 +75,7 @@ def test_free_spin_keeps_angular_momentum(mode, primitive):
     assert after @ before / (before @ before) >= 0.99
 
 
+@functools.lru_cache(maxsize=None)
 def _scaled_run(s, mode, pinned):
     obj = {"shape": "capsule", "size": 0.3 * s, "count": 2000, "material": {"mode": mode}}
     if pinned:  # a cantilever: held at one end, bending under gravity
@@ -117,3 +118,73 @@ def test_presets_resolve_and_keys_override():
     assert clay["plastic"] and clay["alpha"] == 0.4
     assert rigid["mode"] == "rigid"
     assert default["mode"] == "linear" and not default["plastic"]
+
+
+def _wobble_period(substeps: int) -> float:
+    """Period of a free sphere's squash mode (no gravity, no ground), sampled at 1/120 s."""
+    config = scene.parse_scene({"scene": {"gravity": [0, 0, 0], "substeps": substeps},
+                                "environment": {"ground_enabled": False},
+                                "render": {"fps": 120.0},
+                                "objects": [{"shape": "sphere", "size": 0.3, "count": 1500,
+                                             "material": {"damping": 2.0}}]})
+    sim = scene.build(config).sim
+    rest = sim.model.host_rest_position
+    c = rest.mean(0)
+    sim.state.position.from_numpy((c + (rest - c) * [1.1, 0.8, 1.1]).astype(np.float32))
+    sim.converge_rotations()
+    heights = []
+    for _ in range(120):
+        sim.step(1)
+        heights.append(np.ptp(sim.positions()[:, 1]) / np.ptp(rest[:, 1]) - 1.0)
+    signs = np.sign(heights)
+    crossings = np.flatnonzero(signs[1:] != signs[:-1])
+    assert len(crossings) >= 4
+    return 2.0 * np.mean(np.diff(crossings)) / 120.0
+
+
+def test_wobble_period_does_not_depend_on_the_substep():
+    """The same material wobbles with the same period at 1 and 4 substeps per 1/120 s
+    (the compliant pull k h^2 / (1 + k h^2) differed by ~30 %)."""
+    runtime.ensure_init()
+    coarse, fine = _wobble_period(1), _wobble_period(4)
+    assert abs(coarse - fine) <= 0.05 * fine, (coarse, fine)
+
+
+def test_object_placed_under_the_ground_rests_on_it():
+    """A recentred shape at the default position would start half under the floor: it is lifted onto it."""
+    runtime.ensure_init()
+    config = scene.parse_scene({"objects": [{"shape": "sphere", "count": 800}]})
+    built = scene.build(config)
+    x = built.sim.model.host_rest_position
+    assert abs(x[:, 1].min()) < 1e-9
+    built.sim.step(15)
+    assert np.abs(built.sim.positions()[:, 1].min()) < 0.01   # still resting, not flung up
+
+
+def test_default_camera_frames_the_fall():
+    """An object dropped from high up is framed where it starts and where it lands."""
+    runtime.ensure_init()
+    config = scene.parse_scene({"objects": [{"shape": "sphere", "size": 0.3, "count": 800,
+                                             "position": [0.0, 3.0, 0.0]}]})
+    built = scene.build(config)
+    lo, hi = scene.motion_bounds(config, built.sim.model)
+    assert lo[1] <= 1e-9 and hi[1] >= 3.29
+    w, h = built.resolution
+    u, v, depth = built.camera.project(np.array([[0.0, 0.0, 0.0], [0.0, 3.3, 0.0]]), w, h)
+    assert np.all(depth > 0) and np.all((u >= 0) & (u < w) & (v >= 0) & (v < h)), (u, v)  # both ends in view
+
+
+def test_a_lifting_probe_does_not_carry_the_object():
+    """A ball pressed by a probe stays on the ground when the probe lifts (a probe
+    pushes; it does not anchor the ball as the ground or a pin does)."""
+    runtime.ensure_init()
+    probe = {"radius": 0.2, "keyframes": [[0.0, 0.0, 1.1, 0.0], [1.0, 0.0, 0.6, 0.0], [1.4, 0.0, 0.6, 0.0],
+                                          [2.0, 0.0, 1.6, 0.0]]}
+    config = scene.parse_scene({"objects": [{"shape": "sphere", "size": 0.4, "count": 1500,
+                                             "material": {"preset": "clay"}}],
+                                "tools": {"probes": [probe]}})
+    sim = scene.build(config).sim
+    rest_cm = sim.model.host_rest_position[:, 1].mean()
+    sim.step(75)
+    x = sim.positions()
+    assert x[:, 1].min() < 0.01 and x[:, 1].mean() < rest_cm + 0.02, (x[:, 1].min(), x[:, 1].mean(), rest_cm)
