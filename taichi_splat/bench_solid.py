@@ -112,34 +112,44 @@ def markdown(rows) -> str:
     return "\n".join(lines)
 
 
-STRIP_TIMES = ((0.0, "rest"), (0.3, "impact"), (1.4, "after the drop"), (2.0, "pressed"), (3.0, "after the press"))
-
-
 def picture_strip(path, source: str = "liver", count: int = 8000, resolution=(320, 240)) -> Path:
-    """A picture strip of one object with the default material: at rest 0.3 above the
-    ground, at impact, after the drop, pressed by a probe (not drawn), after the press."""
+    """A picture strip of one object with the default material: dropped from 0.3
+    above the ground (at rest in the air, at impact, 1.4 s later), then pressed 0.1
+    deep at its centre by a probe of radius 0.12 (not drawn; 1.9-2.2 s), and 1 s
+    after the probe has lifted."""
     import imageio.v3 as iio
 
     from . import scene
     from .pipeline import SceneRenderer
-    obj = {"count": count, "size": 0.3, "above_ground": DROP}
-    obj["shape" if OBJECTS.get(source) == source else "mesh"] = OBJECTS.get(source, source)
-    probe = {"radius": 0.12, "keyframes": [[0.0, 0.0, 1.2, 0.0], [1.5, 0.0, 0.9, 0.0], [2.0, 0.0, 0.5, 0.0],
-                                           [2.4, 0.0, 1.2, 0.0]]}
-    config = scene.parse_scene({"render": {"resolution": list(resolution)}, "objects": [obj],
-                                "tools": {"probes": [probe]}}, f"<strip {source}>")
-    built = scene.build(config)
-    renderer = SceneRenderer(built)
-    frames, done = [], 0
-    for t, _ in STRIP_TIMES:
-        target = int(round(t * built.fps))
-        built.sim.step(target - done)
-        done = target
-        frames.append(renderer.render())
+
+    def frames_of(obj_extra, tools, times):
+        obj = {"count": count, "size": 0.3, **obj_extra}
+        obj["shape" if OBJECTS.get(source) == source else "mesh"] = OBJECTS.get(source, source)
+        config = scene.parse_scene({"render": {"resolution": list(resolution)}, "objects": [obj], "tools": tools},
+                                   f"<strip {source}>")
+        built = scene.build(config)
+        renderer, done, out = SceneRenderer(built), 0, []
+        for t in times:
+            target = int(round(t * built.fps))
+            built.sim.step(target - done)
+            done = target
+            out.append(renderer.render())
+        return out, built.sim.positions()
+
+    drop, landed = frames_of({"above_ground": DROP}, {}, (0.0, 0.27, 1.4))
+    # The press comes down on the settled object (deterministic: the same run as the drop) at its centre.
+    centre = landed.mean(axis=0)
+    near = np.hypot(landed[:, 0] - centre[0], landed[:, 2] - centre[2]) < 0.05
+    top, radius = float(landed[near, 1].max()), 0.12
+    at = lambda t, y: [t, float(centre[0]), y, float(centre[2])]
+    probe = {"radius": radius, "keyframes": [at(0.0, top + radius + 0.4), at(1.4, top + radius + 0.3),
+                                             at(1.9, top + radius - 0.1), at(2.2, top + radius - 0.1),
+                                             at(2.6, top + radius + 0.5)]}
+    press, _ = frames_of({"above_ground": DROP}, {"probes": [probe]}, (2.1, 3.6))
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     partial = path.with_name(f".{path.name}.partial.png")
-    iio.imwrite(partial, np.concatenate(frames, axis=1))
+    iio.imwrite(partial, np.concatenate(drop + press, axis=1))
     partial.replace(path)
     return path
 
