@@ -1,11 +1,19 @@
-"""The `taichi-splat` command line. Exit codes: 0 success, 2 bad input, 1 other failure."""
+"""The `taichi-splat` command line. Exit codes: 0 success, 2 bad input, 1 other failure.
+
+stdout carries only a command's result (a JSON summary, a list); everything else
+(Taichi's start-up lines, progress, warnings as `warning: ...` lines, errors)
+goes to stderr.
+"""
 import argparse
+import contextlib
 import json
+import os
 import sys
 import time
 import warnings
 from pathlib import Path
 
+from . import __version__
 from .errors import InputError
 
 DEFAULT_SCENE = "elastic_drop"
@@ -40,8 +48,10 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="taichi-splat", description="Elastic-plastic simulation and rendering on surface splats.")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p.add_argument("--debug", action="store_true",
+                   help="show tracebacks, where warnings come from, and ffmpeg's own messages")
+    p.add_argument("--version", action="version", version=f"taichi-splat {__version__}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
 
     r = sub.add_parser("render", help="simulate a scene and render it to MP4 / PNG frames, headless")
     r.add_argument("scene", nargs="?", default=None, help=f"scene file or shipped scene name (default: {DEFAULT_SCENE})")
@@ -89,10 +99,65 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+class _ResultStream:
+    """While a command runs, stdout (file descriptor 1, which Python's sys.stdout,
+    Taichi's C++ logger and child processes write to) points at stderr; `result`
+    is the real stdout, where the command writes its result. Where stdout has no
+    descriptor (a test's capture), sys.stdout is swapped for sys.stderr instead."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self._saved_stdout = sys.stdout
+        self._fd = self._saved_fd = None
+        self.result = sys.stdout
+        try:
+            out_fd, err_fd = sys.stdout.fileno(), sys.stderr.fileno()
+        except (AttributeError, OSError, ValueError):  # e.g. replaced by a test's capture
+            out_fd = err_fd = None
+        if out_fd is not None and out_fd != err_fd:
+            self._fd, self._saved_fd = out_fd, os.dup(out_fd)
+            os.dup2(err_fd, out_fd)
+            self.result = open(self._saved_fd, "w", encoding=getattr(sys.stdout, "encoding", None) or "utf-8",
+                               closefd=False)
+        else:  # no descriptors to move: move Python's stream only
+            sys.stdout = sys.stderr
+        return self
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self.result.flush()
+        sys.stdout = self._saved_stdout
+        if self._saved_fd is not None:
+            self.result.close()
+            os.dup2(self._saved_fd, self._fd)
+            os.close(self._saved_fd)
+        return False
+
+
+@contextlib.contextmanager
+def _warnings_as_messages(debug: bool):
+    """Python warnings (ours and the libraries') as one `warning: ...` line each on
+    stderr; with --debug also their category and origin."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        where = f" [{category.__name__} at {filename}:{lineno}]" if debug else ""
+        print(f"warning: {message}{where}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # `taichi-splat` alone: the help
+        parser.print_help()
+        return 0
     try:
-        return int(COMMANDS[args.command](args) or 0)
+        with _ResultStream() as streams, _warnings_as_messages(args.debug):
+            args.result = streams.result
+            return int(COMMANDS[args.command](args) or 0)
     except InputError as exc:
         if args.debug:
             raise
@@ -101,11 +166,23 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted: frames written so far are kept; no partial MP4 is left", file=sys.stderr)
         return 130
+    except OSError as exc:  # a file or device failed: name it and say why, in one line
+        if args.debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or _first_line(exc)} (run with --debug for a traceback)",
+              file=sys.stderr)
+        return 1
     except Exception as exc:  # noqa: BLE001 - the user sees one line unless --debug
         if args.debug:
             raise
-        print(f"error: {type(exc).__name__}: {exc} (run with --debug for a traceback)", file=sys.stderr)
+        print(f"error: {type(exc).__name__}: {_first_line(exc)} (run with --debug for a traceback)", file=sys.stderr)
         return 1
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _load(args, frames=None):
@@ -127,7 +204,7 @@ def cmd_render(args):
     result = render_scene(built, output=args.output, frames_dir=args.frames_dir, quiet=args.quiet,
                           write_mp4=not args.no_mp4)
     result["seconds"] = round(time.perf_counter() - t0, 2)
-    print(json.dumps(result))
+    print(json.dumps(result), file=args.result)
 
 
 def cmd_view(args):
@@ -153,7 +230,8 @@ def cmd_simulate(args):
     from .pipeline import simulate_export
     built = _load(args)
     print(json.dumps({k: v for k, v in simulate_export(built, args.steps, args.export, args.every,
-                                                       quiet=args.quiet).items() if k != "files"}))
+                                                       quiet=args.quiet).items() if k != "files"}),
+          file=args.result)
 
 
 def cmd_splat(args):
@@ -161,11 +239,7 @@ def cmd_splat(args):
 
     from . import geometry
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        mesh, label = geometry.load_mesh(args.mesh, size=args.size, seed=args.seed)
-    for w in caught:
-        print(f"warning: {w.message}", file=sys.stderr)
+    mesh, label = geometry.load_mesh(args.mesh, size=args.size, seed=args.seed)
     count = args.count if args.count is not None or args.spacing is not None else 5000
     splats = geometry.sample_splats(mesh, spacing=args.spacing, count=count, coverage=args.coverage,
                                     seed=args.seed, label=label)
@@ -184,7 +258,7 @@ def cmd_splat(args):
     info["seconds"] = round(time.perf_counter() - t0, 2)
     print(f"{info['splats']} splats, coverage {info['coverage']:.4%}, mean radius {info['mean_radius']:.4g}, "
           f"{info['memory_bytes']} bytes -> {out}", file=sys.stderr)
-    print(json.dumps(info))
+    print(json.dumps(info), file=args.result)
 
 
 def cmd_bench(args):
@@ -195,11 +269,11 @@ def cmd_bench(args):
 def cmd_scenes(args):
     from . import scene
     if args.reference:
-        print(scene.reference_markdown())
+        print(scene.reference_markdown(), file=args.result)
         return
     for path in scene.shipped_scenes():
         cfg = scene.load_scene_dict(path)
-        print(f"{path.stem:22s} {cfg['scene']['description']}")
+        print(f"{path.stem:22s} {cfg['scene']['description']}", file=args.result)
 
 
 COMMANDS = {"render": cmd_render, "view": cmd_view, "simulate": cmd_simulate, "splat": cmd_splat,
