@@ -39,6 +39,16 @@ def _positive_int(text: str):
     return value
 
 
+def _nonnegative_int(text: str):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # bad usage is bad input: exit 2 with one line
         self.print_usage(sys.stderr)
@@ -71,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="simulate without rendering; export splats as PLY")
     s.add_argument("scene", help="scene file or shipped scene name")
-    s.add_argument("--steps", type=int, required=True, help="frames to simulate")
+    s.add_argument("--steps", type=_nonnegative_int, required=True, help="frames to simulate")
     s.add_argument("--export", help="directory for step_NNNNNN.ply files")
     s.add_argument("--every", type=_positive_int, default=1, help="export every k-th step (default 1)")
     s.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"])
@@ -154,6 +164,8 @@ def main(argv=None) -> int:
     if args.command is None:  # `taichi-splat` alone: the help
         parser.print_help()
         return 0
+    if not args.debug:  # Taichi's start-up lines (version banner, arch) only with --debug
+        os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
     try:
         with _ResultStream() as streams, _warnings_as_messages(args.debug):
             args.result = streams.result
@@ -187,22 +199,38 @@ def _first_line(exc: BaseException) -> str:
 
 def _load(args, frames=None):
     from . import scene
-    path = scene.find_scene(args.scene or DEFAULT_SCENE)
-    config = scene.load_scene_dict(path)
-    return scene.build(config, arch=getattr(args, "arch", None), resolution=getattr(args, "resolution", None),
+    return scene.build(_config(args), arch=getattr(args, "arch", None), resolution=getattr(args, "resolution", None),
                        frames=frames)
 
 
+def _config(args) -> dict:
+    """The validated scene (cheap: nothing is sampled or compiled yet)."""
+    from . import scene
+    return scene.load_scene_dict(scene.find_scene(args.scene or DEFAULT_SCENE))
+
+
 def cmd_render(args):
+    from . import scene
     from .pipeline import render_scene
+    from .sink import check_output_dir, check_output_file
     t0 = time.perf_counter()
-    built = _load(args, frames=args.frames)
     if args.no_mp4 and not args.frames_dir:
         raise InputError("--no-mp4 needs --frames-dir")
+    config = _config(args)
+    output = None
+    if not args.no_mp4:  # every output is checked before any work
+        output = args.output or scene.output_path(config)
+        what = "-o" if args.output else f"{config['source']}: render.output"
+        if not output.lower().endswith(".mp4"):
+            raise InputError(f"{what} {output}: must be an .mp4 path (use --frames-dir for PNG frames)")
+        check_output_file(output, what)
+    if args.frames_dir:
+        check_output_dir(args.frames_dir, "--frames-dir")
+    built = scene.build(config, arch=args.arch, resolution=args.resolution, frames=args.frames)
     print(f"scene {built.config['source']}: {built.sim.num_splats} splats, {built.sim.model.k} clusters, "
           f"{built.frames} frames at {built.resolution[0]}x{built.resolution[1]}", file=sys.stderr)
-    result = render_scene(built, output=args.output, frames_dir=args.frames_dir, quiet=args.quiet,
-                          write_mp4=not args.no_mp4)
+    result = render_scene(built, output=output, frames_dir=args.frames_dir, quiet=args.quiet,
+                          write_mp4=not args.no_mp4, verbose=args.debug)
     result["seconds"] = round(time.perf_counter() - t0, 2)
     print(json.dumps(result), file=args.result)
 
@@ -227,8 +255,13 @@ def cmd_view(args):
 
 
 def cmd_simulate(args):
+    from . import scene
     from .pipeline import simulate_export
-    built = _load(args)
+    from .sink import check_output_dir
+    config = _config(args)
+    if args.export:
+        check_output_dir(args.export, "--export")
+    built = scene.build(config, arch=args.arch)
     print(json.dumps({k: v for k, v in simulate_export(built, args.steps, args.export, args.every,
                                                        quiet=args.quiet).items() if k != "files"}),
           file=args.result)
@@ -238,7 +271,9 @@ def cmd_splat(args):
     import numpy as np
 
     from . import geometry
+    from .sink import check_output_file
     t0 = time.perf_counter()
+    out = check_output_file(args.output or f"renders/{Path(args.mesh).stem}.ply", "-o" if args.output else "output")
     mesh, label = geometry.load_mesh(args.mesh, size=args.size, seed=args.seed)
     count = args.count if args.count is not None or args.spacing is not None else 5000
     splats = geometry.sample_splats(mesh, spacing=args.spacing, count=count, coverage=args.coverage,
@@ -251,8 +286,6 @@ def cmd_splat(args):
         cl = cluster_splats(splats.positions, args.clusters, seed=args.seed)
         splats.cluster_ids = cl.assignment
         info["clusters"] = cl.summary()
-    out = Path(args.output or f"renders/{Path(args.mesh).stem}.ply")
-    out.parent.mkdir(parents=True, exist_ok=True)
     geometry.write_splats_ply(out, splats)
     info["output"] = str(out)
     info["seconds"] = round(time.perf_counter() - t0, 2)

@@ -61,15 +61,16 @@ def hide_point_primitives(sim, ids) -> None:
 
 
 def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: str | None = None,
-                 quiet: bool = False, write_mp4: bool = True) -> dict:
-    """Simulate and render every frame; MP4 (atomic: complete or absent) and/or PNGs."""
+                 quiet: bool = False, write_mp4: bool = True, verbose: bool = False) -> dict:
+    """Simulate and render every frame; MP4 (atomic: complete or absent) and/or PNGs.
+    `verbose` passes ffmpeg's own messages through."""
     out_path = output or built.output
     if write_mp4 and out_path and not str(out_path).lower().endswith(".mp4"):
         raise InputError(f"render output {out_path!r}: must be an .mp4 path (use --frames-dir for PNG frames)")
     sinks = []
     if write_mp4 and out_path:
         Path(out_path).parent.mkdir(parents=True, exist_ok=True)
-        sinks.append(Mp4Sink(out_path, fps=built.fps))
+        sinks.append(Mp4Sink(out_path, fps=built.fps, verbose=verbose))
     if frames_dir:
         sinks.append(PngSequenceSink(frames_dir))
     if not sinks:

@@ -1,6 +1,8 @@
 """Taichi initialisation: the arch is a setting, and Taichi is initialised once."""
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 
 import taichi as ti
@@ -38,14 +40,17 @@ def init(arch: str | None = None, *, debug: bool = False) -> str:
                 f"arch: Taichi is already initialised on {_current_arch!r}; cannot switch to {arch!r} in one process"
             )
         return _current_arch
-    ti.init(
-        arch=ARCHES[arch],
-        default_fp=ti.f32,
-        random_seed=0,
-        log_level=ti.WARN,
-        debug=debug,
-        offline_cache=True,
-    )
+    # Taichi's switch for its version banner also silences its "Starting on arch" line.
+    quiet = os.environ.get("ENABLE_TAICHI_HEADER_PRINT", "True").lower() in ("false", "0", "f")
+    with contextlib.redirect_stdout(io.StringIO()) if quiet else contextlib.nullcontext():
+        ti.init(
+            arch=ARCHES[arch],
+            default_fp=ti.f32,
+            random_seed=0,
+            log_level=ti.WARN,
+            debug=debug,
+            offline_cache=True,
+        )
     _current_arch = arch
     return arch
 

@@ -478,10 +478,14 @@ def build(config: dict, *, arch: str | None = None, resolution=None, frames: int
     camera.up = np.asarray(cam_cfg["up"], np.float64)
     camera.fov_y = cam_cfg["fov"]
     n_frames = frames if frames is not None else max(1, int(round(render["duration"] * render["fps"])))
-    output = render["output"].replace("{name}", _slug(sc["name"] if sc["name"] != "scene"
-                                                      else Path(config["source"]).stem))
-    return BuiltScene(config, sim, camera, n_frames, render["fps"], res, output, (lo, hi),
+    return BuiltScene(config, sim, camera, n_frames, render["fps"], res, output_path(config), (lo, hi),
                       any(b.primitive == "points" for b in bodies))
+
+
+def output_path(config: dict) -> str:
+    """The scene's MP4 path (render.output with {name} filled in), known before building."""
+    name = config["scene"]["name"]
+    return config["render"]["output"].replace("{name}", _slug(name if name != "scene" else Path(config["source"]).stem))
 
 
 def _slug(name: str) -> str:

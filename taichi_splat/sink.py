@@ -4,15 +4,24 @@ half-written file under a final name; plus a small progress reporter.
 Every sink takes frames as uint8 (H, W, 3) arrays (row 0 the top), as
 ``SplatRenderer.to_numpy()`` returns, and is a context manager.
 """
+import contextlib
+import errno
 import os
+import signal
+import subprocess
 import sys
 import tempfile
+import threading
 import time
+from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["FrameSink", "PngSequenceSink", "Mp4Sink", "MultiSink", "Progress", "even_size"]
+from .errors import InputError
+
+__all__ = ["FrameSink", "PngSequenceSink", "Mp4Sink", "MultiSink", "Progress", "even_size", "check_output_file",
+           "check_output_dir"]
 
 
 def _as_frame(frame) -> np.ndarray:
@@ -32,6 +41,62 @@ def _as_frame(frame) -> np.ndarray:
 def even_size(width: int, height: int) -> tuple[int, int]:
     """The even size (rounded up) that yuv420p video needs."""
     return width + (width & 1), height + (height & 1)
+
+
+# --------------------------------------------------------------------------- output checks
+def check_output_dir(path, what: str) -> Path:
+    """Make sure files can be written in directory `path` (created if missing),
+    before any work is done; InputError naming `what`, the path and the reason."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise InputError(f"{what} {path}: exists and is not a directory")
+    _make_dirs(path, what, path)
+    _probe(path, what, path)
+    return path
+
+
+def check_output_file(path, what: str) -> Path:
+    """Make sure a file can be created at `path` (its directory is created if
+    missing), before any work is done; InputError naming `what`, the path and the reason."""
+    path = Path(path)
+    if path.is_dir():
+        raise InputError(f"{what} {path}: is a directory; give a file path")
+    parent = path.parent if str(path.parent) else Path(".")
+    if parent.exists() and not parent.is_dir():
+        raise InputError(f"{what} {path}: {parent} is not a directory")
+    _make_dirs(parent, what, path)
+    _probe(parent, what, path)
+    return path
+
+
+def _reason(exc: OSError, directory: Path) -> str:
+    if exc.errno == errno.ENOENT and directory.is_dir():
+        return "its file system does not allow new files"
+    if exc.errno in (errno.EACCES, errno.EPERM):
+        return "permission denied"
+    return (exc.strerror or str(exc)).lower()
+
+
+def _make_dirs(directory: Path, what: str, named: Path) -> None:
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise InputError(f"{what} {named}: part of the path {directory} is a file, not a directory") from None
+    except OSError as exc:
+        raise InputError(f"{what} {named}: cannot create the directory {exc.filename or directory}: "
+                         f"{_reason(exc, Path(exc.filename or directory).parent)}") from None
+
+
+def _probe(directory: Path, what: str, named: Path) -> None:
+    probe = None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".taichi_splat-write-check-", dir=directory)
+        os.close(fd)
+    except OSError as exc:
+        raise InputError(f"{what} {named}: cannot write in {directory}: {_reason(exc, directory)}") from None
+    finally:
+        if probe is not None:
+            os.unlink(probe)
 
 
 class FrameSink:
@@ -97,18 +162,22 @@ class PngSequenceSink(FrameSink):
 
 
 class Mp4Sink(FrameSink):
-    """H.264 MP4 through imageio's ffmpeg plugin (libx264, yuv420p).
+    """H.264 MP4 through the ffmpeg executable that imageio-ffmpeg ships (libx264,
+    yuv420p), fed raw RGB frames on a pipe.
 
     ``size`` is the (width, height) of the frames given; odd sizes are padded
     to even by repeating the last column/row (``odd='pad'``) or cropped
     (``odd='crop'``). ``quality`` is imageio's 0..10 scale (10 best). The video
     is written to ``.<name>.partial.mp4`` beside the target and renamed on a
     successful close; on an exception inside the ``with`` block (or
-    ``abort()``) the partial file is deleted and nothing appears under the
-    final name.
+    ``abort()``) ffmpeg is killed and waited for, then the partial file is
+    deleted, so nothing is left behind. ffmpeg runs in its own session, so a
+    Ctrl-C at the terminal reaches only Python, which then cleans up; its
+    messages go to a temporary log (shown in errors) unless ``verbose``.
     """
 
-    def __init__(self, path, fps: float = 30.0, size=None, quality: float = 8.0, odd: str = "pad", codec: str = "libx264"):
+    def __init__(self, path, fps: float = 30.0, size=None, quality: float = 8.0, odd: str = "pad",
+                 codec: str = "libx264", verbose: bool = False):
         self.path = Path(path)
         if self.path.suffix.lower() != ".mp4":
             raise ValueError(f"Mp4Sink path must end in .mp4: {self.path}")
@@ -116,14 +185,18 @@ class Mp4Sink(FrameSink):
             raise ValueError("odd must be 'pad' or 'crop'")
         if fps <= 0:
             raise ValueError("fps must be positive")
+        if not 0 <= quality <= 10:
+            raise ValueError(f"quality must be in [0, 10], got {quality!r}")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.fps = float(fps)
         self.quality = quality
         self.odd = odd
         self.codec = codec
+        self.verbose = verbose
         self.size = tuple(size) if size is not None else None
         self.tmp_path = self.path.with_name(f".{self.path.stem}.partial.mp4")
-        self._writer = None
+        self._proc = None
+        self._log = None
         self._closed = False
         self.frames_written = 0
 
@@ -150,63 +223,122 @@ class Mp4Sink(FrameSink):
             a = np.pad(a, ((0, oh - h), (0, ow - w), (0, 0)), mode="edge")
         return np.ascontiguousarray(a)
 
-    def _open(self):
-        import imageio.v2 as iio2
+    def command(self) -> list[str]:
+        """The ffmpeg command line (needs the frame size, known from the first frame)."""
+        import imageio_ffmpeg
 
+        w, h = self.out_size
+        fps = Fraction(self.fps).limit_denominator(1001)
+        if self.codec == "libx264":  # imageio's mapping of its 0..10 quality
+            rate = ["-crf", str(int((1 - self.quality / 10.0) * 51))]
+        else:
+            rate = ["-qscale:v", str(int((1 - self.quality / 10.0) * 30) + 1)]
+        return [imageio_ffmpeg.get_ffmpeg_exe(), "-y", "-hide_banner",
+                "-loglevel", "info" if self.verbose else "error",
+                "-f", "rawvideo", "-vcodec", "rawvideo", "-s", f"{w}x{h}", "-pix_fmt", "rgb24",
+                "-r", str(fps), "-i", "-", "-an", "-vcodec", self.codec, "-pix_fmt", "yuv420p", *rate,
+                "-f", "mp4", str(self.tmp_path)]
+
+    def _open(self) -> None:
         if self.tmp_path.exists():
             self.tmp_path.unlink()
-        self._writer = iio2.get_writer(
-            str(self.tmp_path),
-            format="FFMPEG",
-            mode="I",
-            fps=self.fps,
-            codec=self.codec,
-            quality=self.quality,
-            pixelformat="yuv420p",
-            macro_block_size=1,  # we make sizes even ourselves; no silent resizing
-            ffmpeg_log_level="error",
-        )
+        cmd = self.command()
+        self._log = None if self.verbose else tempfile.TemporaryFile()
+        with no_interrupts():  # the process object is kept before a Ctrl-C can strike
+            self._proc = subprocess.Popen(
+                cmd, stdin=subprocess.PIPE, stdout=None if self.verbose else subprocess.DEVNULL,
+                stderr=self._log, start_new_session=True)
+
+    def _ffmpeg_message(self) -> str:
+        if self._log is None:
+            return "see its messages above"
+        self._log.seek(0)
+        lines = [ln.strip() for ln in self._log.read().decode("utf-8", "replace").splitlines() if ln.strip()]
+        return lines[-1] if lines else "no message"
+
+    def _failed(self, what: str) -> RuntimeError:
+        rc = self._proc.poll() if self._proc is not None else None
+        msg = f"ffmpeg failed {what} {self.path}" + (f" (exit code {rc})" if rc is not None else "")
+        return RuntimeError(f"{msg}: {self._ffmpeg_message()}")
 
     def write(self, frame) -> None:
         if self._closed:
             raise RuntimeError("write to a closed Mp4Sink")
         a = self._fit(_as_frame(frame))
-        if self._writer is None:
+        if self._proc is None:
             self._open()
-        self._writer.append_data(a)
+        try:
+            self._proc.stdin.write(a.tobytes())
+        except (BrokenPipeError, OSError):
+            self._proc.wait()
+            raise self._failed("writing") from None
         self.frames_written += 1
 
     def close(self) -> None:
         if self._closed:
             return
-        self._closed = True
-        if self._writer is None:  # no frames: no file
+        if self._proc is None:  # no frames: no file
+            self._closed = True
             return
         try:
-            self._writer.close()
+            try:
+                self._proc.stdin.close()
+            except (BrokenPipeError, OSError):
+                pass
+            rc = self._proc.wait()
+            if rc != 0:
+                raise self._failed("finishing")
+            os.replace(self.tmp_path, self.path)
         except BaseException:
-            self._remove_tmp()
+            self.abort()
             raise
-        self._writer = None
-        os.replace(self.tmp_path, self.path)
+        self._closed = True
+        self._release()
 
     def abort(self) -> None:
+        """Kill ffmpeg, wait for it (so it cannot write after this) and delete the partial file."""
         if self._closed:
             return
-        self._closed = True
-        if self._writer is not None:
-            try:
-                self._writer.close()
-            except Exception:
-                pass
-            self._writer = None
-        self._remove_tmp()
+        with no_interrupts():
+            self._closed = True
+            if self._proc is not None:
+                if self._proc.poll() is None:
+                    self._proc.kill()
+                self._proc.wait()
+                try:
+                    self._proc.stdin.close()
+                except (BrokenPipeError, OSError):
+                    pass
+            self._remove_tmp()
+            self._release()
+
+    def _release(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+        self._proc = None
 
     def _remove_tmp(self) -> None:
         try:
             self.tmp_path.unlink()
         except FileNotFoundError:
             pass
+
+
+@contextlib.contextmanager
+def no_interrupts():
+    """Hold off SIGINT (Ctrl-C) in the main thread for a few lines that must not be
+    cut in half (start a child and keep its handle; kill it and delete its file);
+    a Ctrl-C that arrives meanwhile is raised as soon as the block ends."""
+    blockable = (hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread())
+    if not blockable:
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
 
 
 class MultiSink(FrameSink):

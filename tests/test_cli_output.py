@@ -41,7 +41,7 @@ def test_render_quiet_stdout_is_one_json_object_and_warnings_are_messages(tmp_pa
     assert res.returncode == 0, res.stderr
     summary = json.loads(res.stdout)  # the whole of stdout: one JSON object, no banner
     assert isinstance(summary, dict) and summary["frames"] == 3
-    assert "[Taichi]" in res.stderr  # Taichi's start-up lines went to stderr
+    assert "[Taichi]" not in res.stderr  # Taichi's start-up lines: only with --debug
     warning_lines = [ln for ln in res.stderr.splitlines() if "not watertight" in ln]
     assert warning_lines and all(ln.startswith("warning: ") for ln in warning_lines), res.stderr
     assert "UserWarning" not in res.stderr and "scene.py:" not in res.stderr
@@ -62,3 +62,82 @@ def test_scenes_stdout_is_the_list_only():
     res = run_cli("scenes")
     assert res.returncode == 0
     assert res.stdout.splitlines() and all(not ln.startswith("[Taichi]") for ln in res.stdout.splitlines())
+    debug = run_cli("--debug", "scenes")
+    assert debug.stdout == res.stdout and "[Taichi] version" in debug.stderr
+
+
+UNWRITABLE = [
+    (["render", "{scene}", "-o", "/proc/x.mp4"], "-o /proc/x.mp4"),
+    (["render", "{scene}", "--frames-dir", "/proc/d"], "--frames-dir /proc/d"),
+    (["render", "{scene}", "-o", "{tmp}/file.txt/x.mp4"], "file.txt is not a directory"),
+    (["simulate", "{scene}", "--steps", "3", "--export", "/proc/e"], "--export /proc/e"),
+    (["splat", "sphere", "-o", "/proc/x.ply"], "-o /proc/x.ply"),
+]
+
+
+@pytest.mark.parametrize("args,named", UNWRITABLE, ids=[n for _, n in UNWRITABLE])
+def test_unwritable_output_exits_2_at_once_with_one_line(tmp_path, args, named):
+    import time
+    scene_file = tmp_path / "tiny.toml"
+    scene_file.write_text(tiny_scene())
+    (tmp_path / "file.txt").write_text("a file, not a folder")
+    args = [a.format(scene=scene_file, tmp=tmp_path) for a in args]
+    t0 = time.perf_counter()
+    res = run_cli(*args)
+    seconds = time.perf_counter() - t0
+    assert res.returncode == 2, res.stderr
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: ") and named in lines[0], res.stderr
+    assert "Error" not in lines[0] and "Errno" not in lines[0]  # no exception class names
+    assert res.stdout == ""
+    assert seconds < 15  # no sampling, compiling or simulating first (about 1 s here; slack for a busy machine)
+
+
+def test_scene_output_is_checked_too(tmp_path):
+    scene_file = tmp_path / "tiny.toml"
+    scene_file.write_text(tiny_scene().replace("[render]", '[render]\noutput = "/proc/tiny.mp4"'))
+    res = run_cli("render", str(scene_file))
+    assert res.returncode == 2
+    assert res.stderr.strip() == (f"error: {scene_file}: render.output /proc/tiny.mp4: cannot write in /proc: "
+                                  "its file system does not allow new files")
+
+
+def _interrupt_render(tmp_path, trigger, delay):
+    """Start a render in its own process group, wait for a stderr line starting with
+    `trigger`, sleep `delay` s, then send SIGINT to the whole group (as Ctrl-C does)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    from conftest import ROOT
+    scene_file = tmp_path / "long.toml"
+    scene_file.write_text(tiny_scene(fps=30, duration=30.0))
+    out_dir = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "taichi_splat.cli", "render", str(scene_file), "-o",
+                             str(out_dir / "long.mp4")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True, start_new_session=True)
+    try:
+        seen = []
+        for line in proc.stderr:
+            seen.append(line)
+            if line.startswith(trigger):
+                break
+        time.sleep(delay)
+        os.killpg(proc.pid, signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    time.sleep(0.5)  # anything that would still write after the exit has had time to
+    return proc.returncode, "".join(seen) + err, out_dir
+
+
+@pytest.mark.parametrize("trigger,delay", [("scene ", 0.0), ("scene ", 0.15), ("frames ", 0.0), ("frames ", 0.3)])
+def test_interrupted_render_leaves_no_file(tmp_path, trigger, delay):
+    rc, err, out_dir = _interrupt_render(tmp_path, trigger, delay)
+    assert rc == 130, err
+    assert "interrupted" in err and "Traceback" not in err
+    assert list(out_dir.iterdir()) == [], err

@@ -98,3 +98,24 @@ def test_progress_rate_limited():
         quiet.update()
     quiet.finish()
     assert q.getvalue() == ""
+
+
+def test_mp4_ffmpeg_failure_is_one_line_and_leaves_no_file(tmp_path):
+    path = tmp_path / "bad.mp4"
+    with pytest.raises(RuntimeError) as exc:
+        with Mp4Sink(path, fps=10, codec="no_such_codec") as s:
+            for f in _frames(3, 32, 32):
+                s.write(f)
+    message = str(exc.value)
+    assert message.startswith(f"ffmpeg failed") and str(path) in message and "\n" not in message
+    assert "Encoder not found" in message  # ffmpeg's own reason, its last line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_mp4_abort_kills_ffmpeg_and_leaves_no_file(tmp_path):
+    s = Mp4Sink(tmp_path / "a.mp4", fps=10)
+    s.write(_frames(1, 32, 32)[0])
+    proc = s._proc
+    s.abort()
+    assert proc.poll() is not None  # ffmpeg has exited: it cannot write afterwards
+    assert list(tmp_path.iterdir()) == []
