@@ -116,6 +116,8 @@ def test_mp4_abort_kills_ffmpeg_and_leaves_no_file(tmp_path):
     s = Mp4Sink(tmp_path / "a.mp4", fps=10)
     s.write(_frames(1, 32, 32)[0])
     proc = s._proc
+    import os
+    assert os.getsid(proc.pid) != os.getsid(0)  # its own session: a terminal's Ctrl-C does not reach it
     s.abort()
     assert proc.poll() is not None  # ffmpeg has exited: it cannot write afterwards
     assert list(tmp_path.iterdir()) == []
