@@ -288,9 +288,11 @@ def cmd_splat(args):
         info["clusters"] = cl.summary()
     geometry.write_splats_ply(out, splats)
     info["output"] = str(out)
+    info["file_bytes"] = out.stat().st_size
     info["seconds"] = round(time.perf_counter() - t0, 2)
-    print(f"{info['splats']} splats, coverage {info['coverage']:.4%}, mean radius {info['mean_radius']:.4g}, "
-          f"{info['memory_bytes']} bytes -> {out}", file=sys.stderr)
+    print(f"{info['splats']} splats, coverage {info['coverage']:.4%} (target {args.coverage:.4%}), "
+          f"mean radius {info['mean_radius']:.4g} -> {out} ({info['file_bytes']} bytes; "
+          f"{info['memory_bytes']} bytes of splat arrays in memory)", file=sys.stderr)
     print(json.dumps(info), file=args.result)
 
 

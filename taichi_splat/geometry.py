@@ -85,16 +85,47 @@ def load_mesh(source: str | os.PathLike, *, size: float = 1.0, seed: int = 0) ->
             raise InputError(f"{text}: not a regular file")
         if path.stat().st_size == 0:
             raise InputError(f"{text}: mesh file is empty (0 bytes)")
+        fmt = path.suffix.lower().lstrip(".").upper()
+        if fmt == "STL":
+            problem = stl_problem(path)
+            if problem:
+                raise InputError(f"{text}: not a readable STL file: {problem}")
         try:
             loaded = trimesh.load(path, force="mesh", process=False)
         except Exception as exc:  # trimesh raises many kinds on a broken file
-            raise InputError(f"{text}: cannot read mesh: {exc}") from None
+            raise InputError(f"{text}: cannot read mesh: not a readable {fmt} file ({exc})") from None
         if not isinstance(loaded, trimesh.Trimesh):
             raise InputError(f"{text}: file holds no triangle mesh")
+        if len(loaded.faces) == 0 and len(loaded.vertices) == 0 and fmt != "STL":  # (an STL that passed
+            # the check and has 0 facets is an empty mesh, as is a file with vertices but no faces)
+            raise InputError(f"{text}: no mesh data found; the file is empty or not a readable {fmt} file")
         mesh = _welded(loaded, stl=path.suffix.lower() == ".stl")
         label = text
     validate_mesh(mesh, label)
     return mesh, label
+
+
+def stl_problem(path: Path) -> str | None:
+    """Why a file is neither binary nor ASCII STL (None when it looks like one).
+    Binary STL: an 80-byte header, a uint32 triangle count n, then 50 bytes per
+    triangle (size 84 + 50 n); ASCII STL: text starting with 'solid' holding
+    'facet' ... 'endsolid'."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+    if size >= 84 and size == 84 + 50 * int(np.frombuffer(head[80:84], "<u4")[0]):
+        return None
+    start = head.lstrip()[:5].lower()
+    if start == b"solid":
+        tail = path.read_bytes()[-4096:] if size > 4096 else path.read_bytes()
+        if b"endsolid" in tail.lower():
+            return None
+        return "it starts like ASCII STL ('solid') but has no 'endsolid' line (cut short?)"
+    if size >= 84:
+        n = int(np.frombuffer(head[80:84], "<u4")[0])
+        return (f"as binary STL its header says {n} triangles, which needs {84 + 50 * n} bytes, "
+                f"but the file has {size}; and it is not ASCII STL (text starting with 'solid')")
+    return f"{size} bytes, too short for binary STL (84 bytes at least), and not ASCII STL (text starting with 'solid')"
 
 
 def _welded(mesh: trimesh.Trimesh, stl: bool) -> trimesh.Trimesh:
@@ -410,6 +441,10 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     splats = Splats(points, normals, t1, t2, radii,
                     colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing)
     grow_radii_to_cover(splats, mesh, target=coverage, seed=seed)
+    if splats.coverage < coverage:
+        warnings.warn(f"{label}: the splats cover {splats.coverage:.2%} of the surface, below the target "
+                      f"{coverage:.2%} (thin parts or a rough mesh; more splats, a finer spacing or a lower "
+                      "coverage target may help)", stacklevel=2)
     return splats
 
 

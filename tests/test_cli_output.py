@@ -141,3 +141,46 @@ def test_interrupted_render_leaves_no_file(tmp_path, trigger, delay):
     assert rc == 130, err
     assert "interrupted" in err and "Traceback" not in err
     assert list(out_dir.iterdir()) == [], err
+
+
+def triangle_soup(path, n=100, seed=1):
+    """`n` disconnected random triangles in a 2 x 2 x 2 box, as a binary STL."""
+    import trimesh
+    rng = np.random.default_rng(seed)
+    v = (rng.uniform(-1, 1, (n, 1, 3)) + rng.normal(0, 0.08, (n, 3, 3))).reshape(-1, 3)
+    trimesh.Trimesh(v, np.arange(3 * n).reshape(n, 3), process=False).export(path)
+    return path
+
+
+def test_splat_prints_the_file_size_and_the_memory_apart(tmp_path):
+    out = tmp_path / "t.ply"
+    res = run_cli("splat", "torus", "--count", "500", "-o", str(out))
+    assert res.returncode == 0, res.stderr
+    info = json.loads(res.stdout)
+    size = out.stat().st_size
+    assert info["file_bytes"] == size and info["memory_bytes"] > 0 and info["memory_bytes"] != size
+    assert f"-> {out} ({size} bytes; {info['memory_bytes']} bytes of splat arrays in memory)" in res.stderr
+
+
+def test_splat_warns_when_the_coverage_target_is_missed(tmp_path):
+    soup = triangle_soup(tmp_path / "soup.stl")
+    res = run_cli("splat", str(soup), "--count", "150", "-o", str(tmp_path / "s.ply"))
+    assert res.returncode == 0, res.stderr
+    info = json.loads(res.stdout)
+    assert info["coverage"] < 0.999  # this case misses the default target
+    line = [ln for ln in res.stderr.splitlines() if "below the target" in ln]
+    assert len(line) == 1 and line[0].startswith("warning: ")
+    assert f"cover {info['coverage']:.2%} of the surface, below the target 99.90%" in line[0]
+    ok = run_cli("splat", "torus", "--count", "500", "-o", str(tmp_path / "t.ply"))
+    assert "below the target" not in ok.stderr
+
+
+@pytest.mark.parametrize("content", [b"hello, this is text\nnot a mesh\n", b"solid x\nfacet normal 0 0 1\n",
+                                     bytes(range(256)) * 2], ids=["text", "cut-short-ascii", "random-bytes"])
+def test_a_file_that_is_not_stl_says_so(tmp_path, content):
+    path = tmp_path / "fake.stl"
+    path.write_bytes(content)
+    res = run_cli("splat", str(path), "-o", str(tmp_path / "f.ply"))
+    assert res.returncode == 2
+    assert res.stderr.startswith(f"error: {path}: not a readable STL file: ") and "empty" not in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1

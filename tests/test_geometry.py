@@ -273,3 +273,26 @@ def test_transformed_keeps_frames(sphere_splats):
     assert np.allclose(t.radii, 2 * s.radii, rtol=1e-6)
     assert np.allclose(np.linalg.norm(t.normals, axis=1), 1, atol=1e-5)
     assert t.spacing == pytest.approx(2 * s.spacing)
+
+
+def test_stl_checks_tell_unreadable_from_empty(tmp_path):
+    import trimesh
+    ascii_stl = tmp_path / "a.stl"
+    ascii_stl.write_text(trimesh.exchange.stl.export_stl_ascii(trimesh.creation.box()))
+    binary_stl = tmp_path / "b.stl"
+    trimesh.creation.icosphere(subdivisions=1).export(binary_stl)
+    for good in (ascii_stl, binary_stl):
+        assert g.stl_problem(good) is None
+        assert len(g.load_mesh(good)[0].faces) > 0
+    empty = tmp_path / "empty.stl"
+    empty.write_text("solid nothing\nendsolid nothing\n")
+    with pytest.raises(InputError, match="mesh is empty"):
+        g.load_mesh(empty)
+    text = tmp_path / "text.stl"
+    text.write_text("just some words\n" * 10)
+    with pytest.raises(InputError, match=r"text\.stl: not a readable STL file: as binary STL its header says"):
+        g.load_mesh(text)
+    obj = tmp_path / "words.obj"
+    obj.write_text("just some words\n")
+    with pytest.raises(InputError, match="no mesh data found; the file is empty or not a readable OBJ file"):
+        g.load_mesh(obj)
