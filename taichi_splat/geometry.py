@@ -98,7 +98,8 @@ def load_mesh(source: str | os.PathLike, *, size: float = 1.0, seed: int = 0) ->
             raise InputError(f"{text}: file holds no triangle mesh")
         if len(loaded.faces) == 0 and len(loaded.vertices) == 0 and fmt != "STL":  # (an STL that passed
             # the check and has 0 facets is an empty mesh, as is a file with vertices but no faces)
-            raise InputError(f"{text}: no mesh data found; the file is empty or not a readable {fmt} file")
+            raise InputError(f"{text}: mesh is empty (no faces): the file holds no triangles or is not a readable "
+                             f"{fmt} file")
         mesh = _welded(loaded, stl=path.suffix.lower() == ".stl")
         label = text
     validate_mesh(mesh, label)

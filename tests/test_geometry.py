@@ -294,5 +294,5 @@ def test_stl_checks_tell_unreadable_from_empty(tmp_path):
         g.load_mesh(text)
     obj = tmp_path / "words.obj"
     obj.write_text("just some words\n")
-    with pytest.raises(InputError, match="no mesh data found; the file is empty or not a readable OBJ file"):
+    with pytest.raises(InputError, match=r"mesh is empty \(no faces\): the file holds no triangles or is not a readable OBJ file"):
         g.load_mesh(obj)
