@@ -283,7 +283,7 @@ def cmd_splat(args):
             "memory_bytes": splats.nbytes, **geometry.describe_mesh(mesh)}
     if args.clusters:
         from .clustering import cluster_splats
-        cl = cluster_splats(splats.positions, args.clusters, seed=args.seed)
+        cl = cluster_splats(splats.positions, args.clusters, seed=args.seed, components=splats.components)
         splats.cluster_ids = cl.assignment
         info["clusters"] = cl.summary()
     geometry.write_splats_ply(out, splats)

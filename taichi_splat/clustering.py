@@ -239,10 +239,12 @@ def _reseed_empty(centres: np.ndarray, points: np.ndarray, assign: np.ndarray, e
 
 
 def overlapping_memberships(points: np.ndarray, centres: np.ndarray, assignment: np.ndarray,
-                            overlap: float = 2.0, max_memberships: int = 6) -> tuple[np.ndarray, np.ndarray]:
+                            overlap: float = 2.0, max_memberships: int = 6,
+                            components: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """CSR (offsets, members) of clusters: a splat joins its own cluster and every
     cluster whose centre lies within (1 + overlap) * d_own of it (at most
-    `max_memberships`, nearest first)."""
+    `max_memberships`, nearest first). With `components` (a part id per splat,
+    every cluster within one part), a splat joins clusters of its own part only."""
     if not (np.isfinite(overlap) and overlap >= 0):
         raise InputError(f"clusters.overlap must be a finite number >= 0, got {overlap!r}")
     if not (isinstance(max_memberships, (int, np.integer)) and max_memberships >= 1):
@@ -253,6 +255,10 @@ def overlapping_memberships(points: np.ndarray, centres: np.ndarray, assignment:
     dist, idx = dist.reshape(len(points), m), idx.reshape(len(points), m)
     d_own = np.linalg.norm(points - centres[assignment], axis=1)
     join = (dist <= (1.0 + overlap) * d_own[:, None] + 1e-12) & (idx != assignment[:, None])
+    if components is not None:
+        cluster_part = np.zeros(k, np.int64)
+        cluster_part[assignment] = components
+        join &= cluster_part[idx] == np.asarray(components)[:, None]
     # The own cluster counts towards the cap even when it is not among the m nearest.
     join &= np.cumsum(join, axis=1) <= m - 1
     splat_ids = np.concatenate([np.arange(len(points)), np.nonzero(join)[0]])
@@ -265,10 +271,28 @@ def overlapping_memberships(points: np.ndarray, centres: np.ndarray, assignment:
 
 
 def cluster_splats(points: np.ndarray, k: int, *, overlap: float = 2.0, seed: int = 0,
-                   max_iterations: int = 100, max_memberships: int = 6) -> Clustering:
+                   max_iterations: int = 100, max_memberships: int = 6,
+                   components: np.ndarray | None = None) -> Clustering:
+    """K-means clusters with overlapping memberships. `components` (a part id per
+    splat, e.g. the connected parts of a mesh) keeps parts apart: a cluster that
+    K-means spreads over several parts is split into one per part (so K may grow,
+    to at least the number of parts), and memberships never cross parts, so every
+    part is a separate piece."""
     centres, assignment, inertia, iterations = kmeans(points, k, seed=seed, max_iterations=max_iterations)
-    offsets, members = overlapping_memberships(np.asarray(points, np.float64), centres.astype(np.float64),
-                                               assignment, overlap, max_memberships)
+    p64 = np.asarray(points, np.float64)
+    if components is not None and len(np.unique(components)) > 1:
+        components = np.asarray(components, np.int64)
+        # One cluster per (K-means cluster, part) pair that holds splats, in that order.
+        pairs, assignment = np.unique(np.stack([assignment, components], 1), axis=0, return_inverse=True)
+        assignment = assignment.reshape(-1).astype(np.int32)
+        count = np.bincount(assignment, minlength=len(pairs))
+        centres = (np.stack([np.bincount(assignment, p64[:, d], len(pairs)) for d in range(3)], 1)
+                   / count[:, None]).astype(np.float32)
+        inertia = float(np.sum((p64 - centres[assignment].astype(np.float64)) ** 2))
+    else:
+        components = None
+    offsets, members = overlapping_memberships(p64, centres.astype(np.float64), assignment, overlap,
+                                               max_memberships, components)
     return Clustering(centres, assignment, offsets, members, inertia, iterations)
 
 

@@ -180,6 +180,7 @@ class Splats:
     cluster_ids: np.ndarray | None = None  # (N,) int32, own cluster
     spacing: float = 0.0             # target spacing d they were sampled at
     coverage: float = float("nan")   # covered fraction measured when sized
+    components: np.ndarray | None = None  # (N,) int32, connected part of the mesh (0..C-1); None: one part
 
     def __post_init__(self):
         n = len(self.positions)
@@ -193,6 +194,8 @@ class Splats:
             self.colors = np.ascontiguousarray(self.colors, dtype=np.float32).reshape(n, 3)
         if self.cluster_ids is not None:
             self.cluster_ids = np.ascontiguousarray(self.cluster_ids, dtype=np.int32).reshape(n)
+        if self.components is not None:
+            self.components = np.ascontiguousarray(self.components, dtype=np.int32).reshape(n)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -400,6 +403,14 @@ def cell_radii(points: np.ndarray, normals: np.ndarray, t1: np.ndarray, t2: np.n
     return out
 
 
+def face_components(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Connected part of every face (faces sharing an edge, after merging coincident
+    vertices, so seams split by the file do not count as cuts)."""
+    merged = mesh.copy()
+    merged.merge_vertices(merge_tex=True, merge_norm=True)
+    return trimesh.graph.connected_component_labels(merged.face_adjacency, node_count=len(merged.faces))
+
+
 def spacing_for_count(area: float, count: int) -> float:
     """Spacing at which saturated dart throwing gives about `count` samples."""
     return float(np.sqrt(0.565 * area / count))  # measured for oversample 6 on smooth shapes
@@ -431,6 +442,9 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     if len(points) < 4:
         raise InputError(f"{label}: spacing {spacing:g} is too coarse: only {len(points)} splats fit")
     normals = _surface_normals(mesh, points, faces)
+    parts = face_components(mesh)[faces]
+    _, parts = np.unique(parts, return_inverse=True)  # parts that got splats, numbered 0..C-1
+    n_parts = int(parts.max()) + 1
     t1, t2 = tangent_frames(normals)
     k = min(knn, len(points) - 1)
     m = min(max(k, _CELL_NEIGHBOURS), len(points) - 1)
@@ -440,7 +454,11 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     # covering bound), so that the sampled coverage loop below has little left to do.
     radii = np.maximum(radii, cell_radii(points, normals, t1, t2, idx[:, 1:], radii))
     splats = Splats(points, normals, t1, t2, radii,
-                    colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing)
+                    colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing,
+                    components=parts if n_parts > 1 else None)
+    if n_parts > 1:
+        warnings.warn(f"{label}: the mesh has {n_parts} disconnected parts; their splats never share a cluster, "
+                      "so each part is a separate piece when simulated", stacklevel=2)
     grow_radii_to_cover(splats, mesh, target=coverage, seed=seed)
     if splats.coverage < coverage:
         warnings.warn(f"{label}: the splats cover {splats.coverage:.2%} of the surface, below the target "

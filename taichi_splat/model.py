@@ -137,7 +137,8 @@ class Body:
     def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 2.0, seed: int = 0,
                     area: float | None = None, **kw) -> "Body":
         """Cluster `splats` into K clusters and wrap them as a body."""
-        clustering = cluster_splats(splats.positions, clusters, overlap=overlap, seed=seed)
+        clustering = cluster_splats(splats.positions, clusters, overlap=overlap, seed=seed,
+                                    components=splats.components)
         splats.cluster_ids = clustering.assignment
         if area is None:
             area = float(np.pi * np.sum(splats.radii.astype(np.float64) ** 2) / 2.0)
