@@ -15,7 +15,7 @@ import numpy as np
 
 from .errors import InputError
 
-PACKAGE_SCENES = Path(__file__).resolve().parent.parent / "scenes"
+PACKAGE_SCENES = Path(__file__).resolve().parent / "scenes"  # (the top-level scenes/ links here)
 
 
 # --------------------------------------------------------------------------- schema
