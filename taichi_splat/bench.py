@@ -30,7 +30,7 @@ EXCESS_LIMIT = 5e-3  # and drawn pixels beyond a 1-pixel band around the silhoue
 # big disks that cover the surface but overhang its outline do not count as equal quality
 CLUSTERS_PER_AREA = 40.0
 ALL_MODES = ("rigid", "linear", "quadratic", "quadratic+plastic", "fracture")
-QUICK_MODES = ("rigid", "quadratic+plastic")
+QUICK_MODES = ("quadratic+plastic",)  # each mode is a simulation per primitive to compile (about 10 s each)
 COLOR = np.array([0.85, 0.45, 0.40], np.float32)
 
 
@@ -247,7 +247,7 @@ def run_compare(out: Path, quick: bool) -> dict:
         log(f"{name}: searching point count (PointRenderer, 1 px)")
         (ppos, pnrm), ptried, pok = _search(
             "points", lambda n: _sample_points(mesh, n),
-            lambda d: _render_points(pr, cam, d[0], d[1]).mask(), sil, 20_000, point_limit)
+            lambda d: _render_points(pr, cam, d[0], d[1]).mask(), sil, 50_000 if quick else 20_000, point_limit)
         img_points = pr.to_numpy()
         log(f"{name}: searching splat count (SplatRenderer)")
         splats, stried, sok = _search(
@@ -384,6 +384,8 @@ def _run_captured(out: Path, name: str, fn, *args, **kwargs):
         result = fn(*args, **kwargs)
     text = buf.getvalue()
     sys.stderr.write(text)
+    if not result:
+        raise RuntimeError(f"the {name} benchmark returned no rows")  # never write an empty {name}.json
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.txt").write_text(text)
     (out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
@@ -405,7 +407,8 @@ def run_render(out: Path, quick: bool):
 
 def run_solver(out: Path, quick: bool):
     from . import bench_solver
-    argv = ["--sizes", "5000,20000", "--repeats", "2", "--steps", "10"] if quick else []
+    # quick: one size and no point-primitive run (a simulation is about 10 s to compile here)
+    argv = ["--sizes", "3000", "--repeats", "1", "--steps", "10", "--no-points"] if quick else []
     return _run_captured(out, "solver", bench_solver.main, argv)
 
 
@@ -539,11 +542,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="renders/bench", help="output folder")
     ap.add_argument("--what", default="all", choices=("all", "geometry", "solver", "render", "compare", "scaling"))
-    ap.add_argument("--quick", action="store_true", help="small sizes (under a minute)")
+    ap.add_argument("--quick", action="store_true", help="small sizes, scaling skipped in 'all' (under a minute)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    which = ("geometry", "solver", "render", "compare", "scaling") if args.what == "all" else (args.what,)
+    # --quick skips scaling in `all`: at one small size it repeats the solver benchmark, and each
+    # simulation costs about 10 s of kernel compilation here (`--what scaling --quick` runs it alone).
+    if args.what == "all":
+        which = ("geometry", "solver", "render", "compare") + (() if args.quick else ("scaling",))
+    else:
+        which = (args.what,)
+    t_all = time.perf_counter()
     runners = {"geometry": run_geometry, "solver": run_solver, "render": run_render, "compare": run_compare,
                "scaling": run_scaling}
     done, rc = {}, 0
@@ -560,7 +569,9 @@ def main(argv=None) -> int:
             rc = 1
         log(f"{w} took {time.perf_counter() - t:.1f} s")
     _readme_table(out, done)
-    log(f"wrote {out / 'README_table.md'}")
+    log(f"wrote {out / 'README_table.md'}" + (" (quick: scaling skipped; run --what scaling)" if
+                                             args.quick and args.what == "all" else "")
+        + f"; {time.perf_counter() - t_all:.0f} s in all")
     return rc
 
 

@@ -53,7 +53,9 @@ def _step_time(sim, steps, repeats):
     return _median_time(lambda: (sim.step(steps), sim.state.position.to_numpy()[:1]), repeats) / steps
 
 
-def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
+def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50, points=True):
+    """Rows for one size, one per case. `points=False` skips the same clusters as
+    point primitives (a second simulation to compile: --quick leaves it out)."""
     mesh, _ = geometry.load_mesh("sphere", size=0.5)
     splats = geometry.sample_splats(mesh, count=n)
     n = len(splats)
@@ -61,16 +63,18 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
     material = Material(mode="quadratic", plastic=True)
     body = Body.from_splats(splats, k, area=mesh.area, material=material)
     sim = Simulation([body], Environment(ground=-0.45), dt=H, substeps=1)
-    points_body = Body(splats, body.clustering, material=material, primitive="points", area=mesh.area)
-    points_sim = Simulation([points_body], Environment(ground=-0.45), dt=H, substeps=1)
+    if points:
+        points_body = Body(splats, body.clustering, material=material, primitive="points", area=mesh.area)
+        points_sim = Simulation([points_body], Environment(ground=-0.45), dt=H, substeps=1)
     m = sim.model
     mem = reference.Memberships(m.host_rest_position, m.host_mass, m.host_mem_splat, m.host_mem_cluster, m.k)
     rows = []
     for mode, plastic in CASES:
         _use_material(sim, mode, plastic)
         ti_time = _step_time(sim, steps, repeats)
-        _use_material(points_sim, mode, plastic)
-        points_time = _step_time(points_sim, steps, repeats)
+        if points:
+            _use_material(points_sim, mode, plastic)
+            points_time = _step_time(points_sim, steps, repeats)
         sim.dt, sim.substeps = FRAME_SUBSTEPS * H, FRAME_SUBSTEPS
         frames = max(1, steps // FRAME_SUBSTEPS)
         frame_time = _median_time(lambda: (sim.step(frames), sim.state.position.to_numpy()[:1]), repeats) / frames
@@ -84,9 +88,9 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50):
         rows.append({"n": n, "k": m.k, "memberships": m.m, "mode": mode + ("+plastic" if plastic else ""),
                      "steps_per_s": 1.0 / ti_time, "us_per_membership": 1e6 * ti_time / m.m,
                      "frames_per_s": 1.0 / frame_time, "substeps_per_s_in_frames": FRAME_SUBSTEPS / frame_time,
-                     "points_steps_per_s": 1.0 / points_time,
+                     "points_steps_per_s": 1.0 / points_time if points else None,
                      "numpy_steps_per_s": 1.0 / np_time, "speedup": np_time / ti_time,
-                     "speedup_same_step": np_time / points_time})
+                     "speedup_same_step": np_time / points_time if points else None})
     return rows
 
 
@@ -125,12 +129,14 @@ def interactive_fps(n=50000, substeps=(1, 4), frames=30, repeats=5, width=640, h
     return rows
 
 
-def main(argv=None):
+def main(argv=None) -> dict:
+    """Prints the table and returns {"arch", "rows"} (or {"arch", "interactive"})."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="10000,20000,50000,200000")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--arch", default=None)
+    ap.add_argument("--no-points", action="store_true", help="skip the same clusters as point primitives")
     ap.add_argument("--interactive", type=int, metavar="N", default=0,
                     help="instead: frames/s of step + render + frame read-back with N splats")
     args = ap.parse_args(argv)
@@ -138,20 +144,28 @@ def main(argv=None):
     if args.interactive:
         print(f"arch={runtime.current_arch()}  simulate + render 640x480 + read back, medians of {args.repeats}")
         print(f"{'N':>7} {'mode':<18} {'substeps':>8} {'ms/frame':>9} {'fps':>6}")
-        for r in interactive_fps(args.interactive, repeats=args.repeats):
+        rows = interactive_fps(args.interactive, repeats=args.repeats)
+        for r in rows:
             print(f"{r['n']:>7} {r['mode']:<18} {r['substeps']:>8} {r['ms_per_frame']:>9.1f} {r['fps']:>6.1f}", flush=True)
-        return
+        return {"arch": runtime.current_arch(), "interactive": rows}
     print(f"arch={runtime.current_arch()}  (one step = one substep; one frame = {FRAME_SUBSTEPS} substeps; "
           f"medians of {args.repeats} repeats)")
     print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'frames/s':>9} {'sub/s':>8} "
           f"{'numpy st/s':>10} {'x numpy':>8} {'point st/s':>10} {'x numpy same step':>17}")
+
+    def fmt(value, width, digits=1):
+        return f"{'—':>{width}}" if value is None else f"{value:>{width}.{digits}f}"
+
+    rows = []
     for n in [int(s) for s in args.sizes.split(",")]:
         steps = max(10, int(args.steps * 20000 / max(n, 20000)))
-        for r in bench_size(n, args.repeats, steps):
+        for r in bench_size(n, args.repeats, steps, points=not args.no_points):
+            rows.append(r)
             print(f"{r['n']:>7} {r['k']:>5} {r['memberships']:>7} {r['mode']:<18} {r['steps_per_s']:>9.1f} "
                   f"{r['us_per_membership']:>8.4f} {r['frames_per_s']:>9.1f} {r['substeps_per_s_in_frames']:>8.1f} "
-                  f"{r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f} {r['points_steps_per_s']:>10.1f} "
-                  f"{r['speedup_same_step']:>17.1f}", flush=True)
+                  f"{r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f} {fmt(r['points_steps_per_s'], 10)} "
+                  f"{fmt(r['speedup_same_step'], 17)}", flush=True)
+    return {"arch": runtime.current_arch(), "rows": rows}
 
 
 if __name__ == "__main__":

@@ -102,7 +102,8 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", nargs="?", default="all",
                    choices=["all", "geometry", "solver", "render", "compare", "scaling"], help="which benchmark")
     b.add_argument("--out", default="renders/bench", help="output folder")
-    b.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    b.add_argument("--quick", action="store_true",
+                   help="a smoke run in under a minute: small sizes, one mode, scaling skipped in 'all'")
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.add_argument("--reference", action="store_true", help="print the scene file reference (Markdown)")
@@ -298,6 +299,8 @@ def cmd_splat(args):
 
 def cmd_bench(args):
     from . import bench
+    from .sink import check_output_dir
+    check_output_dir(args.out, "--out")
     return bench.main(["--out", args.out, "--what", args.what] + (["--quick"] if args.quick else []))
 
 

@@ -71,3 +71,21 @@ def test_interactive_fps_rows():
                                                          for s in (1, 2)]
     assert all(r["n"] > 1000 and np.isfinite(r["fps"]) and r["fps"] > 0 and
                np.isclose(r["fps"] * r["ms_per_frame"], 1e3) for r in rows)
+
+
+def test_quick_solver_json_holds_its_rows(tmp_path):
+    assert bench.main(["--out", str(tmp_path), "--what", "solver", "--quick"]) == 0
+    data = json.loads((tmp_path / "solver.json").read_text())
+    rows = data["rows"]
+    assert [r["mode"] for r in rows] == ["rigid", "quadratic", "quadratic+plastic"]
+    for r in rows:
+        assert r["n"] > 2000 and r["steps_per_s"] > 0 and r["numpy_steps_per_s"] > 0
+        assert r["points_steps_per_s"] is None  # --quick leaves out the point-primitive run
+    assert "steps/s" in (tmp_path / "solver.txt").read_text()
+
+
+def test_a_benchmark_without_rows_writes_no_json(tmp_path):
+    import pytest
+    with pytest.raises(RuntimeError, match="the nothing benchmark returned no rows"):
+        bench._run_captured(tmp_path, "nothing", lambda: None)
+    assert not (tmp_path / "nothing.json").exists()
