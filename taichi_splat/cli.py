@@ -298,7 +298,7 @@ def cmd_splat(args):
 
 
 def cmd_bench(args):
-    from . import bench
+    from .bench import compare as bench
     from .sink import check_output_dir
     check_output_dir(args.out, "--out")
     return bench.main(["--out", args.out, "--what", args.what] + (["--quick"] if args.quick else []))

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from taichi_splat import bench
+from taichi_splat.bench import compare as bench
 
 
 def test_raster_silhouette_matches_ray_cast():
@@ -52,7 +52,7 @@ def test_compare_quick(tmp_path):
 def test_solver_benchmark_rows():
     """The solver benchmark times the splat step, the same clusters as points (the
     NumPy reference's own computation) and the NumPy step, for every case."""
-    from taichi_splat import bench_solver
+    from taichi_splat.bench import solver as bench_solver
     rows = bench_solver.bench_size(1500, repeats=1, steps=3, numpy_repeats=1)
     assert [r["mode"] for r in rows] == ["rigid", "quadratic", "quadratic+plastic"]
     for r in rows:
@@ -65,7 +65,7 @@ def test_solver_benchmark_rows():
 
 
 def test_interactive_fps_rows():
-    from taichi_splat import bench_solver
+    from taichi_splat.bench import solver as bench_solver
     rows = bench_solver.interactive_fps(1500, substeps=(1, 2), frames=2, repeats=1, width=64, height=48)
     assert [(r["mode"], r["substeps"]) for r in rows] == [(m, s) for m in ("rigid", "linear", "quadratic+plastic")
                                                          for s in (1, 2)]

@@ -7,7 +7,7 @@ import trimesh
 from scipy import ndimage
 
 from taichi_splat import runtime
-from taichi_splat.bench_render import mesh_splats, sphere_splats
+from taichi_splat.bench.render import mesh_splats, sphere_splats
 from taichi_splat.render import (
     Camera,
     Light,

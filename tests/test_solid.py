@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from taichi_splat import runtime, scene
-from taichi_splat.bench_solid import DROP, OBJECTS, build_object, run
+from taichi_splat.bench.solid import DROP, OBJECTS, build_object, run
 from taichi_splat.metrics import angular_momentum, shape_error
 
 MESHES = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from taichi_splat import runtime
-from taichi_splat.bench_render import sphere_splats
+from taichi_splat.bench.render import sphere_splats
 from taichi_splat.render import Camera, SplatRenderer
 from taichi_splat.viewer import SimLike, Viewer, ViewerUnavailable, require_vulkan, vulkan_available
 

@@ -1,6 +1,6 @@
 """Benchmark of the geometry and clustering stages on this machine.
 
-    python -m taichi_splat.bench_geometry [--splats 50000] [--points 100000] [--k 500] [--repeats 3]
+    python -m taichi_splat.bench.geometry [--splats 50000] [--points 100000] [--k 500] [--repeats 3]
 
 Times (median of `repeats` runs): Poisson-disk sampling, radii + coverage for a
 `--splats`-splat sphere; K-means of `--points` splat positions into `--k`
@@ -25,9 +25,9 @@ def _median_time(fn, repeats: int):
 
 
 def main(argv=None) -> dict:
-    from . import clustering, geometry, runtime
+    from .. import clustering, geometry, runtime
 
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.geometry", description=__doc__.splitlines()[0])
     ap.add_argument("--splats", type=int, default=50_000)
     ap.add_argument("--points", type=int, default=100_000)
     ap.add_argument("--k", type=int, default=500)

@@ -1,9 +1,9 @@
 """Solver benchmark: substeps per second and time per membership of the Taichi
-solver against the vectorised NumPy float64 reference (taichi_splat/reference.py)
+solver against the vectorised NumPy float64 reference (taichi_splat/bench/numpy_reference.py)
 of the same step, in one process.
 
-    python -m taichi_splat.bench_solver [--sizes 10000,50000,200000] [--repeats 5]
-    python -m taichi_splat.bench_solver --interactive 50000   # simulate + render frames/s
+    python -m taichi_splat.bench.solver [--sizes 10000,50000,200000] [--repeats 5]
+    python -m taichi_splat.bench.solver --interactive 50000   # simulate + render frames/s
 
 One step here is one substep (match clusters, integrate splats, contact) of a
 sphere on the ground under gravity; K = N / 50 clusters (overlap 2). Figures are
@@ -21,10 +21,11 @@ import time
 
 import numpy as np
 
-from . import geometry, reference, runtime
-from .contact import Environment
-from .model import MODES, Body, Material
-from .solver import Simulation
+from .. import geometry, runtime
+from . import numpy_reference as reference
+from ..contact import Environment
+from ..model import MODES, Body, Material
+from ..solver import Simulation
 
 CASES = [("rigid", False), ("quadratic", False), ("quadratic", True)]
 FRAME_SUBSTEPS = 4
@@ -100,7 +101,7 @@ INTERACTIVE_CASES = [("rigid", False), ("linear", False), ("quadratic", True)]
 def interactive_fps(n=50000, substeps=(1, 4), frames=30, repeats=5, width=640, height=480):
     """Frames per second of what a live view pays per frame: `substeps` substeps of
     the step, the splat render at width x height and the uint8 frame read back."""
-    from .render import Camera, SplatRenderer
+    from ..render import Camera, SplatRenderer
     mesh, _ = geometry.load_mesh("sphere", size=0.5)
     splats = geometry.sample_splats(mesh, count=n)
     body = Body.from_splats(splats, max(1, len(splats) // 50), area=mesh.area,
@@ -131,7 +132,7 @@ def interactive_fps(n=50000, substeps=(1, 4), frames=30, repeats=5, width=640, h
 
 def main(argv=None) -> dict:
     """Prints the table and returns {"arch", "rows"} (or {"arch", "interactive"})."""
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.solver", description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", default="10000,20000,50000,200000")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--steps", type=int, default=100)

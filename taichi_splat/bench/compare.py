@@ -1,7 +1,7 @@
 """Benchmarks: splats vs points at equal visual quality, plus the geometry,
 solver and render benchmarks (METHOD.md section 8).
 
-    python -m taichi_splat.bench [--out DIR] [--what all|geometry|solver|render|compare] [--quick]
+    python -m taichi_splat.bench [--out DIR] [--what all|geometry|solver|render|compare|scaling] [--quick]
 
 `compare` finds, for each model, how many points the PointRenderer needs to
 show no holes against an independent mesh silhouette and how many splats the
@@ -48,7 +48,7 @@ def raster_silhouette(vertices, faces, camera, width: int, height: int) -> np.nd
     f = np.asarray(faces)
     keep = (z[f] > 1e-9).all(axis=1)
     if not keep.all():  # a triangle crosses the camera plane: fall back to ray casting
-        from .render import mesh_silhouette
+        from ..render import mesh_silhouette
         return mesh_silhouette(vertices, faces, camera, width, height)
     tx, ty = px[f], py[f]  # (F, 3)
     x0 = np.clip(np.ceil(tx.min(1) - 0.5), 0, width).astype(np.int64)
@@ -96,12 +96,12 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def _renderer_bytes(r) -> int:
-    from .model import _field_bytes
+    from ..model import _field_bytes
     return int(sum(_field_bytes(r).values()))
 
 
 def _sample_points(mesh, n: int):
-    from . import geometry
+    from .. import geometry
     p, faces = geometry.poisson_disk_sample(mesh, geometry.spacing_for_count(float(mesh.area), int(n)))
     normals = np.asarray(mesh.face_normals)[faces].astype(np.float32)
     return np.asarray(p, np.float32), normals
@@ -139,7 +139,7 @@ def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
     """Geometric search over the count until the image matches the mesh: hole
     fraction inside the silhouette below HOLE_LIMIT and excess outside it (beyond
     a 1-pixel band, so pixel snapping is no fault) below EXCESS_LIMIT."""
-    from .render import hole_fraction, iou
+    from ..render import hole_fraction, iou
     n, tried = int(start), []
     while True:
         n = min(n, limit)
@@ -156,7 +156,7 @@ def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
 
 
 def _material(mode: str):
-    from .model import Material
+    from ..model import Material
     if mode == "rigid":
         return Material(mode="rigid")
     if mode == "linear":
@@ -173,10 +173,10 @@ def _material(mode: str):
 def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_batch, render_repeats):
     """Build one simulation, deform it, time steps and rendering; returns a dict."""
     import taichi as ti
-    from .contact import Environment
-    from .model import Body
-    from .render import PointRenderer, SplatRenderer
-    from .solver import Simulation
+    from ..contact import Environment
+    from ..model import Body
+    from ..render import PointRenderer, SplatRenderer
+    from ..solver import Simulation
 
     body = Body.from_splats(splats, k, area=area, material=_material(mode), primitive=primitive)
     sim = Simulation([body], Environment(ground=None), gravity=(0.0, 0.0, 0.0))
@@ -217,8 +217,8 @@ def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_ba
 
 # ---------------------------------------------------------------------------- compare
 def run_compare(out: Path, quick: bool) -> dict:
-    from . import clustering, geometry, runtime
-    from .render import Camera, PointRenderer, SplatRenderer, hole_fraction
+    from .. import clustering, geometry, runtime
+    from ..render import Camera, PointRenderer, SplatRenderer, hole_fraction
 
     runtime.ensure_init()
     W, H = (320, 240) if quick else (640, 480)
@@ -393,20 +393,20 @@ def _run_captured(out: Path, name: str, fn, *args, **kwargs):
 
 
 def run_geometry(out: Path, quick: bool):
-    from . import bench_geometry
+    from . import geometry as bench_geometry
     argv = ["--splats", "5000", "--points", "10000", "--k", "50", "--repeats", "1"] if quick else []
     return _run_captured(out, "geometry", bench_geometry.main, argv)
 
 
 def run_render(out: Path, quick: bool):
-    from . import bench_render
+    from . import render as bench_render
     kw = dict(sizes=(5_000, 20_000), width=320, height=240, repeats=3) if quick else {}
     # sys.stdout is looked up at call time, inside the capture
     return _run_captured(out, "render", lambda: bench_render.run(out=sys.stdout, **kw))
 
 
 def run_solver(out: Path, quick: bool):
-    from . import bench_solver
+    from . import solver as bench_solver
     # quick: one size and no point-primitive run (a simulation is about 10 s to compile here)
     argv = ["--sizes", "3000", "--repeats", "1", "--steps", "10", "--no-points"] if quick else []
     return _run_captured(out, "solver", bench_solver.main, argv)
@@ -420,11 +420,12 @@ NUMPY_LIMIT = 300_000  # the NumPy reference step is timed up to this many primi
 def run_scaling(out: Path, quick: bool) -> dict:
     """Time per step (quadratic+plastic) and per frame against the primitive count,
     splats and points, with the NumPy reference step of the same size."""
-    from . import geometry, reference, runtime
-    from .contact import Environment
-    from .model import Body, Material
-    from .render import Camera, PointRenderer, SplatRenderer
-    from .solver import Simulation
+    from .. import geometry, runtime
+    from . import numpy_reference as reference
+    from ..contact import Environment
+    from ..model import Body, Material
+    from ..render import Camera, PointRenderer, SplatRenderer
+    from ..solver import Simulation
     import taichi as ti
 
     runtime.ensure_init()

@@ -1,6 +1,6 @@
 """Solid-object benchmark: how well default materials keep their shape.
 
-    python -m taichi_splat.bench_solid [--counts 4000,16000] [--objects sphere,...] [--quick]
+    python -m taichi_splat.bench.solid [--counts 4000,16000] [--objects sphere,...] [--quick]
 
 Each object (procedural shapes and the shared real meshes, scaled so that the
 largest extent is 0.6) is built as a user would: a scene with no material table
@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import runtime
-from .metrics import shape_error
+from .. import runtime
+from ..metrics import shape_error
 
 # The project's shared real meshes (../shared/meshes beside the checkout), or TAICHI_SPLAT_MESHES.
-SHARED_MESHES = Path(os.environ.get("TAICHI_SPLAT_MESHES", Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"))
+SHARED_MESHES = Path(os.environ.get("TAICHI_SPLAT_MESHES", Path(__file__).resolve().parents[3] / "shared" / "meshes"))
 OBJECTS = {"sphere": "sphere", "capsule": "capsule", "blob": "blob", "torus": "torus",
            "liver": str(SHARED_MESHES / "sofa_liver2.obj"), "bunny": str(SHARED_MESHES / "sofa_Bunny.stl")}
 VARIANTS = {"default": (4, 30.0), "4x substeps": (16, 30.0), "24 fps": (4, 24.0), "60 fps": (4, 60.0)}
@@ -36,7 +36,7 @@ def build_object(source: str, count: int, material: dict | None = None, size: fl
                  substeps: int = 4, fps: float = 30.0, extra: dict | None = None):
     """The simulation of one object placed on the ground, built through the scene
     format (the user's path)."""
-    from . import scene
+    from .. import scene
     obj = {"count": count, "size": size, "above_ground": 0.0, **(extra or {})}
     obj["shape" if source in OBJECTS and OBJECTS[source] == source else "mesh"] = OBJECTS.get(source, source)
     if material:
@@ -97,7 +97,7 @@ def markdown(rows) -> str:
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench_solid", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.solid", description=__doc__.splitlines()[0])
     ap.add_argument("--objects", default=",".join(OBJECTS))
     ap.add_argument("--counts", default="4000,16000")
     ap.add_argument("--modes", default="default,rigid")

@@ -1,6 +1,6 @@
 """Renderer benchmark: splats vs points, median milliseconds per frame.
 
-    python -m taichi_splat.bench_render [--sizes 10000,50000,200000] [--width 640 --height 480] [--repeats 5]
+    python -m taichi_splat.bench.render [--sizes 10000,50000,200000] [--width 640 --height 480] [--repeats 5]
 
 Also holds the small synthetic splat sets the renderer tests use (a Fibonacci
 sphere, splats sampled from a trimesh mesh), so tests and benchmark draw the
@@ -16,7 +16,7 @@ __all__ = ["sphere_splats", "mesh_splats", "run", "main"]
 
 
 def _tangents(normals: np.ndarray):
-    from .render import tangent_frame
+    from ..render import tangent_frame
 
     return tangent_frame(normals)
 
@@ -68,8 +68,8 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
     and returns a list of dicts."""
     import taichi as ti
 
-    from . import runtime
-    from .render import Camera, PointRenderer, SplatRenderer, hole_fraction, sphere_silhouette
+    from .. import runtime
+    from ..render import Camera, PointRenderer, SplatRenderer, hole_fraction, sphere_silhouette
 
     runtime.ensure_init()
     cam = Camera((0.0, 0.35, 3.2), (0.0, 0.0, 0.0), fov_y=45.0)
@@ -114,7 +114,7 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
 
 
 def main(argv=None) -> int:
-    p = argparse.ArgumentParser(prog="python -m taichi_splat.bench_render", description=__doc__.splitlines()[0])
+    p = argparse.ArgumentParser(prog="python -m taichi_splat.bench.render", description=__doc__.splitlines()[0])
     p.add_argument("--sizes", default="10000,50000,200000", help="comma-separated splat counts")
     p.add_argument("--width", type=int, default=640)
     p.add_argument("--height", type=int, default=480)

@@ -1,0 +1,14 @@
+"""Benchmarks, apart from the runtime stages: `compare` (splats vs points at equal
+visual quality, and the runner behind `taichi-splat bench`), `solver`, `render`,
+`geometry`, `solid`, and `numpy_reference` (the NumPy float64 reference step the
+solver benchmark times and the tests check against).
+
+    python -m taichi_splat.bench [--what all|geometry|solver|render|compare|scaling] [--quick]
+    python -m taichi_splat.bench.solver | .render | .geometry | .solid
+"""
+
+
+def main(argv=None) -> int:
+    """`python -m taichi_splat.bench` / `taichi-splat bench` (see compare.main)."""
+    from .compare import main as compare_main
+    return compare_main(argv)
