@@ -1,11 +1,19 @@
-"""The `taichi-splat` command line. Exit codes: 0 success, 2 bad input, 1 other failure."""
+"""The `taichi-splat` command line. Exit codes: 0 success, 2 bad input, 1 other failure.
+
+stdout carries only a command's result (a JSON summary, a list); everything else
+(Taichi's start-up lines, progress, warnings as `warning: ...` lines, errors)
+goes to stderr.
+"""
 import argparse
+import contextlib
 import json
+import os
 import sys
 import time
 import warnings
 from pathlib import Path
 
+from . import __version__
 from .errors import InputError
 
 DEFAULT_SCENE = "elastic_drop"
@@ -31,6 +39,16 @@ def _positive_int(text: str):
     return value
 
 
+def _nonnegative_int(text: str):
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
+    return value
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # bad usage is bad input: exit 2 with one line
         self.print_usage(sys.stderr)
@@ -40,8 +58,10 @@ class _Parser(argparse.ArgumentParser):
 
 def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="taichi-splat", description="Elastic-plastic simulation and rendering on surface splats.")
-    p.add_argument("--debug", action="store_true", help="show tracebacks")
-    sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
+    p.add_argument("--debug", action="store_true",
+                   help="show tracebacks, where warnings come from, and ffmpeg's own messages")
+    p.add_argument("--version", action="version", version=f"taichi-splat {__version__}")
+    sub = p.add_subparsers(dest="command", parser_class=_Parser)
 
     r = sub.add_parser("render", help="simulate a scene and render it to MP4 / PNG frames, headless")
     r.add_argument("scene", nargs="?", default=None, help=f"scene file or shipped scene name (default: {DEFAULT_SCENE})")
@@ -61,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     s = sub.add_parser("simulate", help="simulate without rendering; export splats as PLY")
     s.add_argument("scene", help="scene file or shipped scene name")
-    s.add_argument("--steps", type=int, required=True, help="frames to simulate")
+    s.add_argument("--steps", type=_nonnegative_int, required=True, help="frames to simulate")
     s.add_argument("--export", help="directory for step_NNNNNN.ply files")
     s.add_argument("--every", type=_positive_int, default=1, help="export every k-th step (default 1)")
     s.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"])
@@ -82,17 +102,75 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("what", nargs="?", default="all",
                    choices=["all", "geometry", "solver", "render", "compare", "scaling"], help="which benchmark")
     b.add_argument("--out", default="renders/bench", help="output folder")
-    b.add_argument("--quick", action="store_true", help="small sizes, for a smoke run")
+    b.add_argument("--quick", action="store_true",
+                   help="a smoke run in under a minute: small sizes, one mode, scaling skipped in 'all'")
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.add_argument("--reference", action="store_true", help="print the scene file reference (Markdown)")
     return p
 
 
+class _ResultStream:
+    """While a command runs, stdout (file descriptor 1, which Python's sys.stdout,
+    Taichi's C++ logger and child processes write to) points at stderr; `result`
+    is the real stdout, where the command writes its result. Where stdout has no
+    descriptor (a test's capture), sys.stdout is swapped for sys.stderr instead."""
+
+    def __enter__(self):
+        sys.stdout.flush()
+        self._saved_stdout = sys.stdout
+        self._fd = self._saved_fd = None
+        self.result = sys.stdout
+        try:
+            out_fd, err_fd = sys.stdout.fileno(), sys.stderr.fileno()
+        except (AttributeError, OSError, ValueError):  # e.g. replaced by a test's capture
+            out_fd = err_fd = None
+        if out_fd is not None and out_fd != err_fd:
+            self._fd, self._saved_fd = out_fd, os.dup(out_fd)
+            os.dup2(err_fd, out_fd)
+            self.result = open(self._saved_fd, "w", encoding=getattr(sys.stdout, "encoding", None) or "utf-8",
+                               closefd=False)
+        else:  # no descriptors to move: move Python's stream only
+            sys.stdout = sys.stderr
+        return self
+
+    def __exit__(self, *exc):
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self.result.flush()
+        sys.stdout = self._saved_stdout
+        if self._saved_fd is not None:
+            self.result.close()
+            os.dup2(self._saved_fd, self._fd)
+            os.close(self._saved_fd)
+        return False
+
+
+@contextlib.contextmanager
+def _warnings_as_messages(debug: bool):
+    """Python warnings (ours and the libraries') as one `warning: ...` line each on
+    stderr; with --debug also their category and origin."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        where = f" [{category.__name__} at {filename}:{lineno}]" if debug else ""
+        print(f"warning: {message}{where}", file=sys.stderr, flush=True)
+
+    with warnings.catch_warnings():
+        warnings.showwarning = show
+        yield
+
+
 def main(argv=None) -> int:
-    args = build_parser().parse_args(argv)
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command is None:  # `taichi-splat` alone: the help
+        parser.print_help()
+        return 0
+    if not args.debug:  # Taichi's start-up lines (version banner, arch) only with --debug
+        os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
     try:
-        return int(COMMANDS[args.command](args) or 0)
+        with _ResultStream() as streams, _warnings_as_messages(args.debug):
+            args.result = streams.result
+            return int(COMMANDS[args.command](args) or 0)
     except InputError as exc:
         if args.debug:
             raise
@@ -101,33 +179,61 @@ def main(argv=None) -> int:
     except KeyboardInterrupt:
         print("interrupted: frames written so far are kept; no partial MP4 is left", file=sys.stderr)
         return 130
+    except OSError as exc:  # a file or device failed: name it and say why, in one line
+        if args.debug:
+            raise
+        where = f"{exc.filename}: " if exc.filename else ""
+        print(f"error: {where}{exc.strerror or _first_line(exc)} (run with --debug for a traceback)",
+              file=sys.stderr)
+        return 1
     except Exception as exc:  # noqa: BLE001 - the user sees one line unless --debug
         if args.debug:
             raise
-        print(f"error: {type(exc).__name__}: {exc} (run with --debug for a traceback)", file=sys.stderr)
+        print(f"error: {type(exc).__name__}: {_first_line(exc)} (run with --debug for a traceback)", file=sys.stderr)
         return 1
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def _load(args, frames=None):
     from . import scene
-    path = scene.find_scene(args.scene or DEFAULT_SCENE)
-    config = scene.load_scene_dict(path)
-    return scene.build(config, arch=getattr(args, "arch", None), resolution=getattr(args, "resolution", None),
+    return scene.build(_config(args), arch=getattr(args, "arch", None), resolution=getattr(args, "resolution", None),
                        frames=frames)
 
 
+def _config(args) -> dict:
+    """The validated scene (cheap: nothing is sampled or compiled yet)."""
+    from . import scene
+    return scene.load_scene_dict(scene.find_scene(args.scene or DEFAULT_SCENE))
+
+
 def cmd_render(args):
+    from . import scene
     from .pipeline import render_scene
+    from .sink import check_output_dir, check_output_file
     t0 = time.perf_counter()
-    built = _load(args, frames=args.frames)
     if args.no_mp4 and not args.frames_dir:
         raise InputError("--no-mp4 needs --frames-dir")
+    config = _config(args)
+    output = None
+    if not args.no_mp4:  # every output is checked before any work
+        output = args.output or scene.output_path(config)
+        what = "-o" if args.output else f"{config['source']}: render.output"
+        if not output.lower().endswith(".mp4"):
+            raise InputError(f"{what} {output}: must be an .mp4 path (use --frames-dir for PNG frames)")
+        check_output_file(output, what)
+    if args.frames_dir:
+        check_output_dir(args.frames_dir, "--frames-dir")
+    built = scene.build(config, arch=args.arch, resolution=args.resolution, frames=args.frames)
     print(f"scene {built.config['source']}: {built.sim.num_splats} splats, {built.sim.model.k} clusters, "
           f"{built.frames} frames at {built.resolution[0]}x{built.resolution[1]}", file=sys.stderr)
-    result = render_scene(built, output=args.output, frames_dir=args.frames_dir, quiet=args.quiet,
-                          write_mp4=not args.no_mp4)
+    result = render_scene(built, output=output, frames_dir=args.frames_dir, quiet=args.quiet,
+                          write_mp4=not args.no_mp4, verbose=args.debug)
     result["seconds"] = round(time.perf_counter() - t0, 2)
-    print(json.dumps(result))
+    print(json.dumps(result), file=args.result)
 
 
 def cmd_view(args):
@@ -150,22 +256,26 @@ def cmd_view(args):
 
 
 def cmd_simulate(args):
+    from . import scene
     from .pipeline import simulate_export
-    built = _load(args)
+    from .sink import check_output_dir
+    config = _config(args)
+    if args.export:
+        check_output_dir(args.export, "--export")
+    built = scene.build(config, arch=args.arch)
     print(json.dumps({k: v for k, v in simulate_export(built, args.steps, args.export, args.every,
-                                                       quiet=args.quiet).items() if k != "files"}))
+                                                       quiet=args.quiet).items() if k != "files"}),
+          file=args.result)
 
 
 def cmd_splat(args):
     import numpy as np
 
     from . import geometry
+    from .sink import check_output_file
     t0 = time.perf_counter()
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        mesh, label = geometry.load_mesh(args.mesh, size=args.size, seed=args.seed)
-    for w in caught:
-        print(f"warning: {w.message}", file=sys.stderr)
+    out = check_output_file(args.output or f"renders/{Path(args.mesh).stem}.ply", "-o" if args.output else "output")
+    mesh, label = geometry.load_mesh(args.mesh, size=args.size, seed=args.seed)
     count = args.count if args.count is not None or args.spacing is not None else 5000
     splats = geometry.sample_splats(mesh, spacing=args.spacing, count=count, coverage=args.coverage,
                                     seed=args.seed, label=label)
@@ -174,32 +284,34 @@ def cmd_splat(args):
             "memory_bytes": splats.nbytes, **geometry.describe_mesh(mesh)}
     if args.clusters:
         from .clustering import cluster_splats
-        cl = cluster_splats(splats.positions, args.clusters, seed=args.seed)
+        cl = cluster_splats(splats.positions, args.clusters, seed=args.seed, components=splats.components)
         splats.cluster_ids = cl.assignment
         info["clusters"] = cl.summary()
-    out = Path(args.output or f"renders/{Path(args.mesh).stem}.ply")
-    out.parent.mkdir(parents=True, exist_ok=True)
     geometry.write_splats_ply(out, splats)
     info["output"] = str(out)
+    info["file_bytes"] = out.stat().st_size
     info["seconds"] = round(time.perf_counter() - t0, 2)
-    print(f"{info['splats']} splats, coverage {info['coverage']:.4%}, mean radius {info['mean_radius']:.4g}, "
-          f"{info['memory_bytes']} bytes -> {out}", file=sys.stderr)
-    print(json.dumps(info))
+    print(f"{info['splats']} splats, coverage {info['coverage']:.4%} (target {args.coverage:.4%}), "
+          f"mean radius {info['mean_radius']:.4g} -> {out} ({info['file_bytes']} bytes; "
+          f"{info['memory_bytes']} bytes of splat arrays in memory)", file=sys.stderr)
+    print(json.dumps(info), file=args.result)
 
 
 def cmd_bench(args):
-    from . import bench
+    from .bench import compare as bench
+    from .sink import check_output_dir
+    check_output_dir(args.out, "--out")
     return bench.main(["--out", args.out, "--what", args.what] + (["--quick"] if args.quick else []))
 
 
 def cmd_scenes(args):
     from . import scene
     if args.reference:
-        print(scene.reference_markdown())
+        print(scene.reference_markdown(), file=args.result)
         return
     for path in scene.shipped_scenes():
         cfg = scene.load_scene_dict(path)
-        print(f"{path.stem:22s} {cfg['scene']['description']}")
+        print(f"{path.stem:22s} {cfg['scene']['description']}", file=args.result)
 
 
 COMMANDS = {"render": cmd_render, "view": cmd_view, "simulate": cmd_simulate, "splat": cmd_splat,

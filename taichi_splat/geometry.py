@@ -85,16 +85,48 @@ def load_mesh(source: str | os.PathLike, *, size: float = 1.0, seed: int = 0) ->
             raise InputError(f"{text}: not a regular file")
         if path.stat().st_size == 0:
             raise InputError(f"{text}: mesh file is empty (0 bytes)")
+        fmt = path.suffix.lower().lstrip(".").upper()
+        if fmt == "STL":
+            problem = stl_problem(path)
+            if problem:
+                raise InputError(f"{text}: not a readable STL file: {problem}")
         try:
             loaded = trimesh.load(path, force="mesh", process=False)
         except Exception as exc:  # trimesh raises many kinds on a broken file
-            raise InputError(f"{text}: cannot read mesh: {exc}") from None
+            raise InputError(f"{text}: cannot read mesh: not a readable {fmt} file ({exc})") from None
         if not isinstance(loaded, trimesh.Trimesh):
             raise InputError(f"{text}: file holds no triangle mesh")
+        if len(loaded.faces) == 0 and len(loaded.vertices) == 0 and fmt != "STL":  # (an STL that passed
+            # the check and has 0 facets is an empty mesh, as is a file with vertices but no faces)
+            raise InputError(f"{text}: mesh is empty (no faces): the file holds no triangles or is not a readable "
+                             f"{fmt} file")
         mesh = _welded(loaded, stl=path.suffix.lower() == ".stl")
         label = text
     validate_mesh(mesh, label)
     return mesh, label
+
+
+def stl_problem(path: Path) -> str | None:
+    """Why a file is neither binary nor ASCII STL (None when it looks like one).
+    Binary STL: an 80-byte header, a uint32 triangle count n, then 50 bytes per
+    triangle (size 84 + 50 n); ASCII STL: text starting with 'solid' holding
+    'facet' ... 'endsolid'."""
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(84)
+    if size >= 84 and size == 84 + 50 * int(np.frombuffer(head[80:84], "<u4")[0]):
+        return None
+    start = head.lstrip()[:5].lower()
+    if start == b"solid":
+        tail = path.read_bytes()[-4096:] if size > 4096 else path.read_bytes()
+        if b"endsolid" in tail.lower():
+            return None
+        return "it starts like ASCII STL ('solid') but has no 'endsolid' line (cut short?)"
+    if size >= 84:
+        n = int(np.frombuffer(head[80:84], "<u4")[0])
+        return (f"as binary STL its header says {n} triangles, which needs {84 + 50 * n} bytes, "
+                f"but the file has {size}; and it is not ASCII STL (text starting with 'solid')")
+    return f"{size} bytes, too short for binary STL (84 bytes at least), and not ASCII STL (text starting with 'solid')"
 
 
 def _welded(mesh: trimesh.Trimesh, stl: bool) -> trimesh.Trimesh:
@@ -148,6 +180,7 @@ class Splats:
     cluster_ids: np.ndarray | None = None  # (N,) int32, own cluster
     spacing: float = 0.0             # target spacing d they were sampled at
     coverage: float = float("nan")   # covered fraction measured when sized
+    components: np.ndarray | None = None  # (N,) int32, connected part of the mesh (0..C-1); None: one part
 
     def __post_init__(self):
         n = len(self.positions)
@@ -161,6 +194,8 @@ class Splats:
             self.colors = np.ascontiguousarray(self.colors, dtype=np.float32).reshape(n, 3)
         if self.cluster_ids is not None:
             self.cluster_ids = np.ascontiguousarray(self.cluster_ids, dtype=np.int32).reshape(n)
+        if self.components is not None:
+            self.components = np.ascontiguousarray(self.components, dtype=np.int32).reshape(n)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -368,6 +403,14 @@ def cell_radii(points: np.ndarray, normals: np.ndarray, t1: np.ndarray, t2: np.n
     return out
 
 
+def face_components(mesh: trimesh.Trimesh) -> np.ndarray:
+    """Connected part of every face (faces sharing an edge, after merging coincident
+    vertices, so seams split by the file do not count as cuts)."""
+    merged = mesh.copy()
+    merged.merge_vertices(merge_tex=True, merge_norm=True)
+    return trimesh.graph.connected_component_labels(merged.face_adjacency, node_count=len(merged.faces))
+
+
 def spacing_for_count(area: float, count: int) -> float:
     """Spacing at which saturated dart throwing gives about `count` samples."""
     return float(np.sqrt(0.565 * area / count))  # measured for oversample 6 on smooth shapes
@@ -399,6 +442,9 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     if len(points) < 4:
         raise InputError(f"{label}: spacing {spacing:g} is too coarse: only {len(points)} splats fit")
     normals = _surface_normals(mesh, points, faces)
+    parts = face_components(mesh)[faces]
+    _, parts = np.unique(parts, return_inverse=True)  # parts that got splats, numbered 0..C-1
+    n_parts = int(parts.max()) + 1
     t1, t2 = tangent_frames(normals)
     k = min(knn, len(points) - 1)
     m = min(max(k, _CELL_NEIGHBOURS), len(points) - 1)
@@ -408,8 +454,16 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     # covering bound), so that the sampled coverage loop below has little left to do.
     radii = np.maximum(radii, cell_radii(points, normals, t1, t2, idx[:, 1:], radii))
     splats = Splats(points, normals, t1, t2, radii,
-                    colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing)
+                    colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing,
+                    components=parts if n_parts > 1 else None)
+    if n_parts > 1:
+        warnings.warn(f"{label}: the mesh has {n_parts} disconnected parts; their splats never share a cluster, "
+                      "so each part is a separate piece when simulated", stacklevel=2)
     grow_radii_to_cover(splats, mesh, target=coverage, seed=seed)
+    if splats.coverage < coverage:
+        warnings.warn(f"{label}: the splats cover {splats.coverage:.2%} of the surface, below the target "
+                      f"{coverage:.2%} (thin parts or a rough mesh; more splats, a finer spacing or a lower "
+                      "coverage target may help)", stacklevel=2)
     return splats
 
 

@@ -4,7 +4,7 @@ import json
 
 import numpy as np
 
-from taichi_splat import bench
+from taichi_splat.bench import compare as bench
 
 
 def test_raster_silhouette_matches_ray_cast():
@@ -52,7 +52,7 @@ def test_compare_quick(tmp_path):
 def test_solver_benchmark_rows():
     """The solver benchmark times the splat step, the same clusters as points (the
     NumPy reference's own computation) and the NumPy step, for every case."""
-    from taichi_splat import bench_solver
+    from taichi_splat.bench import solver as bench_solver
     rows = bench_solver.bench_size(1500, repeats=1, steps=3, numpy_repeats=1)
     assert [r["mode"] for r in rows] == ["rigid", "quadratic", "quadratic+plastic"]
     for r in rows:
@@ -65,9 +65,27 @@ def test_solver_benchmark_rows():
 
 
 def test_interactive_fps_rows():
-    from taichi_splat import bench_solver
+    from taichi_splat.bench import solver as bench_solver
     rows = bench_solver.interactive_fps(1500, substeps=(1, 2), frames=2, repeats=1, width=64, height=48)
     assert [(r["mode"], r["substeps"]) for r in rows] == [(m, s) for m in ("rigid", "linear", "quadratic+plastic")
                                                          for s in (1, 2)]
     assert all(r["n"] > 1000 and np.isfinite(r["fps"]) and r["fps"] > 0 and
                np.isclose(r["fps"] * r["ms_per_frame"], 1e3) for r in rows)
+
+
+def test_quick_solver_json_holds_its_rows(tmp_path):
+    assert bench.main(["--out", str(tmp_path), "--what", "solver", "--quick"]) == 0
+    data = json.loads((tmp_path / "solver.json").read_text())
+    rows = data["rows"]
+    assert [r["mode"] for r in rows] == ["rigid", "quadratic", "quadratic+plastic"]
+    for r in rows:
+        assert r["n"] > 2000 and r["steps_per_s"] > 0 and r["numpy_steps_per_s"] > 0
+        assert r["points_steps_per_s"] is None  # --quick leaves out the point-primitive run
+    assert "steps/s" in (tmp_path / "solver.txt").read_text()
+
+
+def test_a_benchmark_without_rows_writes_no_json(tmp_path):
+    import pytest
+    with pytest.raises(RuntimeError, match="the nothing benchmark returned no rows"):
+        bench._run_captured(tmp_path, "nothing", lambda: None)
+    assert not (tmp_path / "nothing.json").exists()

@@ -1,7 +1,7 @@
 """Benchmarks: splats vs points at equal visual quality, plus the geometry,
 solver and render benchmarks (METHOD.md section 8).
 
-    python -m taichi_splat.bench [--out DIR] [--what all|geometry|solver|render|compare] [--quick]
+    python -m taichi_splat.bench [--out DIR] [--what all|geometry|solver|render|compare|scaling] [--quick]
 
 `compare` finds, for each model, how many points the PointRenderer needs to
 show no holes against an independent mesh silhouette and how many splats the
@@ -30,7 +30,7 @@ EXCESS_LIMIT = 5e-3  # and drawn pixels beyond a 1-pixel band around the silhoue
 # big disks that cover the surface but overhang its outline do not count as equal quality
 CLUSTERS_PER_AREA = 40.0
 ALL_MODES = ("rigid", "linear", "quadratic", "quadratic+plastic", "fracture")
-QUICK_MODES = ("rigid", "quadratic+plastic")
+QUICK_MODES = ("quadratic+plastic",)  # each mode is a simulation per primitive to compile (about 10 s each)
 COLOR = np.array([0.85, 0.45, 0.40], np.float32)
 
 
@@ -48,7 +48,7 @@ def raster_silhouette(vertices, faces, camera, width: int, height: int) -> np.nd
     f = np.asarray(faces)
     keep = (z[f] > 1e-9).all(axis=1)
     if not keep.all():  # a triangle crosses the camera plane: fall back to ray casting
-        from .render import mesh_silhouette
+        from ..render import mesh_silhouette
         return mesh_silhouette(vertices, faces, camera, width, height)
     tx, ty = px[f], py[f]  # (F, 3)
     x0 = np.clip(np.ceil(tx.min(1) - 0.5), 0, width).astype(np.int64)
@@ -96,12 +96,12 @@ def _median_ms(fn, repeats: int) -> float:
 
 
 def _renderer_bytes(r) -> int:
-    from .model import _field_bytes
+    from ..model import _field_bytes
     return int(sum(_field_bytes(r).values()))
 
 
 def _sample_points(mesh, n: int):
-    from . import geometry
+    from .. import geometry
     p, faces = geometry.poisson_disk_sample(mesh, geometry.spacing_for_count(float(mesh.area), int(n)))
     normals = np.asarray(mesh.face_normals)[faces].astype(np.float32)
     return np.asarray(p, np.float32), normals
@@ -139,7 +139,7 @@ def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
     """Geometric search over the count until the image matches the mesh: hole
     fraction inside the silhouette below HOLE_LIMIT and excess outside it (beyond
     a 1-pixel band, so pixel snapping is no fault) below EXCESS_LIMIT."""
-    from .render import hole_fraction, iou
+    from ..render import hole_fraction, iou
     n, tried = int(start), []
     while True:
         n = min(n, limit)
@@ -156,7 +156,7 @@ def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
 
 
 def _material(mode: str):
-    from .model import Material
+    from ..model import Material
     if mode == "rigid":
         return Material(mode="rigid")
     if mode == "linear":
@@ -173,10 +173,10 @@ def _material(mode: str):
 def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_batch, render_repeats):
     """Build one simulation, deform it, time steps and rendering; returns a dict."""
     import taichi as ti
-    from .contact import Environment
-    from .model import Body
-    from .render import PointRenderer, SplatRenderer
-    from .solver import Simulation
+    from ..contact import Environment
+    from ..model import Body
+    from ..render import PointRenderer, SplatRenderer
+    from ..solver import Simulation
 
     body = Body.from_splats(splats, k, area=area, material=_material(mode), primitive=primitive)
     sim = Simulation([body], Environment(ground=None), gravity=(0.0, 0.0, 0.0))
@@ -217,8 +217,8 @@ def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_ba
 
 # ---------------------------------------------------------------------------- compare
 def run_compare(out: Path, quick: bool) -> dict:
-    from . import clustering, geometry, runtime
-    from .render import Camera, PointRenderer, SplatRenderer, hole_fraction
+    from .. import clustering, geometry, runtime
+    from ..render import Camera, PointRenderer, SplatRenderer, hole_fraction
 
     runtime.ensure_init()
     W, H = (320, 240) if quick else (640, 480)
@@ -247,7 +247,7 @@ def run_compare(out: Path, quick: bool) -> dict:
         log(f"{name}: searching point count (PointRenderer, 1 px)")
         (ppos, pnrm), ptried, pok = _search(
             "points", lambda n: _sample_points(mesh, n),
-            lambda d: _render_points(pr, cam, d[0], d[1]).mask(), sil, 20_000, point_limit)
+            lambda d: _render_points(pr, cam, d[0], d[1]).mask(), sil, 50_000 if quick else 20_000, point_limit)
         img_points = pr.to_numpy()
         log(f"{name}: searching splat count (SplatRenderer)")
         splats, stried, sok = _search(
@@ -384,6 +384,8 @@ def _run_captured(out: Path, name: str, fn, *args, **kwargs):
         result = fn(*args, **kwargs)
     text = buf.getvalue()
     sys.stderr.write(text)
+    if not result:
+        raise RuntimeError(f"the {name} benchmark returned no rows")  # never write an empty {name}.json
     out.mkdir(parents=True, exist_ok=True)
     (out / f"{name}.txt").write_text(text)
     (out / f"{name}.json").write_text(json.dumps(result, indent=1, default=str))
@@ -391,21 +393,22 @@ def _run_captured(out: Path, name: str, fn, *args, **kwargs):
 
 
 def run_geometry(out: Path, quick: bool):
-    from . import bench_geometry
+    from . import geometry as bench_geometry
     argv = ["--splats", "5000", "--points", "10000", "--k", "50", "--repeats", "1"] if quick else []
     return _run_captured(out, "geometry", bench_geometry.main, argv)
 
 
 def run_render(out: Path, quick: bool):
-    from . import bench_render
+    from . import render as bench_render
     kw = dict(sizes=(5_000, 20_000), width=320, height=240, repeats=3) if quick else {}
     # sys.stdout is looked up at call time, inside the capture
     return _run_captured(out, "render", lambda: bench_render.run(out=sys.stdout, **kw))
 
 
 def run_solver(out: Path, quick: bool):
-    from . import bench_solver
-    argv = ["--sizes", "5000,20000", "--repeats", "2", "--steps", "10"] if quick else []
+    from . import solver as bench_solver
+    # quick: one size and no point-primitive run (a simulation is about 10 s to compile here)
+    argv = ["--sizes", "3000", "--repeats", "1", "--steps", "10", "--no-points"] if quick else []
     return _run_captured(out, "solver", bench_solver.main, argv)
 
 
@@ -417,11 +420,12 @@ NUMPY_LIMIT = 300_000  # the NumPy reference step is timed up to this many primi
 def run_scaling(out: Path, quick: bool) -> dict:
     """Time per step (quadratic+plastic) and per frame against the primitive count,
     splats and points, with the NumPy reference step of the same size."""
-    from . import geometry, reference, runtime
-    from .contact import Environment
-    from .model import Body, Material
-    from .render import Camera, PointRenderer, SplatRenderer
-    from .solver import Simulation
+    from .. import geometry, runtime
+    from . import numpy_reference as reference
+    from ..contact import Environment
+    from ..model import Body, Material
+    from ..render import Camera, PointRenderer, SplatRenderer
+    from ..solver import Simulation
     import taichi as ti
 
     runtime.ensure_init()
@@ -539,11 +543,17 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench", description=__doc__.splitlines()[0])
     ap.add_argument("--out", default="renders/bench", help="output folder")
     ap.add_argument("--what", default="all", choices=("all", "geometry", "solver", "render", "compare", "scaling"))
-    ap.add_argument("--quick", action="store_true", help="small sizes (under a minute)")
+    ap.add_argument("--quick", action="store_true", help="small sizes, scaling skipped in 'all' (under a minute)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    which = ("geometry", "solver", "render", "compare", "scaling") if args.what == "all" else (args.what,)
+    # --quick skips scaling in `all`: at one small size it repeats the solver benchmark, and each
+    # simulation costs about 10 s of kernel compilation here (`--what scaling --quick` runs it alone).
+    if args.what == "all":
+        which = ("geometry", "solver", "render", "compare") + (() if args.quick else ("scaling",))
+    else:
+        which = (args.what,)
+    t_all = time.perf_counter()
     runners = {"geometry": run_geometry, "solver": run_solver, "render": run_render, "compare": run_compare,
                "scaling": run_scaling}
     done, rc = {}, 0
@@ -560,7 +570,9 @@ def main(argv=None) -> int:
             rc = 1
         log(f"{w} took {time.perf_counter() - t:.1f} s")
     _readme_table(out, done)
-    log(f"wrote {out / 'README_table.md'}")
+    log(f"wrote {out / 'README_table.md'}" + (" (quick: scaling skipped; run --what scaling)" if
+                                             args.quick and args.what == "all" else "")
+        + f"; {time.perf_counter() - t_all:.0f} s in all")
     return rc
 
 

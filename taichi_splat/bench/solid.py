@@ -1,6 +1,6 @@
 """Solid-object benchmark: how well default materials keep their shape.
 
-    python -m taichi_splat.bench_solid [--counts 4000,16000] [--objects sphere,...] [--quick]
+    python -m taichi_splat.bench.solid [--counts 4000,16000] [--objects sphere,...] [--quick]
 
 Each object (procedural shapes and the shared real meshes, scaled so that the
 largest extent is 0.6) is built as a user would: a scene with no material table
@@ -8,7 +8,7 @@ largest extent is 0.6) is built as a user would: a scene with no material table
 ground. It is simulated for 3 s resting on the ground, and 3 s after a drop from
 0.3 above it; "shape error" is what is left after the best rigid fit of the final
 splat positions to the rest positions (metrics.shape_error), in % of the largest
-extent. Also the sag (loss of height, resting) and the bounce (highest rebound
+extent. Also the sag (loss of height against the rest shape in the same pose) and the bounce (highest rebound
 of the lowest point, in % of the drop). Variants: the default substeps, 4x as
 many, and 24 and 60 frames/s (30 is the default); the same in rigid mode and in
 any preset (--modes). Also the wall time per simulated second.
@@ -21,11 +21,11 @@ from pathlib import Path
 
 import numpy as np
 
-from . import runtime
-from .metrics import shape_error
+from .. import runtime
+from ..metrics import best_rigid_fit, shape_error
 
 # The project's shared real meshes (../shared/meshes beside the checkout), or TAICHI_SPLAT_MESHES.
-SHARED_MESHES = Path(os.environ.get("TAICHI_SPLAT_MESHES", Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"))
+SHARED_MESHES = Path(os.environ.get("TAICHI_SPLAT_MESHES", Path(__file__).resolve().parents[3] / "shared" / "meshes"))
 OBJECTS = {"sphere": "sphere", "capsule": "capsule", "blob": "blob", "torus": "torus",
            "liver": str(SHARED_MESHES / "sofa_liver2.obj"), "bunny": str(SHARED_MESHES / "sofa_Bunny.stl")}
 VARIANTS = {"default": (4, 30.0), "4x substeps": (16, 30.0), "24 fps": (4, 24.0), "60 fps": (4, 60.0)}
@@ -37,7 +37,7 @@ def build_object(source: str, count: int, material: dict | None = None, size: fl
                  substeps: int = 4, fps: float = 30.0, extra: dict | None = None):
     """The simulation of one object placed on the ground, built through the scene
     format (the user's path)."""
-    from . import scene
+    from .. import scene
     obj = {"count": count, "size": size, "above_ground": 0.0, **(extra or {})}
     obj["shape" if source in OBJECTS and OBJECTS[source] == source else "mesh"] = OBJECTS.get(source, source)
     if material:
@@ -59,7 +59,7 @@ def run(sim, drop: float, substeps: int, fps: float, seconds: float = SECONDS) -
         sim.converge_rotations()
     frames = int(round(seconds * fps))
     ground = float(rest[:, 1].min())
-    height = float(np.ptp(rest[:, 1]))
+    height = float(np.ptp(rest[:, 1]))   # scale of "touching the ground"
     touched, bounce, wall = False, 0.0, 0.0
     for _ in range(frames):
         start = time.perf_counter()
@@ -74,8 +74,12 @@ def run(sim, drop: float, substeps: int, fps: float, seconds: float = SECONDS) -
     error = shape_error(rest, x)
     if not np.all(np.isfinite(x)):
         error = {"rms": float("inf"), "max": float("inf")}
-    # sag: loss of height at the end (resting); bounce: highest rebound of the lowest point, over the drop
-    return {**error, "sag": 1.0 - float(np.ptp(x[:, 1])) / height, "bounce": bounce / drop if drop else 0.0,
+    # sag: loss of height against the rest shape in the same pose (best rigid fit), so that
+    # tipping over is not sag; bounce: highest rebound of the lowest point, over the drop
+    r, t = best_rigid_fit(rest, x)
+    posed = rest @ r.T + t
+    sag = 1.0 - float(np.ptp(x[:, 1])) / float(np.ptp(posed[:, 1]))
+    return {**error, "sag": sag, "bounce": bounce / drop if drop else 0.0,
             "wall_per_second": wall / seconds}
 
 
@@ -119,8 +123,8 @@ def picture_strip(path, source: str = "liver", count: int = 8000, resolution=(32
     after the probe has lifted."""
     import imageio.v3 as iio
 
-    from . import scene
-    from .pipeline import SceneRenderer
+    from .. import scene
+    from ..pipeline import SceneRenderer
 
     def frames_of(obj_extra, tools, times):
         obj = {"count": count, "size": 0.3, **obj_extra}
@@ -155,7 +159,7 @@ def picture_strip(path, source: str = "liver", count: int = 8000, resolution=(32
 
 
 def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench_solid", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.solid", description=__doc__.splitlines()[0])
     ap.add_argument("--objects", default=",".join(OBJECTS))
     ap.add_argument("--counts", default="4000,16000")
     ap.add_argument("--modes", default="default,rigid")
