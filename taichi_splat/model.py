@@ -121,7 +121,8 @@ class Material:
 
 # Named materials users can start from (README: sag and recovery measured for each).
 PRESETS = {
-    "rubber": dict(mode="linear", alpha=0.5, beta=0.3, solid=0.5, damping=5.0, restitution=0.5),
+    # Restitution 0: the bounce comes from the elasticity (a per-splat restitution adds energy at fine substeps).
+    "rubber": dict(mode="linear", alpha=0.5, beta=0.3, solid=0.5, damping=5.0, restitution=0.0),
     "soft_tissue": dict(mode="quadratic", alpha=0.3, beta=0.6, solid=0.4, damping=30.0, restitution=0.1,
                         friction=0.8),
     "clay": dict(mode="linear", alpha=0.5, beta=0.5, solid=0.5, damping=40.0, plastic=True, yield_=0.02,

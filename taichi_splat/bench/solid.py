@@ -116,6 +116,54 @@ def markdown(rows) -> str:
     return "\n".join(lines)
 
 
+def summary_markdown(rows) -> str:
+    """One line per object, resolution and material: the default variant, and the
+    worst case and the rms spread over all variants (substeps, frame rates)."""
+    groups: dict = {}
+    for r in rows:
+        groups.setdefault((r["object"], r["splats"], r["clusters"], r["material"]), []).append(r)
+    lines = ["| object | splats | clusters | material | resting rms / max % | sag % | 3 s after a 0.3 drop rms / max % "
+             "| bounce % (default; over variants) | worst over variants rms / max % | rms spread over variants |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for (name, splats, clusters, material), group in groups.items():
+        base = next((r for r in group if r["variant"] == "default"), group[0])
+        rms = [r[f"{case}_rms"] for r in group for case in ("rest", "drop")]
+        worst_max = max(r[f"{case}_max"] for r in group for case in ("rest", "drop"))
+        spread = max(max(r[f"{case}_rms"] for r in group) - min(r[f"{case}_rms"] for r in group)
+                     for case in ("rest", "drop"))
+        bounces = [r["drop_bounce"] for r in group]
+        lines.append(f"| {name} | {splats} | {clusters} | {material} | {base['rest_rms']:.2f} / {base['rest_max']:.2f} | "
+                     f"{base['rest_sag']:.2f} | {base['drop_rms']:.2f} / {base['drop_max']:.2f} | "
+                     f"{base['drop_bounce']:.0f} ({min(bounces):.0f}-{max(bounces):.0f}) | "
+                     f"{max(rms):.2f} / {worst_max:.2f} | {spread:.2f} |")
+    return "\n".join(lines)
+
+
+def presets_markdown(rows) -> str:
+    """The presets' parameters beside their measured sag and bounce (rows from
+    measure() with the presets as modes; "default" is the material with no table)."""
+    from ..model import PRESETS, Material
+    lines = ["| preset | mode | alpha | beta | solid | damping 1/s | plastic | restitution | sag %: sphere, liver "
+             "| bounce % of the drop: sphere, liver (4 / 16 substeps) | 3 s after the drop, rms %: sphere, liver |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name in ("default", *PRESETS):
+        m = Material() if name == "default" else Material.preset(name)
+        mine = [r for r in rows if r["material"] == name]
+        if not mine:
+            continue
+        pick = lambda obj, variant: next((r for r in mine if r["object"] == obj and r["variant"] == variant), None)
+        objs = [o for o in ("sphere", "liver") if pick(o, "default")]
+        sag = ", ".join(f"{pick(o, 'default')['rest_sag']:.1f}" for o in objs)
+        bounce = ", ".join(f"{pick(o, 'default')['drop_bounce']:.0f} / "
+                           f"{pick(o, '4x substeps')['drop_bounce'] if pick(o, '4x substeps') else float('nan'):.0f}"
+                           for o in objs)
+        after = ", ".join(f"{pick(o, 'default')['drop_rms']:.2f}" for o in objs)
+        label = "(no material table)" if name == "default" else f"`{name}`"
+        lines.append(f"| {label} | {m.mode} | {m.alpha} | {m.beta} | {m.solid_share()} | {m.damping} | {m.plastic} | "
+                     f"{m.restitution} | {sag} | {bounce} | {after} |")
+    return "\n".join(lines)
+
+
 def picture_strip(path, source: str = "liver", count: int = 8000, resolution=(320, 240)) -> Path:
     """A picture strip of one object with the default material: dropped from 0.3
     above the ground (at rest in the air, at impact, 1.4 s later), then pressed 0.1
@@ -177,6 +225,10 @@ def main(argv=None) -> int:
     variants = {"default": VARIANTS["default"]} if args.quick else VARIANTS
     rows = measure(args.objects.split(","), counts, tuple(args.modes.split(",")), variants)
     print(markdown(rows))
+    print()
+    print(summary_markdown(rows))
+    print()
+    print(presets_markdown(rows))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "solid.json").write_text(json.dumps(rows, indent=1))
