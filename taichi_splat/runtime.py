@@ -17,6 +17,7 @@ ARCHES = {
 }
 
 _current_arch: str | None = None
+_requested_arch: str | None = None   # what was asked for (a GPU arch may fall back to the CPU)
 
 
 def default_arch() -> str:
@@ -30,12 +31,12 @@ def init(arch: str | None = None, *, debug: bool = False) -> str:
     Asking for a different arch after initialisation is an error, because every
     field already allocated lives on the first one.
     """
-    global _current_arch
+    global _current_arch, _requested_arch
     arch = (arch or default_arch()).lower()
     if arch not in ARCHES:
         raise InputError(f"arch: unknown value {arch!r}; allowed: {', '.join(ARCHES)}")
     if _current_arch is not None:
-        if arch != _current_arch:
+        if arch not in (_current_arch, _requested_arch):
             raise InputError(
                 f"arch: Taichi is already initialised on {_current_arch!r}; cannot switch to {arch!r} in one process"
             )
@@ -47,12 +48,24 @@ def init(arch: str | None = None, *, debug: bool = False) -> str:
             arch=ARCHES[arch],
             default_fp=ti.f32,
             random_seed=0,
-            log_level=ti.WARN,
+            log_level=ti.WARN if debug else ti.ERROR,   # its fallback warnings: one line of ours below
             debug=debug,
             offline_cache=True,
         )
-    _current_arch = arch
-    return arch
+    ti.set_logging_level(ti.WARN)
+    _current_arch, _requested_arch = _running_arch(arch), arch
+    return _current_arch
+
+
+def _running_arch(requested: str) -> str:
+    """The arch Taichi actually runs on: it falls back to the CPU when the requested
+    GPU backend is not available; say so in one line (stderr) and use that name."""
+    import sys
+    running = ti.lang.impl.current_cfg().arch
+    name = {ti.x64: "cpu", ti.arm64: "cpu", ti.cuda: "cuda", ti.vulkan: "vulkan"}.get(running, str(running))
+    if requested != "gpu" and name != requested:
+        print(f"arch: {requested} is not available here; running on {name}", file=sys.stderr)
+    return name
 
 
 def ensure_init() -> str:

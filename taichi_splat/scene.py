@@ -114,7 +114,8 @@ SCENE = {
     "seed": Key("int", 0, "seed for sampling and clustering", 0, 2**31 - 1),
     "substeps": Key("int", 4, "solver substeps per frame", 1, 1000),
     "gravity": Key("vec3", (0.0, -9.81, 0.0), "gravity"),
-    "arch": Key("str", "cpu", "Taichi arch", choices=("cpu", "cuda", "vulkan", "gpu")),
+    "arch": Key("str", None, "Taichi arch (default: the one already initialised, else TAICHI_SPLAT_ARCH, else cpu)",
+                choices=("cpu", "cuda", "vulkan", "gpu")),
     "orphans": Key("str", "reattach", "splats cut from every cluster", choices=("reattach", "drop", "free")),
     "on_divergence": Key("str", "stop", "NaN/inf or speed above max_speed: stop with a message, or reset "
                          "that object", choices=("stop", "reset")),
@@ -467,7 +468,8 @@ def build(config: dict, *, arch: str | None = None, resolution=None, frames: int
     from . import runtime
     from .render import Camera
     from .solver import Simulation
-    runtime.init(arch or config["scene"]["arch"])
+    requested = arch or config["scene"]["arch"]
+    runtime.init(requested) if requested else runtime.ensure_init()
     render = config["render"]
     bodies = build_bodies(config)
     env = build_environment(config)

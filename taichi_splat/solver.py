@@ -160,15 +160,22 @@ class Solver:
         self.model, self.state, self.env = model, state, env
         self.mem_goal = ti.Vector.field(3, ti.f32, model.membership_capacity)
 
+    def substep(self, h: float, iterations: int, spread: int, gx: float, gy: float, gz: float,
+                fracture_on: int, frames: int) -> None:
+        """One substep: shape matching of every cluster and of every piece (the top
+        level of the hierarchy), then one pass over the splats. Two kernels: in one
+        kernel the two loops do not compile for SPIR-V (Vulkan) in Taichi 1.7 ("Value
+        tmp... does not yet exist", taichi-dev/taichi#8741); each alone does, and the
+        second launch costs microseconds."""
+        self.match_clusters_and_pieces(h, iterations, spread)
+        self.integrate_splats(h, gx, gy, gz, fracture_on, frames)
+
     @ti.kernel
-    def substep(self, h: ti.f32, iterations: ti.i32, spread: ti.i32, gx: ti.f32, gy: ti.f32, gz: ti.f32,
-                fracture_on: ti.i32, frames: ti.i32):
-        """One substep in two parallel loops (one kernel launch): shape matching of
-        every cluster and of every piece (the top level of the hierarchy; one thread
-        each; `spread`: see runtime.parallel_spread), then one pass over the splats.
-        Both loops take every stored membership as active: anything that
-        deactivates one (tears, cuts) rebuilds the memberships before the next
-        substep (refresh_topology)."""
+    def match_clusters_and_pieces(self, h: ti.f32, iterations: ti.i32, spread: ti.i32):
+        """Shape matching of every cluster and of every piece, one thread each
+        (`spread`: see runtime.parallel_spread). Every stored membership counts as
+        active: anything that deactivates one (tears, cuts) rebuilds the
+        memberships before the next substep (refresh_topology)."""
         k = self.model.k
         for t in range((k + self.state.piece_capacity) * spread):
             if t % spread == 0:
@@ -177,6 +184,10 @@ class Solver:
                     self.match_cluster(c, h, iterations)
                 else:
                     self.match_piece(c - k, iterations)
+
+    @ti.kernel
+    def integrate_splats(self, h: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, fracture_on: ti.i32, frames: ti.i32):
+        """Every splat: goal, fracture test, damping, integration, contact (integrate_splat)."""
         for i in range(self.model.n):
             self.integrate_splat(i, h, ti.Vector([gx, gy, gz]), fracture_on, frames)
 

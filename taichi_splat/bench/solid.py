@@ -221,6 +221,7 @@ def main(argv=None) -> int:
     if args.strip:
         print(picture_strip(args.strip))
         return 0
+    print(f"arch={runtime.current_arch()}", flush=True)
     counts = [4000] if args.quick else [int(c) for c in args.counts.split(",")]
     variants = {"default": VARIANTS["default"]} if args.quick else VARIANTS
     rows = measure(args.objects.split(","), counts, tuple(args.modes.split(",")), variants)
