@@ -576,10 +576,14 @@ def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, n
     header.append("end_header")
     path = Path(path)
     tmp = path.with_name(f".{path.name}.partial")
-    with open(tmp, "wb") as fh:
-        fh.write(("\n".join(header) + "\n").encode("ascii"))
-        fh.write(data.tobytes())
-    os.replace(tmp, path)
+    try:  # complete under its final name, or absent (also on Ctrl-C mid-write)
+        with open(tmp, "wb") as fh:
+            fh.write(("\n".join(header) + "\n").encode("ascii"))
+            fh.write(data.tobytes())
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def read_splats_ply(path: str | os.PathLike) -> tuple[Splats, dict[str, np.ndarray]]:
