@@ -51,6 +51,10 @@ def init(arch: str | None = None, *, debug: bool = False) -> str:
             log_level=ti.WARN if debug else ti.ERROR,   # its fallback warnings: one line of ours below
             debug=debug,
             offline_cache=True,
+            # Taichi's own IR optimisation passes: off compiles each simulation's kernels
+            # about 3x faster (2 s instead of 7 s here) at the same measured step and render
+            # speed (LLVM and SPIR-V tools optimise anyway). TAICHI_SPLAT_ADVANCED_OPT=1 turns them on.
+            advanced_optimization=os.environ.get("TAICHI_SPLAT_ADVANCED_OPT", "0") == "1",
         )
     ti.set_logging_level(ti.WARN)
     _current_arch, _requested_arch = _running_arch(arch), arch

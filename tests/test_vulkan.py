@@ -4,6 +4,7 @@ frames on arch vulkan match arch cpu. Here Vulkan is Mesa's software lavapipe
 Each arch needs its own process (Taichi is initialised once per process)."""
 import functools
 import os
+import re
 import subprocess
 import sys
 
@@ -32,7 +33,7 @@ def test_solver_tests_pass_on_vulkan():
                           "-k", "numpy_reference or momentum_conserved or elastic_returns or cut_plane"],
                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=1200)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
-    assert " 4 passed" in res.stdout, res.stdout[-1000:]
+    assert re.search(r"\b4 passed", res.stdout), res.stdout[-1000:]
 
 
 @needs_vulkan
