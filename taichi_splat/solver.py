@@ -26,6 +26,7 @@ ROTATION_ITERATIONS = 16       # at most, per cluster per substep, warm-started 
 CONVERGE_ITERATIONS = 80       # at most, first substep after a reset or a state/topology change
 ROTATION_TOLERANCE = 3.0e-7    # radians: an update below this ends the rotation extraction
 SPLAT_ROTATION_ITERATIONS = 8  # per drawn splat frame, warm-started
+SPLAT_ROTATION_TOLERANCE = 1.0e-4  # radians: a drawn frame's rotation (only drawn, never fed back)
 MAX_VOLUME_SCALE = 1.5
 SUM_BLOCK = 64                 # splats per partial sum in match_piece
 CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)
@@ -57,6 +58,12 @@ def extract_rotation(a, q, iterations, disk_trace):
     Stops when the update is below ROTATION_TOLERANCE (radians) or after
     `iterations`. Always a proper rotation (det +1), finite for degenerate and
     inverted `a`."""
+    return extract_rotation_within(a, q, iterations, disk_trace, ROTATION_TOLERANCE)
+
+
+@ti.func
+def extract_rotation_within(a, q, iterations, disk_trace, tolerance):
+    """extract_rotation, stopping when the update is below `tolerance` radians."""
     for _ in range(iterations):
         r = quat_to_matrix(q)
         omega = ti.Vector([0.0, 0.0, 0.0])
@@ -67,7 +74,7 @@ def extract_rotation(a, q, iterations, disk_trace):
             omega += rk.cross(ak)
             dots += rk.dot(ak)
         omega /= ti.abs(dots) + 1.0e-30
-        if omega.norm_sqr() < ROTATION_TOLERANCE ** 2:
+        if omega.norm_sqr() < tolerance * tolerance:
             break
         # Rotate by omega: (1, omega / 2) normalised turns by 2 atan(|omega| / 2), which
         # equals |omega| to second order and never overshoots; no sin/cos per iteration.
@@ -514,7 +521,8 @@ class Solver:
     def update_splat_frame(self, i, f):
         """Frame of a drawn splat: rotation of F (warm-started), ellipse axes F t r
         and normal F^-T n0 (METHOD.md 5)."""
-        qr = extract_rotation(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS, 0.0)
+        qr = extract_rotation_within(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS, 0.0,
+                                     SPLAT_ROTATION_TOLERANCE)
         self.state.rotation[i] = qr
         self.update_splat_axes(i, f, qr)
 
