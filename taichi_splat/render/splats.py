@@ -1,0 +1,433 @@
+"""Headless surface-splat rasteriser in Taichi (METHOD.md section 7).
+
+Three passes, after Botsch, Hornung, Zwicker, Kobbelt 2005 ("High-quality
+surface splatting on today's GPUs") and Zwicker et al. 2001:
+
+1. visibility: every splat's elliptical disk is bounded on screen; for each
+   pixel of that box the pixel ray is intersected with the splat plane, giving
+   local coordinates (s, t); where s^2 + t^2 <= 1 the nearest depth, offset by
+   epsilon (a fraction of the splat radius), is kept with an atomic minimum;
+2. blending: every splat whose depth at a pixel lies within that offset depth
+   accumulates w = kernel(s^2 + t^2) times its colour and normal, and w;
+3. shading: the sums are normalised and shaded (Blinn-Phong, several lights,
+   two-sided: a splat seen from behind contributes its interior colour), the
+   optional checker ground plane and the background are composited and the
+   supersampled image is box-filtered down.
+
+Each splat's box is the exact screen extent of its projected ellipse; the
+splats are binned into 16 x 16 pixel tiles and one thread runs all three
+passes for a tile, so no pixel update needs an atomic. Depths are compared as
+the integer bit patterns of positive floats and the blending sums are
+fixed-point integers, so a frame is bit-for-bit deterministic whatever the
+order of a tile's list or of the threads.
+
+Image convention: Taichi fields are indexed [x, y] with y = 0 the bottom row
+(what ``ti.ui.Canvas.set_image`` expects); the ``*_numpy`` helpers return
+arrays with row 0 the top of the image.
+"""
+
+
+import math
+
+import numpy as np
+import taichi as ti
+
+from .camera import Camera
+from .constants import DEPTH_FAR_BITS, FIXED, NO_ID, NO_KEY, TILE
+from .shading import Shading
+from .target import RasterTarget
+
+__all__ = ["SplatRenderer"]
+
+
+@ti.func
+def _round_fixed(x):
+    """round(x * FIXED) as i32, halves away from zero, exactly as ti.round
+    (|x * FIXED| < 2^24) but without a libm call per value."""
+    y = x * FIXED
+    i = ti.cast(y, ti.i32)  # truncation
+    f = y - ti.cast(i, ti.f32)  # exact
+    return i + ti.select(f >= 0.5, 1, 0) - ti.select(f <= -0.5, 1, 0)
+
+
+@ti.data_oriented
+class SplatRenderer(RasterTarget):
+    """EWA-style surface-splat rasteriser.
+
+    ``render(camera, centers, axes_u, axes_v, normals, colors, interior_colors, n)``
+    takes ``ti.Vector.field(3, ti.f32, shape=(capacity,))`` fields (the first n
+    entries are drawn) or numpy arrays (copied into internal fields). A splat is
+    the ellipse {c + s u + t v : s^2 + t^2 <= 1}; a splat with a zero axis is
+    skipped. ``depth_epsilon`` is the blending window as a fraction of each
+    splat's larger semi-axis.
+    """
+
+    def __init__(
+        self,
+        width: int,
+        height: int,
+        capacity: int,
+        supersample: int = 1,
+        *,
+        shading: Shading | None = None,
+        depth_epsilon: float = 1.0,
+        kernel_sharpness: float = 2.0,
+    ):
+        super().__init__(width, height, supersample, shading)
+        if capacity < 1:
+            raise ValueError("capacity must be positive")
+        self.capacity = int(capacity)
+        self.depth_epsilon = float(depth_epsilon)
+        self.kernel_sharpness = float(kernel_sharpness)
+        self.params = ti.field(ti.f32, shape=2)  # depth epsilon, kernel sharpness
+        self.depth_off = ti.field(ti.i32, shape=(self.wi, self.hi))
+        self.acc_w = ti.field(ti.i32, shape=(self.wi, self.hi))
+        self.acc_c = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
+        self.acc_n = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
+        self._inputs = None  # internal fields for numpy inputs, made on demand
+        self._params_sent = None
+        # per-splat frame, computed once per frame and shared by both passes
+        self.sf_cc = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_pn = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_a = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_b = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_eps = ti.field(ti.f32, shape=self.capacity)
+        self.sf_zmin = ti.field(ti.f32, shape=self.capacity)  # nearest view depth of the ellipse
+        self.sf_front = ti.field(ti.i32, shape=self.capacity)  # 1: the oriented normal faces the eye
+        # the blending inputs, copied so that the tile kernel reads only the
+        # renderer's own fields: it is then compiled once, identically for
+        # numpy and any field inputs (bit-identical frames either way)
+        self.sf_n = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_col = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_icol = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_box = ti.Vector.field(4, ti.i32, shape=self.capacity)  # x0, x1, y0, y1 (empty: not drawn)
+        # screen tiles: each splat is listed in every tile its box touches, and
+        # one thread owns a tile, so no pixel update needs an atomic
+        self.ntx = (self.wi + TILE - 1) // TILE
+        self.nty = (self.hi + TILE - 1) // TILE
+        self.tile_cnt = ti.field(ti.i32, shape=self.ntx * self.nty)
+        self.tile_start = ti.field(ti.i32, shape=self.ntx * self.nty)
+        self.tile_fill = ti.field(ti.i32, shape=self.ntx * self.nty)
+        self._list_cap = 0
+        self._tile_list = None
+
+    # -- inputs ----------------------------------------------------------------
+    def _input_fields(self):
+        if self._inputs is None:
+            self._inputs = tuple(ti.Vector.field(3, ti.f32, shape=self.capacity) for _ in range(6))
+        return self._inputs
+
+    def _as_fields(self, arrays, n):
+        if all(isinstance(a, ti.Field) for a in arrays):
+            for a in arrays:
+                if a.shape[0] < n:
+                    raise ValueError(f"field of shape {a.shape} holds fewer than n={n} splats")
+            return arrays
+        if n > self.capacity:
+            raise ValueError(f"n={n} exceeds the renderer capacity {self.capacity}")
+        fields = self._input_fields()
+        out = []
+        for a, f in zip(arrays, fields):
+            if isinstance(a, ti.Field):
+                a = a.to_numpy()[:n]
+            a = np.asarray(a, dtype=np.float32)
+            if a.shape == (3,):
+                a = np.broadcast_to(a, (n, 3))
+            if a.shape[0] < n or a.shape[1:] != (3,):
+                raise ValueError(f"expected an array of shape ({n}, 3), got {a.shape}")
+            buf = np.zeros((self.capacity, 3), np.float32)
+            buf[:n] = a[:n]
+            f.from_numpy(buf)
+            out.append(f)
+        return tuple(out)
+
+    def render(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None):
+        """Draw the first n splats; returns self (read ``image``, ``ids``,
+        ``to_numpy()``)."""
+        if n is None:
+            n = centers.shape[0]
+        n = int(n)
+        if n > self.capacity and not isinstance(centers, ti.Field):
+            raise ValueError(f"n={n} exceeds the renderer capacity {self.capacity}")
+        if interior_colors is None:
+            interior_colors = np.asarray(self.shading.default_interior, np.float32)
+        c, u, v, nr, col, icol = self._as_fields((centers, axes_u, axes_v, normals, colors, interior_colors), n)
+        self._upload_uniforms(camera, lights)
+        params = (self.depth_epsilon, self.kernel_sharpness)
+        if params != self._params_sent:
+            self.params.from_numpy(np.array(params, np.float32))
+            self._params_sent = params
+        self._setup(c, u, v, nr, col, icol, n)
+        total = int(self._prefix())
+        if total > self._list_cap:
+            self._list_cap = max(1 << 16, 1 << int(math.ceil(math.log2(total * 1.25))))
+            self._tile_list = ti.field(ti.i32, shape=self._list_cap)
+        lst = self._tile_list if self._tile_list is not None else self._empty_list()
+        if total > 0:
+            self._fill(lst, n)
+        self._tiles(lst)
+        if self.ss > 1:
+            self._downsample()
+        return self
+
+    def _empty_list(self):
+        self._list_cap = 1 << 16
+        self._tile_list = ti.field(ti.i32, shape=self._list_cap)
+        return self._tile_list
+
+    # -- Taichi: per-splat setup --------------------------------------------------
+    @ti.func
+    def _splat_frame(self, c: ti.math.vec3, u: ti.math.vec3, v: ti.math.vec3):
+        """Camera-space centre, plane normal and dual axes (so that s = d.a,
+        t = d.b for an offset d in the plane), the high-res pixel box
+        [x0, x1) x [y0, y1), the depth epsilon, and whether to draw it."""
+        cc = self._world_to_cam(c)
+        uc = self._world_to_cam_dir(u)
+        vc = self._world_to_cam_dir(v)
+        uu, vv, uv = uc.dot(uc), vc.dot(vc), uc.dot(vc)
+        det = uu * vv - uv * uv
+        ok = uu > 0.0 and vv > 0.0 and det > 1e-12 * uu * vv
+        a = ti.math.vec3(0.0)
+        b = ti.math.vec3(0.0)
+        pn = uc.cross(vc)
+        x0, x1, y0, y1 = 0, 0, 0, 0
+        if ok:
+            a = (vv * uc - uv * vc) / det
+            b = (uu * vc - uv * uc) / det
+            ext = ti.sqrt(uc * uc + vc * vc)  # half extents of the ellipse's box
+            zmin, zmax = cc[2] - ext[2], cc[2] + ext[2]
+            near = self.cam_par[2]
+            if zmax <= near:
+                ok = False
+            elif zmin <= near:  # crosses the near plane: test every pixel
+                x0, x1, y0, y1 = 0, self.wi, 0, self.hi
+            else:
+                # exact screen bounds of the projected ellipse: the planes
+                # through the eye containing the lines x = X z (y = Y z) that
+                # touch the ellipse, a quadratic in X (Y)
+                X0, X1 = self._conic_bounds(cc[0], cc[2], uc[0], uc[2], vc[0], vc[2])
+                Y0, Y1 = self._conic_bounds(cc[1], cc[2], uc[1], uc[2], vc[1], vc[2])
+                pad = 0.05  # pixels, for rounding: a pixel centre this close to the rim is tested anyway
+                fx0 = ti.max(ti.ceil(self._screen_x(X0) - pad), -1.0)
+                fx1 = ti.min(ti.floor(self._screen_x(X1) + pad) + 1.0, self.wi + 1.0)
+                fy0 = ti.max(ti.ceil(self._screen_y(Y0) - pad), -1.0)
+                fy1 = ti.min(ti.floor(self._screen_y(Y1) + pad) + 1.0, self.hi + 1.0)
+                x0 = ti.max(ti.cast(fx0, ti.i32), 0)
+                x1 = ti.min(ti.cast(fx1, ti.i32), self.wi)
+                y0 = ti.max(ti.cast(fy0, ti.i32), 0)
+                y1 = ti.min(ti.cast(fy1, ti.i32), self.hi)
+                if x0 >= x1 or y0 >= y1:
+                    ok = False
+        eps = self.params[0] * ti.sqrt(ti.max(uu, vv))
+        zlo = cc[2] - ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2])
+        return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo
+
+    @ti.func
+    def _conic_bounds(self, A: ti.f32, B: ti.f32, ux: ti.f32, uz: ti.f32, vx: ti.f32, vz: ti.f32):
+        """Range [X0, X1] of x/z over the ellipse {(A, B) + cos(q) (ux, uz) +
+        sin(q) (vx, vz)} (x, z camera components), for an ellipse wholly in
+        front of the eye: the roots of (A - X B)^2 = (ux - X uz)^2 + (vx - X vz)^2."""
+        qa = B * B - uz * uz - vz * vz  # > 0: the ellipse is in front of the eye
+        qb = A * B - ux * uz - vx * vz
+        # discriminant qb^2 - qa qc, expanded so that no large terms cancel
+        w = ux * vz - vx * uz
+        disc = (A * uz - B * ux) ** 2 + (A * vz - B * vx) ** 2 - w * w
+        r = ti.sqrt(ti.max(disc, 0.0))
+        return (qb - r) / qa, (qb + r) / qa
+
+    @ti.func
+    def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3):
+        """Intersect the pixel ray with the splat plane: (inside, depth, s^2+t^2)."""
+        d = self._pixel_dir_cam(px, py)
+        denom = d.dot(pn)
+        inside = False
+        z = 0.0
+        r2 = 2.0
+        if denom != 0.0:
+            z = cc.dot(pn) / denom
+            if z > self.cam_par[2]:
+                off = z * d - cc
+                s = off.dot(a)
+                t = off.dot(b)
+                r2 = s * s + t * t
+                inside = r2 <= 1.0
+        return inside, z, r2
+
+    @ti.func
+    def _tile_range(self, i: ti.i32):
+        b = self.sf_box[i]
+        t0, t1, u0, u1 = 0, 0, 0, 0
+        if b[0] < b[1] and b[2] < b[3]:
+            t0, t1 = b[0] // TILE, (b[1] - 1) // TILE + 1
+            u0, u1 = b[2] // TILE, (b[3] - 1) // TILE + 1
+        return t0, t1, u0, u1
+
+    @ti.kernel
+    def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(), n: ti.i32):
+        """Per splat: camera-space frame and pixel box, and how many splats touch each tile."""
+        for t in self.tile_cnt:
+            self.tile_cnt[t] = 0
+        for i in range(n):
+            ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo = self._splat_frame(c[i], u[i], v[i])
+            self.sf_zmin[i] = zlo
+            ni = nrm[i]
+            if ni.norm_sqr() == 0.0:
+                ni = u[i].cross(v[i])
+            self.sf_front[i] = 1 if ni.dot(self.cam_vec[0] - c[i]) > 0.0 else 0
+            self.sf_n[i] = ni.normalized()
+            self.sf_col[i] = col[i]
+            self.sf_icol[i] = icol[i]
+            self.sf_cc[i] = cc
+            self.sf_pn[i] = pn
+            self.sf_a[i] = a
+            self.sf_b[i] = b
+            self.sf_eps[i] = eps
+            if not ok:
+                x0, x1, y0, y1 = 0, 0, 0, 0
+            self.sf_box[i] = ti.math.ivec4(x0, x1, y0, y1)
+            t0, t1, u0, u1 = self._tile_range(i)
+            for ty in range(u0, u1):
+                for tx in range(t0, t1):
+                    ti.atomic_add(self.tile_cnt[ty * self.ntx + tx], 1)
+
+    @ti.kernel
+    def _prefix(self) -> ti.i32:
+        total = 0
+        ti.loop_config(serialize=True)
+        for t in range(self.ntx * self.nty):
+            self.tile_start[t] = total
+            self.tile_fill[t] = 0
+            total += self.tile_cnt[t]
+        return total
+
+    @ti.kernel
+    def _fill(self, lst: ti.template(), n: ti.i32):
+        """List every splat in the tiles it touches (order within a tile is
+        arbitrary; every per-pixel reduction below is order-independent)."""
+        for i in range(n):
+            t0, t1, u0, u1 = self._tile_range(i)
+            for ty in range(u0, u1):
+                for tx in range(t0, t1):
+                    t = ty * self.ntx + tx
+                    slot = ti.atomic_add(self.tile_fill[t], 1)
+                    lst[self.tile_start[t] + slot] = i
+
+    @ti.func
+    def _tile_off_max(self, tx0: ti.i32, tx1: ti.i32, ty0: ti.i32, ty1: ti.i32) -> ti.i32:
+        m = 0
+        for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+            m = ti.max(m, self.depth_off[px, py])
+        return m
+
+    @ti.func
+    def _culled(self, i: ti.i32, off_max: ti.i32) -> ti.i32:
+        # 1e-3 relative margin: far above the rounding of a ray's depth; a
+        # splat crossing the near plane has zmin < 0, negative bits, never culled
+        return ti.bit_cast(self.sf_zmin[i] * (1.0 - 1e-3), ti.i32) > off_max
+
+    @ti.kernel
+    def _tiles(self, lst: ti.template()):
+        """One thread per screen tile: clear its pixels, then
+
+        1. visibility: nearest depth (true, and offset by epsilon) per pixel;
+        2. blending: accumulate kernel-weighted colour and viewer-facing normal
+           of every splat within epsilon of the visible surface;
+        3. shading: normalise, shade, composite over ground and background.
+
+        Depth keys are minima and the sums integers, so the result does not
+        depend on the order of a tile's list."""
+        ti.loop_config(block_dim=1)
+        for t in range(self.ntx * self.nty):
+            tx0 = (t % self.ntx) * TILE
+            ty0 = (t // self.ntx) * TILE
+            tx1 = ti.min(tx0 + TILE, self.wi)
+            ty1 = ti.min(ty0 + TILE, self.hi)
+            empty = False
+            if ti.static(self.ss == 1):
+                empty = self.tile_cnt[t] == 0
+            if empty:  # no splat touches this tile: ground or background only
+                for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                    colr = self._ground_or_background(px, py, False, 0.0, ti.math.vec3(0.0))
+                    self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
+                    self.ids[px, py] = -1
+                    self.depth_out[px, py] = ti.bit_cast(DEPTH_FAR_BITS, ti.f32)
+            else:
+                for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                    self.depth_id[px, py] = ti.i64(NO_KEY)
+                    self.depth_off[px, py] = DEPTH_FAR_BITS
+                    self.acc_w[px, py] = 0
+                    self.acc_c[px, py] = ti.math.ivec3(0)
+                    self.acc_n[px, py] = ti.math.ivec3(0)
+                k0 = self.tile_start[t]
+                k1 = k0 + self.tile_cnt[t]
+                # splats facing the eye first, then the others; a splat wholly
+                # behind the tile's farthest blending window (depth_off >= depth)
+                # can change neither buffer (e.g. the back of a closed surface)
+                off_max = DEPTH_FAR_BITS
+                for sweep in ti.static(range(2)):
+                    if ti.static(sweep == 1):
+                        off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
+                    for k in range(k0, k1):
+                        i = lst[k]
+                        if self.sf_front[i] != 1 - sweep or self._culled(i, off_max):
+                            continue
+                        b = self.sf_box[i]
+                        cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
+                        for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
+                            for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
+                                inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
+                                if inside:
+                                    key = self._depth_key(z, i)
+                                    if key < self.depth_id[px, py]:
+                                        self.depth_id[px, py] = key
+                                    zo = ti.bit_cast(z + eps, ti.i32)
+                                    if zo < self.depth_off[px, py]:
+                                        self.depth_off[px, py] = zo
+                off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
+                for k in range(k0, k1):
+                    i = lst[k]
+                    if self._culled(i, off_max):
+                        continue
+                    b = self.sf_box[i]
+                    cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
+                    ni = self.sf_n[i]
+                    for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
+                        for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
+                            inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
+                            zb = ti.bit_cast(z, ti.i32)
+                            if inside and zb <= self.depth_off[px, py]:
+                                w = ti.exp(-self.params[1] * r2)
+                                dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
+                                albedo = self.sf_col[i]
+                                nf = ni
+                                if ni.dot(dw) > 0.0:  # seen from behind: the inside
+                                    albedo = self.sf_icol[i]
+                                    nf = -ni
+                                # plain load and store: this thread owns the pixel
+                                self.acc_w[px, py] = self.acc_w[px, py] + _round_fixed(w)
+                                self.acc_c[px, py] = self.acc_c[px, py] + _round_fixed(w * albedo)
+                                self.acc_n[px, py] = self.acc_n[px, py] + _round_fixed(w * nf)
+                for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                    self._unpack_depth_id(px, py)
+                    wsum = self.acc_w[px, py]
+                    has_obj = wsum > 0
+                    obj = ti.math.vec3(0.0)
+                    zf = ti.bit_cast(self.depth[px, py], ti.f32)
+                    if has_obj:
+                        inv = 1.0 / ti.cast(wsum, ti.f32)
+                        albedo = ti.cast(self.acc_c[px, py], ti.f32) * inv
+                        nsum = ti.cast(self.acc_n[px, py], ti.f32)
+                        dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
+                        view = (-dw).normalized()
+                        nn = view
+                        if nsum.norm_sqr() > 0.0:
+                            nn = nsum.normalized()
+                        obj = self._blinn_phong(nn, albedo, view)
+                    colr = self._ground_or_background(px, py, has_obj, zf, obj)
+                    if ti.static(self.ss == 1):  # the output pixel itself: no downsample pass
+                        self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
+                        idv = self.id_hi[px, py]
+                        self.ids[px, py] = -1 if idv == NO_ID else idv
+                        self.depth_out[px, py] = zf
+                    else:
+                        self.color_hi[px, py] = colr
