@@ -15,6 +15,7 @@ from . import runtime
 from .clustering import Clustering, cluster_splats
 from .errors import InputError
 from .geometry import Splats
+from .render.frames import shading_neighbours
 
 # Taichi element types of the simulation's fields, shared by model, state and solver.
 vec3 = ti.types.vector(3, ti.f32)
@@ -144,6 +145,7 @@ class Body:
     pinned: np.ndarray | None = None       # (N,) bool
     velocity: tuple = (0.0, 0.0, 0.0)      # initial velocity
     area: float = 0.0                      # surface area, for masses
+    open_surface: bool = False             # an open mesh: its back faces show the interior colour
 
     @classmethod
     def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 2.0, seed: int = 0,
@@ -303,6 +305,12 @@ class Model:
         self.host_color = cat(lambda b: b.splats.colors if b.splats.colors is not None
                               else np.tile(np.asarray(b.color, np.float64), (len(b.splats), 1)))
         self.host_moment = self._splat_moments()
+        self.host_open_surface = np.repeat([bool(b.open_surface) for b in bodies], sizes)
+        # Each splat's nearest splats of its own object and mesh part, which its
+        # normal gradient is fitted to when drawn (Phong splatting, render.frames).
+        parts = np.concatenate([np.zeros(len(b.splats), np.int64) if b.splats.components is None
+                                else b.splats.components.astype(np.int64) for b in bodies])
+        self.host_shading_neighbours = shading_neighbours(self.host_rest_position, self.host_object.astype(np.int64) * (1 << 32) + parts)
         moments_on = np.array([b.material.moments and b.primitive == "splats" for b in bodies])[self.host_object]
         self.host_moment_used = self.host_moment * moments_on[:, None, None]
         # Initial memberships, sorted by cluster (global splat and cluster indices).
@@ -332,6 +340,7 @@ class Model:
         self.moment = ti.Matrix.field(3, 3, ti.f32, n)
         self.object_id = ti.field(ti.i32, n)
         self.color = ti.Vector.field(3, ti.f32, n)
+        self.shading_neighbours = ti.Vector.field(self.host_shading_neighbours.shape[1], ti.i32, n)
         self.cluster_object = ti.field(ti.i32, self.k)
         # Per-object material.
         no = self.n_objects
@@ -375,6 +384,7 @@ class Model:
         self._load_splats(f32(self.host_rest_position), f32(self.host_normal), f32(self.host_tangent_u),
                           f32(self.host_tangent_v), f32(self.host_radius), f32(self.host_mass), f32(self.host_moment),
                           i32(self.host_object), f32(self.host_color), i32(self.host_cluster_object))
+        self.shading_neighbours.from_numpy(i32(self.host_shading_neighbours))
         mats = [b.material for b in self.bodies]
         ints = [[MODES[m.mode] for m in mats], [PRIMITIVES[b.primitive] for b in self.bodies],
                 [int(m.plastic and m.mode != "rigid") for m in mats],

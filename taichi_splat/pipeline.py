@@ -40,7 +40,7 @@ class SceneRenderer:
 
     def render(self) -> np.ndarray:
         fields = self.sim.render_fields()
-        self.splats.render(self.camera, *fields)
+        self.splats.render(self.camera, *fields, **self.sim.shading_fields())
         image = self.splats.to_numpy()
         if self.points is None:
             return image

@@ -368,7 +368,7 @@ def _sampled(source: str, size: float | None, scale: float, count: int | None, s
         mesh.apply_scale(scale)
     splats = geometry.sample_splats(mesh, count=None if spacing else count, spacing=spacing,
                                     coverage=coverage, seed=seed, label=label)
-    return splats, float(mesh.area)
+    return splats, float(mesh.area), not mesh.is_watertight
 
 
 def build_bodies(config: dict):
@@ -379,7 +379,7 @@ def build_bodies(config: dict):
         seed = seed0 if obj["seed"] is None else obj["seed"]
         source = obj["shape"] or obj["mesh"]
         try:
-            splats, area = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
+            splats, area, open_surface = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
                                     obj["coverage"], seed, obj["recentre"])
         except InputError as exc:  # name the scene file and the object too
             raise InputError(f"{config['source']}: objects[{i}]: {exc}") from None
@@ -417,6 +417,7 @@ def build_bodies(config: dict):
             body.name = obj["name"] if obj["repeat"] == 1 else f"{obj['name']}[{copy}]"
             body.color, body.interior_color = obj["color"], obj["interior_color"]
             body.velocity = obj["velocity"]
+            body.open_surface = open_surface
             body.pinned = _pinned(obj["pin"], placed.positions, config["source"], f"objects[{i}].pin")
             bodies.append(body)
     return bodies

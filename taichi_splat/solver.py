@@ -19,6 +19,7 @@ from . import runtime
 from .contact import Environment, cut_problem
 from .errors import InputError
 from .model import MODES, Body, Model, mat3, vec6
+from .render.frames import fit_normal_gradients
 from .state import State
 
 
@@ -749,7 +750,10 @@ class Simulation:
     def refresh_topology(self, cut=None) -> None:
         """Rebuild memberships after fracture or a cut (point, unit normal); handle
         splats left in no cluster."""
+        lost = np.bincount(self.model.host_object[self.state.host_mem_splat], minlength=self.model.n_objects)
         mem_splat, mem_cluster = self.state.active_memberships()
+        lost -= np.bincount(self.model.host_object[mem_splat], minlength=self.model.n_objects)
+        self.state.open_objects(np.flatnonzero(lost > 0))  # a cut or tear opens the surface
         n = self.model.n
         orphan = np.bincount(mem_splat, minlength=n) == 0
         if orphan.any():
@@ -801,8 +805,17 @@ class Simulation:
         return self.state.positions()
 
     def render_fields(self):
+        """The renderer's positional inputs: centres, axes, normals, colours,
+        interior colours and the splat count (``SplatRenderer.render``)."""
         return (self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
                 self.model.color, self.state.interior_color, self.model.n)
+
+    def shading_fields(self) -> dict:
+        """The renderer's keyword inputs: Phong-splatting normal gradients fitted
+        to the current frame, and which splats lie on an open surface."""
+        fit_normal_gradients(self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
+                             self.model.shading_neighbours, self.state.normal_du, self.state.normal_dv, self.model.n)
+        return {"normal_gradients": (self.state.normal_du, self.state.normal_dv), "open_splats": self.state.open_surface}
 
     def momentum(self) -> np.ndarray:
         return (self.model.host_mass[:, None] * self.state.velocities().astype(np.float64)).sum(0)

@@ -25,6 +25,9 @@ class State:
         self.axis_v = ti.Vector.field(3, ti.f32, n)
         self.normal = ti.Vector.field(3, ti.f32, n)
         self.interior_color = ti.Vector.field(3, ti.f32, n)
+        self.normal_du = ti.Vector.field(3, ti.f32, n)     # Phong splatting: normal n + s du + t dv over the splat
+        self.normal_dv = ti.Vector.field(3, ti.f32, n)
+        self.open_surface = ti.field(ti.i32, n)            # 1: back faces show the interior colour (open mesh, cut, torn)
         self.pinned = ti.field(ti.i32, n)
         self.pin_target = ti.Vector.field(3, ti.f32, n)
         # Memberships, sorted by cluster; splat_mem indexes them by splat.
@@ -102,6 +105,8 @@ class State:
                           np.ascontiguousarray(m.host_pinned, np.int32))
         self.host_mem_splat = m.host_mem_splat.copy()
         self.host_mem_cluster = m.host_mem_cluster.copy()
+        self.host_open_surface = m.host_open_surface.copy()
+        self.open_surface.from_numpy(self.host_open_surface.astype(np.int32))
         self.upload_memberships(self.host_mem_splat, self.host_mem_cluster, plastic_rest=m.host_rest_position)
         self._reset_clusters()
 
@@ -325,6 +330,13 @@ class State:
     def frames(self) -> dict[str, np.ndarray]:
         return {"axis_u": self.axis_u.to_numpy(), "axis_v": self.axis_v.to_numpy(),
                 "normal": self.normal.to_numpy()}
+
+    def open_objects(self, objects) -> None:
+        """Objects cut or torn: their inside shows from now on (until reset)."""
+        opened = np.isin(self.model.host_object, np.asarray(objects))
+        if (opened & ~self.host_open_surface).any():
+            self.host_open_surface = self.host_open_surface | opened
+            self.open_surface.from_numpy(self.host_open_surface.astype(np.int32))
 
     def active_memberships(self) -> tuple[np.ndarray, np.ndarray]:
         count = len(self.host_mem_splat)

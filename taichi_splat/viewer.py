@@ -52,6 +52,9 @@ class SimLike(Protocol):
       fields (numpy arrays also work, slower) of which the first n are drawn;
       axes are the splat's tangent semi-axes already scaled by its radius
       (zero axes = dropped splat, not drawn); normals point outward.
+    - optional ``shading_fields()`` -> keyword inputs of ``SplatRenderer.render``
+      (``normal_gradients``, ``open_splats``): smooth shading, and where back
+      faces show the interior colour (without it: constant normals, back faces culled).
     - ``grab_begin(splat_id: int, world_point: np.ndarray)``: start dragging the
       splat (and whatever the simulation attaches to it) toward world_point.
     - ``grab_move(world_point: np.ndarray)``: new target of the drag.
@@ -300,7 +303,8 @@ class Viewer:
         """Render the simulation's splats and put the image on the canvas."""
         out = self.sim.render_fields()
         c, u, v, nr, col, icol, n = out
-        self.renderer.render(self.camera, c, u, v, nr, col, icol, n=int(n))
+        shading = self.sim.shading_fields() if hasattr(self.sim, "shading_fields") else {}
+        self.renderer.render(self.camera, c, u, v, nr, col, icol, n=int(n), **shading)
         self.canvas.set_image(self.renderer.image)
         if self.gui is not None:
             wf = min(1.0, 250.0 / self.renderer.width)  # about 250 x 66 pixels

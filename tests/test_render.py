@@ -34,10 +34,10 @@ def _const(color, n):
     return np.tile(np.asarray(color, np.float32), (n, 1))
 
 
-def _render(r, cam, splats, color=BLUE, interior=RED, lights=None):
+def _render(r, cam, splats, color=BLUE, interior=RED, lights=None, **kw):
     c, u, v, nr = splats
     n = len(c)
-    r.render(cam, c, u, v, nr, _const(color, n), _const(interior, n), n=n, lights=lights)
+    r.render(cam, c, u, v, nr, _const(color, n), _const(interior, n), n=n, lights=lights, **kw)
     return r
 
 
@@ -78,7 +78,9 @@ def _check_mesh(mesh, n, cam, size=128, min_iou=0.97):
     score = iou(mask, sil)
     assert score >= min_iou, score
     inner = ndimage.binary_erosion(sil, iterations=1)
-    assert hole_fraction(mask, inner) < 1e-3
+    # back faces of a closed surface are culled: a pixel just inside a
+    # silhouette edge is covered by the visible side's splats alone
+    assert hole_fraction(mask, inner) < 2e-3
     return r, mask, sil
 
 
@@ -127,7 +129,9 @@ def test_nearer_object_hides_farther():
         img = r.to_numpy().astype(int)
         centre = img[64, 64]
         assert centre[0] > centre[2] + 40, centre  # red sphere in front
-        px, py, _ = cam.project(np.array([[0.0, 0.8, -1.0]]), 128, 128)
+        # (a point well clear of the red sphere's silhouette, which the
+        # prefilter of its sub-pixel splats grows by half a pixel)
+        px, py, _ = cam.project(np.array([[0.0, 0.85, -1.0]]), 128, 128)
         side = img[int(py[0]), int(px[0])]
         assert side[2] > side[0] + 40, side  # only the blue one there
 
@@ -138,11 +142,16 @@ def test_back_faces_show_interior_colour():
     keep = c[:, 2] < 0.2  # drop the cap facing the camera: we look inside
     cut = tuple(a[keep] for a in (c, u, v, nr))
     r = splat_renderer(128, 128)
-    _render(r, cam, cut, color=(0.1, 0.2, 0.9), interior=(0.9, 0.8, 0.1))
+    _render(r, cam, cut, color=(0.1, 0.2, 0.9), interior=(0.9, 0.8, 0.1), open_splats=True)
     img = r.to_numpy().astype(int)
     inside = img[54:74, 54:74].reshape(-1, 3)
     assert (inside[:, 0] > inside[:, 2] + 60).all()  # yellow interior, not blue
     assert (inside[:, 1] > inside[:, 2] + 40).all()
+    # not declared open: the back faces are culled, no interior colour anywhere
+    _render(r, cam, cut, color=(0.1, 0.2, 0.9), interior=(0.9, 0.8, 0.1))
+    img = r.to_numpy().astype(int).reshape(-1, 3)
+    yellow = (img[:, 0] > img[:, 2] + 60) & (img[:, 1] > img[:, 2] + 40)
+    assert yellow.sum() == 0
     # the same sphere whole is blue there
     _render(r, cam, (c, u, v, nr), color=(0.1, 0.2, 0.9), interior=(0.9, 0.8, 0.1))
     whole = r.to_numpy().astype(int)[54:74, 54:74].reshape(-1, 3)

@@ -197,7 +197,7 @@ def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_ba
     n = sim.num_splats
     if primitive == "splats":
         r = SplatRenderer(W, H, n)
-        draw = lambda: r.render(cam, *fields[:6], n=fields[6])  # noqa: E731
+        draw = lambda: r.render(cam, *fields[:6], n=fields[6], **sim.shading_fields())  # noqa: E731
     else:
         r = PointRenderer(W, H, n, point_size=1)
         draw = lambda: r.render(cam, fields[0], fields[3], fields[4], fields[5], n=fields[6])  # noqa: E731
@@ -452,7 +452,7 @@ def run_scaling(out: Path, quick: bool) -> dict:
             f = sim.render_fields()
             if prim == "splats":
                 r = SplatRenderer(W, H, sim.num_splats)
-                draw = lambda: r.render(cam, *f[:6], n=f[6])  # noqa: E731
+                draw = lambda: r.render(cam, *f[:6], n=f[6], **sim.shading_fields())  # noqa: E731
             else:
                 r = PointRenderer(W, H, sim.num_splats, point_size=1)
                 draw = lambda: r.render(cam, f[0], f[3], f[4], f[5], n=f[6])  # noqa: E731

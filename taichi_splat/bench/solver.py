@@ -113,7 +113,7 @@ def interactive_fps(n=50000, substeps=(1, 4), frames=30, repeats=5, width=640, h
 
     def frame():
         sim.step(1)
-        renderer.render(cam, *fields[:6], n=fields[6])
+        renderer.render(cam, *fields[:6], n=fields[6], **sim.shading_fields())
         renderer.to_numpy()
 
     rows = []

@@ -18,7 +18,7 @@ arrays with row 0 the top of the image.
 """
 
 from .camera import Camera
-from .frames import splat_axes_from_deformation, tangent_frame
+from .frames import fit_normal_gradients, normal_gradients, shading_neighbours, splat_axes_from_deformation, tangent_frame
 from .measure import coverage_mask, hole_fraction, iou, mesh_silhouette, sphere_silhouette
 from .points import PointRenderer
 from .shading import DEFAULT_LIGHTS, Light, Shading
@@ -38,4 +38,7 @@ __all__ = [
     "mesh_silhouette",
     "tangent_frame",
     "splat_axes_from_deformation",
+    "shading_neighbours",
+    "fit_normal_gradients",
+    "normal_gradients",
 ]

@@ -4,7 +4,7 @@ deformed ellipse axes and normals from per-splat deformation gradients."""
 import numpy as np
 import taichi as ti
 
-__all__ = ["tangent_frame", "splat_axes_from_deformation"]
+__all__ = ["tangent_frame", "splat_axes_from_deformation", "shading_neighbours", "fit_normal_gradients", "normal_gradients"]
 
 
 def tangent_frame(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -50,3 +50,101 @@ def splat_axes_from_deformation(
             axes_u[i] = ti.math.vec3(0.0)
             axes_v[i] = ti.math.vec3(0.0)
             normals[i] = normal0[i]
+
+
+NORMAL_NEIGHBOURS = 8  # neighbours a splat's normal gradient is fitted to
+_CREASE_COS = 0.77  # cos 40 deg: a neighbour whose normal differs more lies across a crease
+_REACH2 = 9.0  # (s^2 + t^2) beyond which a neighbour is not the splat's (a tear, a cut)
+
+
+def shading_neighbours(positions: np.ndarray, groups: np.ndarray | None = None, k: int = NORMAL_NEIGHBOURS) -> np.ndarray:
+    """(N, k) int32 indices of each splat's k nearest other splats (-1: none),
+    only within its group (object and connected part) when `groups` is given.
+    Host-side, at rest, once: the normal gradients are refitted to them
+    every drawn frame."""
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(positions, np.float64)
+    n = len(x)
+    out = np.full((n, k), -1, np.int32)
+    groups = np.zeros(n, np.int64) if groups is None else np.asarray(groups)
+    for g in np.unique(groups):
+        idx = np.flatnonzero(groups == g)
+        kk = min(k, len(idx) - 1)
+        if kk < 1:
+            continue
+        _, nb = cKDTree(x[idx]).query(x[idx], k=kk + 1)
+        out[idx, :kk] = idx[nb[:, 1:]]
+    return out
+
+
+@ti.kernel
+def fit_normal_gradients(
+    centers: ti.template(),
+    axes_u: ti.template(),
+    axes_v: ti.template(),
+    normals: ti.template(),
+    neighbours: ti.template(),
+    du: ti.template(),
+    dv: ti.template(),
+    n: ti.i32,
+):
+    """Phong splatting's linear normal field n + s du + t dv (Botsch, Spernat &
+    Kobbelt 2004) of every splat, by least squares over its neighbours'
+    normals at their local coordinates (s, t) in the splat's current frame:
+    refitted from the deformed state, so it follows bending and stretching.
+    Neighbours across a crease (normals apart by more than 40 degrees) or out
+    of reach (s^2 + t^2 > 9: torn or cut away) are left out; fewer than two
+    independent directions give a constant normal."""
+    for i in range(n):
+        c, u, v, ni = centers[i], axes_u[i], axes_v[i], normals[i]
+        uu, vv, uv = u.dot(u), v.dot(v), u.dot(v)
+        det = uu * vv - uv * uv
+        gs = ti.math.vec3(0.0)
+        gt = ti.math.vec3(0.0)
+        if uu > 0.0 and vv > 0.0 and det > 1e-12 * uu * vv:
+            a = (vv * u - uv * v) / det  # dual axes: s = d.a, t = d.b for d in the plane
+            b = (uu * v - uv * u) / det
+            m00, m01, m11 = 0.0, 0.0, 0.0
+            rs = ti.math.vec3(0.0)
+            rt = ti.math.vec3(0.0)
+            for k in ti.static(range(neighbours.n)):
+                j = neighbours[i][k]
+                if j >= 0:
+                    d = centers[j] - c
+                    s, t = d.dot(a), d.dot(b)
+                    nj = normals[j]
+                    if s * s + t * t <= _REACH2 and nj.dot(ni) > _CREASE_COS:
+                        dn = nj - ni
+                        dn -= dn.dot(ni) * ni  # tangential change only: the field stays near unit length
+                        m00 += s * s
+                        m01 += s * t
+                        m11 += t * t
+                        rs += s * dn
+                        rt += t * dn
+            ridge = 1e-3 * (m00 + m11)
+            m00 += ridge
+            m11 += ridge
+            dm = m00 * m11 - m01 * m01
+            if dm > 1e-6 * (m00 + m11) * (m00 + m11):
+                gs = (m11 * rs - m01 * rt) / dm
+                gt = (m00 * rt - m01 * rs) / dm
+        du[i] = gs
+        dv[i] = gt
+
+
+def normal_gradients(centers, axes_u, axes_v, normals, neighbours=None) -> tuple[np.ndarray, np.ndarray]:
+    """``fit_normal_gradients`` for numpy arrays (static splat sets, tests,
+    benchmarks): (du, dv) as float32 (N, 3) arrays."""
+    centers = np.ascontiguousarray(centers, np.float32)
+    n = len(centers)
+    if neighbours is None:
+        neighbours = shading_neighbours(centers)
+    k = neighbours.shape[1]
+    fields = [ti.Vector.field(3, ti.f32, shape=max(n, 1)) for _ in range(6)]
+    nb = ti.Vector.field(k, ti.i32, shape=max(n, 1))
+    for f, a in zip(fields[:4], (centers, axes_u, axes_v, normals)):
+        f.from_numpy(np.ascontiguousarray(a, np.float32))
+    nb.from_numpy(np.ascontiguousarray(neighbours, np.int32))
+    fit_normal_gradients(*fields[:4], nb, fields[4], fields[5], n)
+    return fields[4].to_numpy(), fields[5].to_numpy()

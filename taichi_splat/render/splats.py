@@ -34,6 +34,11 @@ import taichi as ti
 
 from .camera import Camera
 from .constants import DEPTH_FAR_BITS, FIXED, NO_ID, NO_KEY, TILE
+
+FRONT = 1  # splat flags: the splat faces the eye
+OPEN = 2  # it lies on an open surface (a cut, a tear, an open mesh): its back shows the interior colour
+RIM_COS2 = 0.2**2  # closed surfaces: back faces facing away by more than asin(0.2) = 11.5 degrees are culled
+KERNEL_FLOOR = 1.0 / 4096.0  # smallest blending weight (the kernel's rim), 16 fixed-point units
 from .shading import Shading
 from .target import RasterTarget
 
@@ -60,6 +65,18 @@ class SplatRenderer(RasterTarget):
     the ellipse {c + s u + t v : s^2 + t^2 <= 1}; a splat with a zero axis is
     skipped. ``depth_epsilon`` is the blending window as a fraction of each
     splat's larger semi-axis.
+
+    Phong splatting: with ``normal_gradients=(du, dv)`` a splat's normal at
+    (s, t) is n + s du + t dv (``frames.fit_normal_gradients``), so shading is
+    smooth across a few thousand splats; without, each splat has its constant
+    normal. The blending kernel (1 - s^2 - t^2)^2 falls to zero at the rim.
+
+    Back faces: a splat facing away from the eye is culled unless it lies on
+    an open surface (``open_splats``: per-splat flags, or True for all), where
+    it shows the interior colour; a closed object never shows its inside.
+    Splats smaller than a pixel are drawn at least at the pixel of their centre
+    (a screen-space prefilter of ``prefilter_px`` high-res pixels), so far
+    objects do not break up.
     """
 
     def __init__(
@@ -71,20 +88,23 @@ class SplatRenderer(RasterTarget):
         *,
         shading: Shading | None = None,
         depth_epsilon: float = 1.0,
-        kernel_sharpness: float = 2.0,
+        prefilter_px: float = 0.5,
     ):
         super().__init__(width, height, supersample, shading)
         if capacity < 1:
             raise ValueError("capacity must be positive")
         self.capacity = int(capacity)
         self.depth_epsilon = float(depth_epsilon)
-        self.kernel_sharpness = float(kernel_sharpness)
-        self.params = ti.field(ti.f32, shape=2)  # depth epsilon, kernel sharpness
+        self.prefilter_px = float(prefilter_px)
+        self.params = ti.field(ti.f32, shape=2)  # depth epsilon, prefilter radius (high-res pixels)
         self.depth_off = ti.field(ti.i32, shape=(self.wi, self.hi))
         self.acc_w = ti.field(ti.i32, shape=(self.wi, self.hi))
         self.acc_c = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self.acc_n = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self._inputs = None  # internal fields for numpy inputs, made on demand
+        self._gradient_inputs = None  # (du, dv) fields for numpy gradients, or zeros
+        self._open_input = None  # per-splat open flags for numpy or constant input
+        self._open_sent = None
         self._params_sent = None
         # per-splat frame, computed once per frame and shared by both passes
         self.sf_cc = ti.Vector.field(3, ti.f32, shape=self.capacity)
@@ -93,11 +113,14 @@ class SplatRenderer(RasterTarget):
         self.sf_b = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_eps = ti.field(ti.f32, shape=self.capacity)
         self.sf_zmin = ti.field(ti.f32, shape=self.capacity)  # nearest view depth of the ellipse
-        self.sf_front = ti.field(ti.i32, shape=self.capacity)  # 1: the oriented normal faces the eye
+        self.sf_flags = ti.field(ti.i32, shape=self.capacity)  # FRONT: faces the eye; OPEN: on an open surface
+        self.sf_px = ti.Vector.field(3, ti.f32, shape=self.capacity)  # projected centre (high-res pixels), prefilter radius
         # the blending inputs, copied so that the tile kernel reads only the
         # renderer's own fields: it is then compiled once, identically for
         # numpy and any field inputs (bit-identical frames either way)
         self.sf_n = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self.sf_du = ti.Vector.field(3, ti.f32, shape=self.capacity)  # normal gradient along s
+        self.sf_dv = ti.Vector.field(3, ti.f32, shape=self.capacity)  # and along t
         self.sf_col = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_icol = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_box = ti.Vector.field(4, ti.i32, shape=self.capacity)  # x0, x1, y0, y1 (empty: not drawn)
@@ -141,9 +164,56 @@ class SplatRenderer(RasterTarget):
             out.append(f)
         return tuple(out)
 
-    def render(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None):
+    def _gradient_fields(self, gradients, n):
+        """(du, dv) as fields: the caller's fields, numpy arrays copied in, or zeros."""
+        if gradients is not None and all(isinstance(g, ti.Field) for g in gradients):
+            return tuple(gradients)
+        if self._gradient_inputs is None:
+            self._gradient_inputs = tuple(ti.Vector.field(3, ti.f32, shape=self.capacity) for _ in range(2))
+            self._gradients_zero = True
+        if gradients is None:
+            if not self._gradients_zero:
+                for f in self._gradient_inputs:
+                    f.fill(0.0)
+                self._gradients_zero = True
+            return self._gradient_inputs
+        for g, f in zip(gradients, self._gradient_inputs):
+            g = g.to_numpy() if isinstance(g, ti.Field) else np.asarray(g, np.float32)
+            if g.shape[0] < n or g.shape[1:] != (3,):
+                raise ValueError(f"normal gradients: expected arrays of shape ({n}, 3), got {g.shape}")
+            buf = np.zeros((self.capacity, 3), np.float32)
+            buf[:n] = g[:n]
+            f.from_numpy(buf)
+        self._gradients_zero = False
+        return self._gradient_inputs
+
+    def _open_field(self, open_splats, n):
+        """Per-splat open-surface flags as an i32 field (a bool: the same for all)."""
+        if isinstance(open_splats, ti.Field):
+            return open_splats
+        if self._open_input is None:
+            self._open_input = ti.field(ti.i32, shape=self.capacity)
+        if open_splats is None or isinstance(open_splats, (bool, np.bool_)):
+            value = int(bool(open_splats))
+            if self._open_sent != value:
+                self._open_input.fill(value)
+                self._open_sent = value
+            return self._open_input
+        flags = np.asarray(open_splats).reshape(-1)
+        if flags.shape[0] < n:
+            raise ValueError(f"open_splats: expected {n} flags, got {flags.shape[0]}")
+        buf = np.zeros(self.capacity, np.int32)
+        buf[:n] = flags[:n] != 0
+        self._open_input.from_numpy(buf)
+        self._open_sent = None
+        return self._open_input
+
+    def render(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None,
+               *, normal_gradients=None, open_splats=None):
         """Draw the first n splats; returns self (read ``image``, ``ids``,
-        ``to_numpy()``)."""
+        ``to_numpy()``). ``normal_gradients``: (du, dv) per splat (fields or
+        arrays) for Phong splatting; ``open_splats``: per-splat flags (field,
+        array) or a bool, where back faces show the interior colour."""
         if n is None:
             n = centers.shape[0]
         n = int(n)
@@ -152,12 +222,14 @@ class SplatRenderer(RasterTarget):
         if interior_colors is None:
             interior_colors = np.asarray(self.shading.default_interior, np.float32)
         c, u, v, nr, col, icol = self._as_fields((centers, axes_u, axes_v, normals, colors, interior_colors), n)
+        du, dv = self._gradient_fields(normal_gradients, n)
+        opened = self._open_field(open_splats, n)
         self._upload_uniforms(camera, lights)
-        params = (self.depth_epsilon, self.kernel_sharpness)
+        params = (self.depth_epsilon, self.prefilter_px * self.ss)
         if params != self._params_sent:
             self.params.from_numpy(np.array(params, np.float32))
             self._params_sent = params
-        self._setup(c, u, v, nr, col, icol, n)
+        self._setup(c, u, v, nr, col, icol, du, dv, opened, n)
         total = int(self._prefix())
         if total > self._list_cap:
             self._list_cap = max(1 << 16, 1 << int(math.ceil(math.log2(total * 1.25))))
@@ -180,7 +252,9 @@ class SplatRenderer(RasterTarget):
     def _splat_frame(self, c: ti.math.vec3, u: ti.math.vec3, v: ti.math.vec3):
         """Camera-space centre, plane normal and dual axes (so that s = d.a,
         t = d.b for an offset d in the plane), the high-res pixel box
-        [x0, x1) x [y0, y1), the depth epsilon, and whether to draw it."""
+        [x0, x1) x [y0, y1) (the ellipse's, grown to the prefilter disk around
+        the projected centre), the depth epsilon, the projected centre, the
+        nearest depth and whether to draw it."""
         cc = self._world_to_cam(c)
         uc = self._world_to_cam_dir(u)
         vc = self._world_to_cam_dir(v)
@@ -191,6 +265,7 @@ class SplatRenderer(RasterTarget):
         b = ti.math.vec3(0.0)
         pn = uc.cross(vc)
         x0, x1, y0, y1 = 0, 0, 0, 0
+        centre_px = ti.math.vec3(-1.0e9, -1.0e9, 0.0)  # projected centre (high-res pixels), prefilter radius
         if ok:
             a = (vv * uc - uv * vc) / det
             b = (uu * vc - uv * uc) / det
@@ -208,10 +283,16 @@ class SplatRenderer(RasterTarget):
                 X0, X1 = self._conic_bounds(cc[0], cc[2], uc[0], uc[2], vc[0], vc[2])
                 Y0, Y1 = self._conic_bounds(cc[1], cc[2], uc[1], uc[2], vc[1], vc[2])
                 pad = 0.05  # pixels, for rounding: a pixel centre this close to the rim is tested anyway
-                fx0 = ti.max(ti.ceil(self._screen_x(X0) - pad), -1.0)
-                fx1 = ti.min(ti.floor(self._screen_x(X1) + pad) + 1.0, self.wi + 1.0)
-                fy0 = ti.max(ti.ceil(self._screen_y(Y0) - pad), -1.0)
-                fy1 = ti.min(ti.floor(self._screen_y(Y1) + pad) + 1.0, self.hi + 1.0)
+                centre_px = ti.math.vec3(self._screen_x(cc[0] / cc[2]), self._screen_y(cc[1] / cc[2]), 0.0)
+                # the prefilter only for splats under a pixel across: on larger ones
+                # it would only dilate the silhouette
+                across = ti.sqrt(ti.max(uu, vv)) / cc[2] * (0.5 * self.hi / self.cam_par[1])
+                rp = ti.select(across < ti.static(float(self.ss)), self.params[1], 0.0)
+                centre_px[2] = rp
+                fx0 = ti.max(ti.min(ti.ceil(self._screen_x(X0) - pad), ti.ceil(centre_px[0] - rp)), -1.0)
+                fx1 = ti.min(ti.max(ti.floor(self._screen_x(X1) + pad), ti.floor(centre_px[0] + rp)) + 1.0, self.wi + 1.0)
+                fy0 = ti.max(ti.min(ti.ceil(self._screen_y(Y0) - pad), ti.ceil(centre_px[1] - rp)), -1.0)
+                fy1 = ti.min(ti.max(ti.floor(self._screen_y(Y1) + pad), ti.floor(centre_px[1] + rp)) + 1.0, self.hi + 1.0)
                 x0 = ti.max(ti.cast(fx0, ti.i32), 0)
                 x1 = ti.min(ti.cast(fx1, ti.i32), self.wi)
                 y0 = ti.max(ti.cast(fy0, ti.i32), 0)
@@ -220,7 +301,7 @@ class SplatRenderer(RasterTarget):
                     ok = False
         eps = self.params[0] * ti.sqrt(ti.max(uu, vv))
         zlo = cc[2] - ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2])
-        return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo
+        return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px
 
     @ti.func
     def _conic_bounds(self, A: ti.f32, B: ti.f32, ux: ti.f32, uz: ti.f32, vx: ti.f32, vz: ti.f32):
@@ -236,13 +317,19 @@ class SplatRenderer(RasterTarget):
         return (qb - r) / qa, (qb + r) / qa
 
     @ti.func
-    def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3):
-        """Intersect the pixel ray with the splat plane: (inside, depth, s^2+t^2)."""
+    def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3,
+                   centre_px: ti.math.vec3):
+        """Intersect the pixel ray with the splat plane: (inside, depth, r2, s, t)
+        with r2 = s^2 + t^2. Screen-space prefilter: a pixel within the prefilter
+        radius of the projected centre is inside too (at the centre's depth,
+        r2 its screen distance over that radius), so a splat smaller than a
+        pixel still covers the pixel it falls in."""
         d = self._pixel_dir_cam(px, py)
         denom = d.dot(pn)
         inside = False
         z = 0.0
         r2 = 2.0
+        s, t = 0.0, 0.0
         if denom != 0.0:
             z = cc.dot(pn) / denom
             if z > self.cam_par[2]:
@@ -251,7 +338,15 @@ class SplatRenderer(RasterTarget):
                 t = off.dot(b)
                 r2 = s * s + t * t
                 inside = r2 <= 1.0
-        return inside, z, r2
+        rp = centre_px[2]
+        dp = ti.math.vec2(ti.cast(px, ti.f32) - centre_px[0], ti.cast(py, ti.f32) - centre_px[1])
+        r2_screen = dp.norm_sqr() / ti.max(rp * rp, 1e-12)
+        if r2_screen < ti.min(r2, 1.0):
+            if not inside:
+                z, s, t = cc[2], 0.0, 0.0
+            inside = True
+            r2 = r2_screen
+        return inside, z, r2, s, t
 
     @ti.func
     def _tile_range(self, i: ti.i32):
@@ -263,18 +358,31 @@ class SplatRenderer(RasterTarget):
         return t0, t1, u0, u1
 
     @ti.kernel
-    def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(), n: ti.i32):
-        """Per splat: camera-space frame and pixel box, and how many splats touch each tile."""
+    def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(),
+               du: ti.template(), dv: ti.template(), opened: ti.template(), n: ti.i32):
+        """Per splat: camera-space frame and pixel box, and how many splats touch
+        each tile. A back-facing splat of a closed surface gets no box (culled)."""
         for t in self.tile_cnt:
             self.tile_cnt[t] = 0
         for i in range(n):
-            ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo = self._splat_frame(c[i], u[i], v[i])
+            ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px = self._splat_frame(c[i], u[i], v[i])
             self.sf_zmin[i] = zlo
+            self.sf_px[i] = centre_px
             ni = nrm[i]
             if ni.norm_sqr() == 0.0:
                 ni = u[i].cross(v[i])
-            self.sf_front[i] = 1 if ni.dot(self.cam_vec[0] - c[i]) > 0.0 else 0
+            to_eye = self.cam_vec[0] - c[i]
+            facing = ni.dot(to_eye)
+            front = facing > 0.0
+            open_surface = opened[i] != 0
+            self.sf_flags[i] = ti.select(front, FRONT, 0) | ti.select(open_surface, OPEN, 0)
+            # a closed surface's back faces are culled, but for those seen nearly
+            # edge-on, just past the silhouette: they cover its rim
+            if not front and not open_surface and facing * facing > RIM_COS2 * ni.norm_sqr() * to_eye.norm_sqr():
+                ok = False
             self.sf_n[i] = ni.normalized()
+            self.sf_du[i] = du[i]
+            self.sf_dv[i] = dv[i]
             self.sf_col[i] = col[i]
             self.sf_icol[i] = icol[i]
             self.sf_cc[i] = cc
@@ -369,13 +477,14 @@ class SplatRenderer(RasterTarget):
                         off_max = self._tile_off_max(tx0, tx1, ty0, ty1)
                     for k in range(k0, k1):
                         i = lst[k]
-                        if self.sf_front[i] != 1 - sweep or self._culled(i, off_max):
+                        if (self.sf_flags[i] & FRONT) != ti.static(FRONT if sweep == 0 else 0) or self._culled(i, off_max):
                             continue
                         b = self.sf_box[i]
                         cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
+                        cpx = self.sf_px[i]
                         for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                             for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                                inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
+                                inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx)
                                 if inside:
                                     key = self._depth_key(z, i)
                                     if key < self.depth_id[px, py]:
@@ -390,19 +499,26 @@ class SplatRenderer(RasterTarget):
                         continue
                     b = self.sf_box[i]
                     cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
-                    ni = self.sf_n[i]
+                    cpx = self.sf_px[i]
+                    ni, du, dv = self.sf_n[i], self.sf_du[i], self.sf_dv[i]
+                    open_surface = (self.sf_flags[i] & OPEN) != 0
                     for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                         for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                            inside, z, r2 = self._ray_splat(px, py, cc, pn, a, bb)
+                            inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx)
                             zb = ti.bit_cast(z, ti.i32)
                             if inside and zb <= self.depth_off[px, py]:
-                                w = ti.exp(-self.params[1] * r2)
+                                # zero at the rim, so overlapping splats blend without a step;
+                                # the floor keeps a rim pixel's weight above the fixed-point unit
+                                w = ti.max((1.0 - r2) * (1.0 - r2), KERNEL_FLOOR)
                                 dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
                                 albedo = self.sf_col[i]
-                                nf = ni
-                                if ni.dot(dw) > 0.0:  # seen from behind: the inside
-                                    albedo = self.sf_icol[i]
-                                    nf = -ni
+                                nf = ni + s * du + tt * dv  # Phong splatting: the splat's linear normal field
+                                if ni.dot(dw) > 0.0:  # seen from behind: the inside (closed surfaces never get here)
+                                    if open_surface:
+                                        albedo = self.sf_icol[i]
+                                    nf = -nf
+                                elif nf.dot(dw) > 0.0:  # the field tilts past the silhouette: keep it facing the eye
+                                    nf -= 2.0 * nf.dot(dw) / dw.norm_sqr() * dw
                                 # plain load and store: this thread owns the pixel
                                 self.acc_w[px, py] = self.acc_w[px, py] + _round_fixed(w)
                                 self.acc_c[px, py] = self.acc_c[px, py] + _round_fixed(w * albedo)
