@@ -30,6 +30,8 @@ SPLAT_ROTATION_ITERATIONS = 8  # per drawn splat frame, warm-started
 SPLAT_ROTATION_TOLERANCE = 1.0e-4  # radians: a drawn frame's rotation (only drawn, never fed back)
 MAX_VOLUME_SCALE = 1.5
 SUM_BLOCK = 64                 # splats per partial sum in match_piece
+FRAME_CREASE_COS = 0.77       # cos 40 deg: neighbours across a sharper crease do not shape a drawn frame
+FRAME_REACH2 = 25.0            # a neighbour 5x farther than at rest is torn away: it shapes no drawn frame
 CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)
 
 
@@ -177,6 +179,8 @@ class Solver:
         second launch costs microseconds."""
         self.match_clusters_and_pieces(h, iterations, spread)
         self.integrate_splats(h, gx, gy, gz, fracture_on, frames)
+        if frames:
+            self.follow_surface_frames()
 
     @ti.kernel
     def match_clusters_and_pieces(self, h: ti.f32, iterations: ti.i32, spread: ti.i32):
@@ -517,6 +521,84 @@ class Solver:
             if flow.norm() > cap:
                 q = origin + flow * (cap / flow.norm())
             self.state.piece_rest[i] = q
+
+    @ti.kernel
+    def follow_surface_frames(self):
+        """Drawn splat frames follow the surface where the clusters' smooth
+        deformation cannot (a probe's dent, a stretch at a tear): each splat's
+        axes are corrected by the least-squares fit of how its neighbours moved
+        beyond what its frame predicts, so neighbouring disks keep overlapping
+        and the deformed surface stays covered. Exact under rigid motion (the
+        prediction is then exact and the correction zero)."""
+        for i in range(self.model.n):
+            if self.model.radius[i] > 0.0 and self.state.splat_piece[i] >= 0:
+                self.follow_surface_frame(i)
+
+    @ti.func
+    def follow_surface_frame(self, i):
+        r = self.model.radius[i]
+        x0, x = self.model.rest_position[i], self.state.position[i]
+        t1, t2, n0 = self.model.rest_tangent_u[i], self.model.rest_tangent_v[i], self.model.rest_normal[i]
+        u, v, nf = self.state.axis_u[i] / r, self.state.axis_v[i] / r, self.state.normal[i]  # F t1, F t2, F^-T n0
+        m00, m01, m11 = 0.0, 0.0, 0.0
+        ea = ti.Vector([0.0, 0.0, 0.0])
+        eb = ti.Vector([0.0, 0.0, 0.0])
+        piece = self.state.splat_piece[i]
+        nb = self.model.shading_neighbours[i]
+        for k in ti.static(range(nb.n)):
+            j = nb[k]
+            if j >= 0:
+                if self.state.splat_piece[j] == piece and self.model.rest_normal[j].dot(n0) > FRAME_CREASE_COS:
+                    dX = self.model.rest_position[j] - x0
+                    dx = self.state.position[j] - x
+                    if dx.norm_sqr() <= FRAME_REACH2 * dX.norm_sqr():  # not torn away
+                        a, b, c = dX.dot(t1), dX.dot(t2), dX.dot(n0)
+                        e = dx - (a * u + b * v + c * nf)  # how it moved beyond the frame's prediction
+                        m00 += a * a
+                        m01 += a * b
+                        m11 += b * b
+                        ea += a * e
+                        eb += b * e
+        ridge = 1e-3 * (m00 + m11)
+        m00 += ridge
+        m11 += ridge
+        dm = m00 * m11 - m01 * m01
+        if dm > 1e-6 * (m00 + m11) * (m00 + m11):
+            uu = u + (m11 * ea - m01 * eb) / dm
+            vv = v + (m00 * eb - m01 * ea) / dm
+            n = uu.cross(vv)
+            if n.dot(nf) > 0.5 * n.norm():  # not folded over: take it
+                u, v, nf = uu, vv, n.normalized()
+        # A linear fit smooths a sharp stretch (next to a pin or a grabber) and
+        # leaves the disks short of each other: grow the splat until it reaches
+        # the midpoint to every neighbour as far, in its own radii, as at rest.
+        grow = self.coverage_growth(i, x, x0, u, v, nb, piece, n0)
+        self.state.axis_u[i] = u * (r * grow)
+        self.state.axis_v[i] = v * (r * grow)
+        self.state.normal[i] = nf
+
+    @ti.func
+    def coverage_growth(self, i, x, x0, u, v, nb, piece, n0):
+        """Factor (1 to sqrt(FRAME_REACH2)) by which the frame (u, v) must grow so that every
+        neighbour's midpoint lies as deep inside the disk as at rest."""
+        uu, vv, uv = u.dot(u), v.dot(v), u.dot(v)
+        det = uu * vv - uv * uv
+        grow2 = 1.0
+        if det > 1e-12 * uu * vv:
+            da = (vv * u - uv * v) / det  # dual axes: disk coordinates of an offset in its plane
+            db = (uu * v - uv * u) / det
+            for k in ti.static(range(nb.n)):
+                j = nb[k]
+                if j >= 0:
+                    if self.state.splat_piece[j] == piece and self.model.rest_normal[j].dot(n0) > FRAME_CREASE_COS:
+                        dX = self.model.rest_position[j] - x0
+                        dx = self.state.position[j] - x
+                        rest2 = dX.norm_sqr() - dX.dot(n0) ** 2
+                        if dx.norm_sqr() <= FRAME_REACH2 * dX.norm_sqr() and rest2 > 0.0:
+                            s, t = dx.dot(da), dx.dot(db)
+                            grow2 = ti.max(grow2, (s * s + t * t) / rest2)
+        # a little beyond (power 0.6, not 0.5): the gaps open between three splats, past the midpoints
+        return ti.pow(ti.min(grow2, FRAME_REACH2), 0.6)
 
     @ti.func
     def update_splat_frame(self, i, f):
