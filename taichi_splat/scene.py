@@ -98,7 +98,7 @@ OBJECT = {
     "overlap": Key("float", 2.0, "join clusters within (1 + overlap) * own distance", 0.0, 100.0),
     "primitive": Key("str", "splats", "splats, or points (classical shape matching)", choices=("splats", "points")),
     "color": Key("color", (0.85, 0.45, 0.40), "surface colour, RGB in [0, 1]"),
-    "interior_color": Key("color", (0.70, 0.12, 0.12), "colour of back faces (seen through cuts)"),
+    "interior_color": Key("color", (0.70, 0.12, 0.12), "colour of the inside, seen through cuts, tears and open meshes"),
     "velocity": Key("vec3", (0.0, 0.0, 0.0), "initial velocity"),
     "seed": Key("int", None, "sampling/clustering seed (default: scene seed)", 0, 2**31 - 1),
     "repeat": Key("int", 1, "number of copies (a pile)", 1, 1000),

@@ -69,7 +69,7 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
     import taichi as ti
 
     from .. import runtime
-    from ..render import Camera, PointRenderer, SplatRenderer, hole_fraction, sphere_silhouette
+    from ..render import Camera, PointRenderer, SplatRenderer, hole_fraction, normal_gradients, sphere_silhouette
 
     runtime.ensure_init()
     cam = Camera((0.0, 0.35, 3.2), (0.0, 0.0, 0.0), fov_y=45.0)
@@ -78,6 +78,7 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
     splats = SplatRenderer(width, height, cap)
     points = PointRenderer(width, height, cap)
     fields = [ti.Vector.field(3, ti.f32, shape=cap) for _ in range(6)]
+    gradients = [ti.Vector.field(3, ti.f32, shape=cap) for _ in range(2)]  # Phong splatting's normal field
     rows = []
     print(f"render benchmark, {width}x{height}, arch={runtime.current_arch()}, median of {repeats}", file=out)
     print(f"{'splats':>9} {'splat ms':>10} {'point ms':>10} {'ratio':>7} {'splat holes':>12} {'point holes':>12} {'+to_numpy ms':>13}", file=out)
@@ -89,9 +90,13 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
             buf = np.zeros((cap, 3), np.float32)
             buf[:n] = a
             f.from_numpy(buf)
+        for f, a in zip(gradients, normal_gradients(c, u, v, nr)):
+            buf = np.zeros((cap, 3), np.float32)
+            buf[:n] = a
+            f.from_numpy(buf)
 
         def draw_splats():
-            splats.render(cam, *fields, n=n)
+            splats.render(cam, *fields, n=n, normal_gradients=gradients)
             ti.sync()
 
         def draw_points():
@@ -99,7 +104,7 @@ def run(sizes=(10_000, 50_000, 200_000), width: int = 640, height: int = 480, re
             ti.sync()
 
         def frame_splats():  # what a sink or the pipeline pays: render plus the uint8 frame
-            splats.render(cam, *fields, n=n)
+            splats.render(cam, *fields, n=n, normal_gradients=gradients)
             splats.to_numpy()
 
         ms_s = _median_ms(draw_splats, repeats)
