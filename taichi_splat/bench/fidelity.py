@@ -180,13 +180,27 @@ def _sphere_hits(o, d, center, radius):
 
 def _mesh_hits(mesh, camera, o, d, width, height, crease_deg):
     """First hits of the pixel rays on a trimesh mesh: t (view depth, inf where
-    missed) and the interpolated normal."""
+    missed) and the interpolated normal.
+
+    The mesh is moved rigidly into the camera's frame (forward = +z) first: the
+    hits do not change, but trimesh's candidate search, which tests each ray's
+    axis-aligned box against an rtree of triangle boxes, then sees thin boxes
+    (rays nearly along z) instead of boxes spanning the mesh for oblique views
+    (10-20x faster there)."""
+    import trimesh
     from trimesh.ray.ray_triangle import RayMeshIntersector
     from trimesh.triangles import points_to_barycentric
 
     h, w = height, width
     t = np.full((h, w), np.inf)
     nrm = np.zeros((h, w, 3))
+    f, r, u = camera.basis()
+    rot = np.stack([r, u, f])
+    if np.linalg.det(rot) < 0:  # keep it a proper rotation (no change of handedness)
+        rot[0] = -rot[0]
+    verts = (np.asarray(mesh.vertices, np.float64) - camera.position) @ rot.T
+    faces = np.asarray(mesh.faces)
+    local = trimesh.Trimesh(verts, faces, process=False)  # same faces, same order
     # only rays through the mesh's projected bounding box can hit it (when the
     # whole mesh is in front of the eye); every ray otherwise
     px, py, z = camera.project(np.asarray(mesh.vertices, np.float64), width, height)
@@ -197,16 +211,15 @@ def _mesh_hits(mesh, camera, o, d, width, height, crease_deg):
         x0, x1, y0, y1 = 0, w, 0, h
     if x0 >= x1 or y0 >= y1:
         return t, nrm
-    oo = o[y0:y1, x0:x1].reshape(-1, 3)
-    dd = d[y0:y1, x0:x1].reshape(-1, 3)
-    tri, ray, loc = RayMeshIntersector(mesh).intersects_id(oo, dd, multiple_hits=False, return_locations=True)
+    dd = d[y0:y1, x0:x1].reshape(-1, 3) @ rot.T
+    oo = np.zeros_like(dd)
+    tri, ray, loc = RayMeshIntersector(local).intersects_id(oo, dd, multiple_hits=False, return_locations=True)
     if len(tri) == 0:
         return t, nrm
-    f, _, _ = camera.basis()
-    depth = (loc - oo[ray]) @ f  # d has unit forward component: t is the view depth
-    bary = points_to_barycentric(mesh.triangles[tri], loc)
+    depth = loc[:, 2]  # the forward component: d has unit forward component, so t is the view depth
+    bary = points_to_barycentric(local.triangles[tri], loc)
     fn = np.asarray(mesh.face_normals)[tri]
-    vn = np.asarray(mesh.vertex_normals)[np.asarray(mesh.faces)[tri]]  # (m, 3 corners, 3)
+    vn = np.asarray(mesh.vertex_normals)[faces[tri]]  # (m, 3 corners, 3), world frame
     # a corner whose vertex normal is far from the face's (a sharp crease, e.g. a box edge) uses the face normal
     smooth_ok = np.einsum("mck,mk->mc", vn, fn) > math.cos(math.radians(crease_deg))
     vn = np.where(smooth_ok[..., None], vn, fn[:, None, :])
@@ -504,7 +517,7 @@ def silhouette_measure(name: str, count: int, width: int = 320, height: int = 24
         _REF_CACHE[key] = reference_render(mesh, cam, width, height, color=color)
     ref = _REF_CACHE[key]
     splats = object_splats(name, count)
-    img, mask = render_splats(splats, cam, width, height, color=color)
+    img, mask = render_splats(splats, cam, width, height, color=color, interior=SHADING_INTERIOR)
     return {"name": name, "n": len(splats), "iou": silhouette_iou(mask, ref.mask),
             "outside": int((mask & ~ref.mask).sum()), "missed": int((ref.mask & ~mask).sum()),
             "ref_pixels": int(ref.mask.sum()), "error": shading_error(img, ref.rgb, mask, ref.mask),

@@ -1,0 +1,236 @@
+"""Render fidelity (issue #12): the ray-cast reference itself, the metrics, and
+the issue's acceptance criteria.
+
+The acceptance tests build their splats through the public functions
+(geometry.sample_splats, bench.render.sphere_splats, the scene builder) and
+draw them with the package's renderers via taichi_splat.bench.fidelity, so an
+improved sampler or renderer is measured without changing them. Those that
+fail on today's code are marked xfail (#12); each assertion message gives
+the measured figure.
+"""
+import functools
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+
+from taichi_splat import runtime
+from taichi_splat.bench import fidelity as F
+from taichi_splat.render import DEFAULT_LIGHTS, Camera, Light, Shading, mesh_silhouette, sphere_silhouette
+
+MESHES = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
+needs_meshes = pytest.mark.skipif(not (MESHES / "sofa_liver2.obj").exists(), reason="../shared/meshes not present")
+W, H = 320, 240  # the issue's image size
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _taichi():
+    runtime.ensure_init()
+
+
+# ---------------------------------------------------------------------------- the reference itself
+@pytest.mark.parametrize("camera", [
+    Camera(**F.SPHERE_CAMERA),
+    Camera((1.5, -0.7, 2.4), (0.2, 0.1, 0.0), fov_y=60.0),
+])
+def test_sphere_reference_mask_is_the_analytic_silhouette(camera):
+    ref = F.reference_render(F.Sphere((0.2, 0.1, -0.1), 0.8), camera, W, H)
+    sil = sphere_silhouette(camera, W, H, (0.2, 0.1, -0.1), 0.8)
+    assert sil.sum() > 1000
+    assert np.array_equal(ref.mask, sil)
+    assert ref.rgb.shape == (H, W, 3) and ref.rgb.dtype == np.uint8
+    assert np.isinf(ref.depth[~ref.mask]).all() and np.isfinite(ref.depth[ref.mask]).all()
+
+
+def test_sphere_reference_geometry_and_shading_are_sane():
+    cam = Camera(**F.SPHERE_CAMERA)
+    ref = F.reference_render(F.Sphere((0.0, 0.0, 0.0), 1.0), cam, W, H)
+    o, d = cam.pixel_rays(W, H)
+    m = ref.mask
+    p = o[m] + ref.depth[m][:, None].astype(np.float64) * d[m]
+    # hit points on the sphere, normals radial, unit and facing the viewer
+    assert np.abs(np.linalg.norm(p, axis=1) - 1.0).max() < 1e-5
+    assert np.abs(ref.normal[m] - p / np.linalg.norm(p, axis=1, keepdims=True)).max() < 1e-5
+    view = -d[m] / np.linalg.norm(d[m], axis=1, keepdims=True)
+    assert (np.einsum("nk,nk->n", ref.normal[m], view) >= 0).all()
+    # background is the Shading background, as the renderer writes it
+    bg = F.to_u8(np.asarray(Shading().background))
+    assert (ref.rgb[~m] == bg).all()
+    # the side facing the key light is brighter than the side facing away
+    n = ref.normal[m]
+    lum = ref.rgb[m].astype(float).sum(1)
+    key = np.array(DEFAULT_LIGHTS[0].direction) / np.linalg.norm(DEFAULT_LIGHTS[0].direction)
+    toward, away = n @ key > 0.8, n @ key < -0.5
+    assert toward.any() and away.any() and lum[toward].mean() > lum[away].mean() + 150
+    # Blinn-Phong by hand at one pixel, one white light, no specular
+    sh = Shading(ambient=0.1, specular=0.0)
+    one = [Light((0.0, 0.0, 1.0), (1.0, 1.0, 1.0))]
+    r1 = F.reference_render(F.Sphere((0.0, 0.0, 0.0), 1.0), cam, W, H, shading=sh, lights=one, color=(0.5, 0.5, 0.5))
+    r, c = H // 2, W // 2
+    ndl = max(float(r1.normal[r, c] @ np.array([0.0, 0.0, 1.0])), 0.0)
+    assert abs(int(r1.rgb[r, c, 0]) - int(np.clip(0.5 * (0.1 + ndl), 0, 1) * 255 + 0.5)) <= 1
+
+
+def test_mesh_reference_of_an_icosphere_matches_the_analytic_sphere():
+    """160x120: trimesh's ray casting costs ~0.1 ms per ray on a sphere this size."""
+    w, h = 160, 120
+    cam = Camera(**F.SPHERE_CAMERA)
+    ico = trimesh.creation.icosphere(subdivisions=4, radius=1.0)
+    mesh_ref = F.reference_render(ico, cam, w, h)
+    exact = F.reference_render(F.Sphere((0.0, 0.0, 0.0), 1.0), cam, w, h)
+    assert F.shading_error(mesh_ref.rgb, exact.rgb, mesh_ref.mask, exact.mask) < 0.25
+    assert F.silhouette_iou(mesh_ref.mask, exact.mask) > 0.995
+    assert not (mesh_ref.mask & ~exact.mask).any()  # the inscribed mesh only loses rim pixels
+    # first hits lie on the mesh: between the nearest face plane to the centre and the sphere
+    o, d = cam.pixel_rays(w, h)
+    m = mesh_ref.mask
+    radius = np.linalg.norm(o[m] + mesh_ref.depth[m][:, None].astype(np.float64) * d[m], axis=1)
+    inner = np.einsum("fk,fk->f", ico.face_normals, ico.triangles[:, 0]).min()
+    assert radius.min() > inner - 1e-6 and radius.max() < 1 + 1e-6
+    both = m & exact.mask
+    assert np.median(np.abs(mesh_ref.depth[both] - exact.depth[both])) < 2e-3
+    cos = np.einsum("hwk,hwk->hw", mesh_ref.normal, exact.normal)[both]
+    assert np.median(cos) > 0.99999 and cos.min() > 0.999  # smooth normals, close to radial
+
+
+def test_mesh_reference_mask_matches_independent_ray_cast():
+    """Same silhouette as render.mesh_silhouette (brute-force Moller-Trumbore) on
+    a non-convex mesh, from an oblique view."""
+    mesh = trimesh.creation.torus(major_radius=1.0, minor_radius=0.35, major_sections=32, minor_sections=16)
+    cam = Camera((1.2, 2.0, 2.6), (0.0, 0.0, 0.0), fov_y=45.0)
+    ref = F.reference_render(mesh, cam, 96, 72)
+    sil = mesh_silhouette(mesh.vertices, mesh.faces, cam, 96, 72)
+    assert sil.sum() > 500
+    assert (ref.mask != sil).sum() <= 2  # edge-on ties may differ by the two tolerances
+
+
+def test_box_reference_is_flat_shaded():
+    """Creases: a box's faces are flat (face normals), not smoothed across the edges."""
+    box = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    cam = Camera.framing(*box.bounds, aspect=W / H)
+    ref = F.reference_render(box, cam, W, H)
+    n = ref.normal[ref.mask]
+    axis = np.abs(n).max(axis=1)
+    assert axis.min() > 1 - 1e-9  # every normal is a coordinate axis
+    assert len(np.unique(np.round(n, 6), axis=0)) == 3  # three faces visible
+
+
+def test_renderer_and_reference_agree_on_a_dense_sphere():
+    """A cross-check of the conventions (rows, pixel centres, lights, background,
+    uint8 rounding): 20k splats are close to the analytic sphere."""
+    from taichi_splat.bench.render import sphere_splats
+
+    cam = Camera(**F.SPHERE_CAMERA)
+    ref = F.reference_render(F.Sphere((0.0, 0.0, 0.0), 1.0), cam, W, H)
+    img, mask = F.render_splats(sphere_splats(20_000), cam, W, H, interior=F.SHADING_INTERIOR)
+    assert F.shading_error(img, ref.rgb, mask, ref.mask) < 0.6
+    assert F.silhouette_iou(mask, ref.mask) > 0.99
+    both_bg = ~mask & ~ref.mask
+    assert (img[both_bg] == ref.rgb[both_bg]).all()
+
+
+# ---------------------------------------------------------------------------- the metrics
+def test_metrics_on_synthetic_masks():
+    m = np.zeros((20, 20), bool)
+    m[2:18, 2:18] = True
+    m[8:10, 8:11] = False  # a 6-pixel hole
+    m[0:5, 15:20] = False  # a notch open to the outside: not a hole
+    assert F.hole_pixels(m) == 6
+    img = np.zeros((20, 20, 3), np.uint8)
+    img[m] = (180, 180, 180)
+    img[3, 3] = (30, 200, 20)   # interior colour
+    img[4, 4] = (150, 160, 150)  # slight green tint, below the margin
+    assert F.interior_pixels(img, m) == 1
+    assert F.closed_hole_pixels(m, img) == 7
+    ref = img.copy()
+    ref[5, 5] = (183, 180, 177)
+    assert F.shading_error(img, ref, m, m) == pytest.approx(6 / 3 / m.sum())
+    assert F.silhouette_iou(m, m) == 1.0 and F.silhouette_iou(m, np.zeros_like(m)) == 0.0
+
+
+def test_grey_object_shows_no_false_interior_pixels():
+    """The interior threshold: an object drawn all grey (interior grey too)
+    never counts, even at creases and rims under the default lights."""
+    s = F.object_splats("box", 1200)
+    cam = F.framing_camera(F.object_mesh("box"), W, H)
+    img, mask = F.render_splats(s, cam, W, H, color=F.GREY, interior=F.GREY)
+    assert mask.sum() > 10_000
+    assert F.interior_pixels(img, mask) == 0
+
+
+# ---------------------------------------------------------------------------- issue #12 acceptance
+@functools.lru_cache(maxsize=None)
+def _points_error():
+    return F.points_shading_error(200_000, W, H)["error"]
+
+
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: constant-normal splats shade worse than 200k points (0.89/1.01 vs 0.57)")
+@pytest.mark.parametrize("source", ["fibonacci", "sampled"])
+def test_sphere_2000_splats_shade_as_well_as_200k_points(source):
+    e = F.sphere_shading_error(source, 2000, W, H)["error"]
+    pts = _points_error()
+    assert e <= pts, f"{source} sphere, 2000 splats: shading error {e:.2f} > {pts:.2f} of 200k points"
+
+
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: 500 splats shade a sphere with error ~2.0-2.2 (faceted)")
+@pytest.mark.parametrize("source", ["fibonacci", "sampled"])
+def test_sphere_500_splats_shading_error_at_most_1(source):
+    e = F.sphere_shading_error(source, 500, W, H)["error"]
+    assert e <= 1.0, f"{source} sphere, 500 splats: shading error {e:.2f} > 1.0"
+
+
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: back-facing splats show interior colour on closed uncut objects")
+@pytest.mark.parametrize("count", [1200, 8000])
+@pytest.mark.parametrize("name", ["sphere", "box", pytest.param("liver", marks=needs_meshes),
+                                  pytest.param("bunny", marks=needs_meshes)])
+def test_closed_object_shows_no_interior_colour(name, count):
+    m = F.interior_measure(name, count, W, H)
+    assert m["interior"] == 0, (f"{name}, {m['n']} splats: {m['interior']} interior-colour pixels "
+                                f"({100 * m['fraction']:.2f} % of {m['object_pixels']})")
+
+
+@needs_meshes
+@pytest.mark.parametrize("name", [
+    "liver",  # passes today (0.995 at this view; the issue measured 0.985)
+    pytest.param("bunny", marks=pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: overhanging splats, IoU 0.980")),
+])
+def test_silhouette_iou_at_8000_splats(name):
+    m = F.silhouette_measure(name, 8000, W, H)
+    assert m["iou"] >= 0.99, (f"{name}, {m['n']} splats: IoU {m['iou']:.4f} ({m['outside']} pixels outside the "
+                              f"ray-cast silhouette, {m['missed']} missed, of {m['ref_pixels']})")
+
+
+@functools.lru_cache(maxsize=None)
+def _scene(name, until_torn=False):
+    out = []
+    for f in F.scene_frames(name, W, H, every=2):
+        if until_torn and f["first_torn"] is not None:
+            break
+        out.append(f)
+    return out
+
+
+def _bad(frames, key):
+    return [(f["frame"], f[key]) for f in frames if f[key] > 0]
+
+
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: a few background pixels show through the bending capsule")
+def test_quadratic_wobble_has_no_holes():
+    frames = _scene("quadratic_wobble")
+    assert len(frames) >= 40
+    assert not _bad(frames, "holes"), f"(frame, hole pixels): {_bad(frames, 'holes')}"
+
+
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: background shows through the stretched band before it tears")
+def test_stretch_tear_has_no_holes_before_the_tear():
+    frames = _scene("stretch_tear", until_torn=True)
+    assert len(frames) >= 5
+    assert not _bad(frames, "holes"), f"(frame, hole pixels): {_bad(frames, 'holes')}"
+
+
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: interior colour shows on the closed, uncut bending capsule")
+def test_quadratic_wobble_closed_surface_shows_neither_holes_nor_interior():
+    """The stricter variant for a closed uncut object: interior colour is a hole too."""
+    frames = _scene("quadratic_wobble")
+    assert not _bad(frames, "closed_holes"), f"(frame, hole or interior pixels): {_bad(frames, 'closed_holes')}"
