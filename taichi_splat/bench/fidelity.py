@@ -541,24 +541,26 @@ def radius_stats(splats, mesh=None) -> dict:
 
 def scene_frames(name: str, width: int = 320, height: int = 240, every: int = 2, frames: int | None = None,
                  images: bool = False):
-    """Build a shipped scene (or scene file) with the scene builder, step it as
-    the pipeline does (frame 0 the initial state, one sim.step(1) per frame,
-    the pipeline's health guard) and draw every `every`-th frame with the
-    package's SplatRenderer from the scene camera (the scene's supersampling,
-    no ground plane), objects GREY, interior GREEN. Yields one dict per drawn
-    frame: frame, time, pieces (sim.n_pieces), first_torn (the first frame,
-    drawn or not, with more pieces than frame 0; None before it), holes,
-    interior, closed_holes, object_pixels (and img, mask when `images`).
-    Point-primitive objects are not drawn (the shipped scenes have none)."""
+    """Build a shipped scene (or scene file) with the scene builder, every
+    object coloured GREY with interior GREEN and the checker floor off (nothing
+    else changes: colours are applied after sampling), step it as the
+    pipeline does (frame 0 the initial state, one sim.step(1) per frame, the
+    pipeline's health guard) and draw every `every`-th frame with the
+    pipeline's own SceneRenderer at width x height (the scene camera and
+    supersampling). Yields one dict per drawn frame: frame, time, pieces
+    (sim.n_pieces), first_torn (the first frame, drawn or not, with more pieces
+    than frame 0; None before it), holes, interior, closed_holes,
+    object_pixels (and img, mask when `images`)."""
     from .. import pipeline, scene
-    from ..render import Shading
 
     config = scene.load_scene_dict(scene.find_scene(name))
+    for obj in config["objects"]:
+        obj["color"], obj["interior_color"] = GREY, GREEN
+    config["render"]["checker_floor"] = False
     built = scene.build(config, resolution=(width, height), frames=frames)
     sim = built.sim
     guard = pipeline.health_guard(built)
-    ss = int(config["render"]["supersample"])
-    r = None
+    renderer = pipeline.SceneRenderer(built, resolution=(width, height))
     pieces0, first_torn = int(sim.n_pieces), None
     for frame in range(built.frames):
         if frame > 0:
@@ -568,17 +570,24 @@ def scene_frames(name: str, width: int = 320, height: int = 240, every: int = 2,
             first_torn = frame
         if frame % every:
             continue
-        pos, au, av, nrm, _, _, n = sim.render_fields()
-        if r is None:
-            r = _renderer("splats", width, height, n, Shading(ground_y=None), ss)
-        r.render(built.camera, pos, au, av, nrm, _const(GREY, n), _const(GREEN, n), n=n)
-        img, mask = r.to_numpy(), r.mask()
+        img = renderer.render()
+        mask = _scene_mask(renderer)
         out = {"frame": frame, "time": frame / built.fps, "pieces": int(sim.n_pieces), "first_torn": first_torn,
                "holes": hole_pixels(mask), "interior": interior_pixels(img, mask),
                "closed_holes": closed_hole_pixels(mask, img), "object_pixels": int(mask.sum())}
         if images:
             out["img"], out["mask"] = img, mask
         yield out
+
+
+def _scene_mask(renderer) -> np.ndarray:
+    """Object pixels of a pipeline.SceneRenderer's last frame: its splat
+    renderer's coverage, and its point renderer's where the scene has point
+    primitives."""
+    mask = renderer.splats.mask()
+    if getattr(renderer, "points", None) is not None:
+        mask = mask | renderer.points.mask()
+    return mask
 
 
 # --------------------------------------------------------------------------- CLI
@@ -615,7 +624,7 @@ def run(width: int = 320, height: int = 240, quick: bool = False, out=sys.stdout
     npts = 50_000 if quick else 200_000
     cams = (("bench", "eye (0, 0.35, 3.2) -> origin, fov 45 (bench/render's view)", sphere_camera()),
             ("framed", "Camera.framing of the sphere's bounds (the scene builder's default view)",
-             framed_sphere_camera(width, height)))
+             framed_sphere_camera(width, height)))[: 1 if quick else 2]
     p(f"\n(a) shading error, unit sphere, colour {DEFAULT_COLOR}, interior {SHADING_INTERIOR}: "
       "mean |8-bit RGB diff| over pixels inside both silhouettes")
     rows = []
@@ -645,7 +654,7 @@ def run(width: int = 320, height: int = 240, quick: bool = False, out=sys.stdout
 
     # (b) interior colour + (d) radii
     objects = ["box", "sphere"] + meshes
-    counts = (1200, 8000)
+    counts = (1200,) if quick else (1200, 8000)
     p(f"\n(b) interior-colour pixels, closed objects at rest, grey (0.7) with green interior, "
       f"G - max(R, B) > {INTERIOR_MARGIN}; camera Camera.framing(bounds) (eye direction (0.55, 0.4, 1), fov 40)")
     p(f"  {'object':<8} {'n':>7} {'interior':>9} {'object px':>10} {'fraction':>9} {'holes':>6} {'issue':>6}")
@@ -695,17 +704,18 @@ def run(width: int = 320, height: int = 240, quick: bool = False, out=sys.stdout
     log(f"(c) done, {time.perf_counter() - t_all:.0f} s")
 
     # (e) holes per frame in the shipped scenes
-    every = 6 if quick else 2
+    every, n_frames = (3, 30) if quick else (2, None)
     p(f"\n(e) hole pixels per frame (background inside the filled silhouette), shipped scenes, scene camera, "
-      f"every {every}th frame drawn GREY/GREEN, no ground; '+interior': holes or interior-colour pixels")
+      f"every {_ordinal(every)} frame (pipeline.SceneRenderer, objects GREY/GREEN, no floor); "
+      "'+interior': holes or interior-colour pixels")
     res["scenes"] = {}
     for sname in ("quadratic_wobble", "stretch_tear"):
-        frames = list(scene_frames(sname, width, height, every=every))
+        frames = list(scene_frames(sname, width, height, every=every, frames=n_frames))
         res["scenes"][sname] = frames
         torn = next((f["first_torn"] for f in frames if f["first_torn"] is not None), None)
         intact = [f for f in frames if torn is None or f["frame"] < torn]
         holes = [f["holes"] for f in intact]
-        p(f"  {sname}: {len(frames)} frames drawn; "
+        p(f"  {sname}: {len(frames)} frames drawn" + (f" (of the first {n_frames})" if n_frames else "") + "; "
           + (f"torn at frame {torn} (pieces {frames[0]['pieces']} -> {frames[-1]['pieces']}); before the tear: "
              if torn is not None else "no tear (pieces stay 1); ")
           + f"holes max {max(holes)}, median {int(np.median(holes))}, in {sum(h > 0 for h in holes)} of {len(intact)} "
@@ -725,6 +735,10 @@ def run(width: int = 320, height: int = 240, quick: bool = False, out=sys.stdout
     return res
 
 
+def _ordinal(k: int) -> str:
+    return {1: "", 2: "2nd", 3: "3rd"}.get(k, f"{k}th")
+
+
 def _save_images(folder: Path, saved) -> None:
     import imageio.v3 as iio
 
@@ -738,7 +752,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.fidelity", description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=320)
     ap.add_argument("--height", type=int, default=240)
-    ap.add_argument("--quick", action="store_true", help="160x120 (unless --width/--height), 50k points, every 6th scene frame")
+    ap.add_argument("--quick", action="store_true", help="160x120 (unless --width/--height), one sphere camera, 50k points, 1200 splats only "
+                    "in (b) and (d), the first 30 scene frames, every 3rd")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--images", default=None, help="folder for PNGs (renderer | reference side by side)")
     a = ap.parse_args(argv)
