@@ -727,6 +727,12 @@ class Simulation:
         """Connected cluster groups over all objects (an intact object counts 1)."""
         return self.state.n_pieces
 
+    def open_objects(self) -> list[bool]:
+        """Per object: its surface is open (an open mesh, or cut or torn since
+        the last reset), so its inside can show."""
+        opened = self.state.host_open_surface
+        return [bool(opened[self.model.host_object == o].any()) for o in range(self.model.n_objects)]
+
     def body_pieces(self) -> list[int]:
         """Number of pieces of every object."""
         labels = self.state.host_cluster_piece

@@ -5,7 +5,7 @@ The acceptance tests build their splats through the public functions
 (geometry.sample_splats, bench.render.sphere_splats, the scene builder) and
 draw them with the package's renderers via taichi_splat.bench.fidelity, so an
 improved sampler or renderer is measured without changing them. Those that
-fail on today's code are marked xfail (#12); each assertion message gives
+still fail are marked xfail (#12); each assertion message gives
 the measured figure.
 """
 import functools
@@ -165,7 +165,6 @@ def _points_error():
     return F.points_shading_error(200_000, W, H)["error"]
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: constant-normal splats shade worse than 200k points (0.89/1.01 vs 0.57)")
 @pytest.mark.parametrize("source", ["fibonacci", "sampled"])
 def test_sphere_2000_splats_shade_as_well_as_200k_points(source):
     e = F.sphere_shading_error(source, 2000, W, H)["error"]
@@ -173,14 +172,12 @@ def test_sphere_2000_splats_shade_as_well_as_200k_points(source):
     assert e <= pts, f"{source} sphere, 2000 splats: shading error {e:.2f} > {pts:.2f} of 200k points"
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: 500 splats shade a sphere with error ~2.0-2.2 (faceted)")
 @pytest.mark.parametrize("source", ["fibonacci", "sampled"])
 def test_sphere_500_splats_shading_error_at_most_1(source):
     e = F.sphere_shading_error(source, 500, W, H)["error"]
     assert e <= 1.0, f"{source} sphere, 500 splats: shading error {e:.2f} > 1.0"
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: back-facing splats show interior colour on closed uncut objects")
 @pytest.mark.parametrize("count", [1200, 8000])
 @pytest.mark.parametrize("name", ["sphere", "box", pytest.param("liver", marks=needs_meshes),
                                   pytest.param("bunny", marks=needs_meshes)])
@@ -215,21 +212,20 @@ def _bad(frames, key):
     return [(f["frame"], f[key]) for f in frames if f[key] > 0]
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: a few background pixels show through the bending capsule")
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: 1-2 background pixels show through the grabbed cap in a few frames")
 def test_quadratic_wobble_has_no_holes():
     frames = _scene("quadratic_wobble")
     assert len(frames) >= 40
     assert not _bad(frames, "holes"), f"(frame, hole pixels): {_bad(frames, 'holes')}"
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: background shows through the stretched band before it tears")
 def test_stretch_tear_has_no_holes_before_the_tear():
     frames = _scene("stretch_tear", until_torn=True)
     assert len(frames) >= 5
     assert not _bad(frames, "holes"), f"(frame, hole pixels): {_bad(frames, 'holes')}"
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: interior colour shows on the closed, uncut bending capsule")
+@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: as the hole test: 1-2 pixels at the grabbed cap (no interior colour any more)")
 def test_quadratic_wobble_closed_surface_shows_neither_holes_nor_interior():
     """The stricter variant for a closed uncut object: interior colour is a hole too."""
     frames = _scene("quadratic_wobble")

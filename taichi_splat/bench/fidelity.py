@@ -362,12 +362,13 @@ def render_splats(splats, camera, width: int, height: int, color=DEFAULT_COLOR, 
                   supersample: int = 1, lights=None):
     """Draw splats (geometry.Splats or (c, u, v, n)) with the package's
     SplatRenderer, no ground; returns (rgb uint8, mask)."""
-    from ..render import Shading
+    from ..render import Shading, normal_gradients
 
     c, u, v, nr = splat_arrays(splats)
     n = len(c)
     r = _renderer("splats", width, height, n, shading or Shading(ground_y=None), supersample)
-    r.render(camera, c, u, v, nr, _const(color, n), _const(interior, n), n=n, lights=lights)
+    r.render(camera, c, u, v, nr, _const(color, n), _const(interior, n), n=n, lights=lights,
+             normal_gradients=normal_gradients(c, u, v, nr))  # Phong splatting, as the pipeline draws
     return r.to_numpy(), r.mask()
 
 
@@ -548,8 +549,8 @@ def scene_frames(name: str, width: int = 320, height: int = 240, every: int = 2,
     pipeline's health guard) and draw every `every`-th frame with the
     pipeline's own SceneRenderer at width x height (the scene camera and
     supersampling). Yields one dict per drawn frame: frame, time, pieces
-    (sim.n_pieces), first_torn (the first frame, drawn or not, with more pieces
-    than frame 0; None before it), holes, interior, closed_holes,
+    (sim.n_pieces), first_torn (the first frame, drawn or not, where a membership
+    has torn or with more pieces than frame 0; None before it), holes, interior, closed_holes,
     object_pixels (and img, mask when `images`)."""
     from .. import pipeline, scene
 
@@ -562,11 +563,14 @@ def scene_frames(name: str, width: int = 320, height: int = 240, every: int = 2,
     guard = pipeline.health_guard(built)
     renderer = pipeline.SceneRenderer(built, resolution=(width, height))
     pieces0, first_torn = int(sim.n_pieces), None
+    opened0 = sim.open_objects()
     for frame in range(built.frames):
         if frame > 0:
             sim.step(1)
             guard.check(frame)
-        if first_torn is None and int(sim.n_pieces) > pieces0:
+        # the tear begins with the first torn membership (the surface opens), a
+        # few frames before the pieces part
+        if first_torn is None and (int(sim.n_pieces) > pieces0 or sim.open_objects() != opened0):
             first_torn = frame
         if frame % every:
             continue
