@@ -113,8 +113,10 @@ def _render_points(pr, cam, pos, nrm):
 
 
 def _render_splats(sr, cam, s):
+    from ..render import normal_gradients
     r = s.radii[:, None]
-    sr.render(cam, s.positions, s.tangent_u * r, s.tangent_v * r, s.normals, COLOR)
+    u, v = s.tangent_u * r, s.tangent_v * r
+    sr.render(cam, s.positions, u, v, s.normals, COLOR, normal_gradients=normal_gradients(s.positions, u, v, s.normals))
     return sr
 
 
@@ -135,10 +137,12 @@ def excess_fraction(mask: np.ndarray, silhouette: np.ndarray) -> float:
     return float((mask & ~dilate(silhouette)).sum() / max(silhouette.sum(), 1))
 
 
-def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
+def _search(label, make, render_mask, silhouette, start, limit, factor=1.6, shading=None, shading_limit=float("inf")):
     """Geometric search over the count until the image matches the mesh: hole
-    fraction inside the silhouette below HOLE_LIMIT and excess outside it (beyond
-    a 1-pixel band, so pixel snapping is no fault) below EXCESS_LIMIT."""
+    fraction inside the silhouette below HOLE_LIMIT, excess outside it (beyond
+    a 1-pixel band, so pixel snapping is no fault) below EXCESS_LIMIT, and,
+    with `shading` (the last frame's error against the ray-cast reference),
+    that error at most `shading_limit`."""
     from ..render import hole_fraction, iou
     n, tried = int(start), []
     while True:
@@ -146,10 +150,13 @@ def _search(label, make, render_mask, silhouette, start, limit, factor=1.6):
         data = make(n)
         mask = render_mask(data)
         hole, excess, agreement = hole_fraction(mask, silhouette), excess_fraction(mask, silhouette), iou(mask, silhouette)
+        error = shading() if shading is not None else float("nan")
         count = int(len(data[0]) if isinstance(data, tuple) else len(data))
-        tried.append({"requested": n, "count": count, "holes": hole, "excess": excess, "iou": agreement})
-        log(f"  {label}: N={tried[-1]['count']:>8d}  holes={hole:.5f}  excess={excess:.5f}  IoU={agreement:.4f}")
-        ok = hole < HOLE_LIMIT and excess < EXCESS_LIMIT
+        tried.append({"requested": n, "count": count, "holes": hole, "excess": excess, "iou": agreement,
+                      "shading_error": error})
+        log(f"  {label}: N={tried[-1]['count']:>8d}  holes={hole:.5f}  excess={excess:.5f}  IoU={agreement:.4f}"
+            f"  shading error={error:.3f}")
+        ok = hole < HOLE_LIMIT and excess < EXCESS_LIMIT and not error > shading_limit
         if ok or n >= limit:
             return data, tried, ok
         n = int(np.ceil(n * factor))
@@ -219,6 +226,7 @@ def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_ba
 def run_compare(out: Path, quick: bool) -> dict:
     from .. import clustering, geometry, runtime
     from ..render import Camera, PointRenderer, SplatRenderer, hole_fraction
+    from . import fidelity
 
     runtime.ensure_init()
     W, H = (320, 240) if quick else (640, 480)
@@ -244,15 +252,22 @@ def run_compare(out: Path, quick: bool) -> dict:
         sil = raster_silhouette(mesh.vertices, mesh.faces, cam, W, H)
         log(f"{name}: area {area:.4f}, silhouette {int(sil.sum())} px")
 
+        # shading against an independent ray cast (trimesh, interpolated vertex normals)
+        ref = fidelity.reference_render(mesh, cam, W, H, color=tuple(float(c) for c in COLOR))
+        shade = lambda r: fidelity.shading_error(r.to_numpy(), ref.rgb, r.mask(), ref.mask)  # noqa: E731
+
         log(f"{name}: searching point count (PointRenderer, 1 px)")
         (ppos, pnrm), ptried, pok = _search(
             "points", lambda n: _sample_points(mesh, n),
-            lambda d: _render_points(pr, cam, d[0], d[1]).mask(), sil, 50_000 if quick else 20_000, point_limit)
+            lambda d: _render_points(pr, cam, d[0], d[1]).mask(), sil, 50_000 if quick else 20_000, point_limit,
+            shading=lambda: shade(pr))
         img_points = pr.to_numpy()
-        log(f"{name}: searching splat count (SplatRenderer)")
+        point_error = ptried[-1]["shading_error"]
+        log(f"{name}: searching splat count (SplatRenderer): coverage, outline and shading error <= {point_error:.3f}")
         splats, stried, sok = _search(
             "splats", lambda n: geometry.sample_splats(mesh, count=n),
-            lambda s: _render_splats(sr, cam, s).mask(), sil, 200, splat_limit)
+            lambda s: _render_splats(sr, cam, s).mask(), sil, 200, splat_limit,
+            shading=lambda: shade(sr), shading_limit=point_error)
         img_splats = sr.to_numpy()
         ns, np_ = len(splats), len(ppos)
         # same-count comparison: points at the splat count
@@ -280,9 +295,9 @@ def run_compare(out: Path, quick: bool) -> dict:
         result["models"][name] = {
             "area": area, "silhouette_px": int(sil.sum()), "k": int(k),
             "splats": {"count": ns, "holes": stried[-1]["holes"], "iou": stried[-1]["iou"], "hole_free": sok,
-                       "search": stried},
+                       "shading_error": stried[-1]["shading_error"], "search": stried},
             "points": {"count": np_, "holes": ptried[-1]["holes"], "iou": ptried[-1]["iou"], "hole_free": pok,
-                       "search": ptried},
+                       "shading_error": ptried[-1]["shading_error"], "search": ptried},
             "points_at_splat_count": {"count": int(len(q_pos)), "holes": holes_same},
             "sim": sims, "ratios": ratios, "seconds": time.perf_counter() - t0}
         for prim in sims:  # the per-field dicts are big: keep them once per model/primitive
@@ -320,11 +335,13 @@ def compare_markdown(res: dict) -> str:
         row += [f"{r['ms_per_step'][x]:.2f}x" for x in modes] + [f"{r['render_ms']:.2f}x"]
         row += [f"{r['fps'][x]:.2f}x" for x in modes]
         lines.append("| " + " | ".join(row) + " |")
-    lines += ["", "Hole fractions:", "",
-              "| model | splats (count: holes) | points (count: holes) | points at the splat count |", "|---|---|---|---|"]
+    lines += ["", "Hole fractions and shading error (mean absolute 8-bit RGB difference against a trimesh ray cast; "
+              "the splat count must also shade at most as far from it as the points):", "",
+              "| model | splats (count: holes, shading error) | points (count: holes, shading error) | points at the splat count |",
+              "|---|---|---|---|"]
     for name, d in res["models"].items():
-        lines.append(f"| {name} | {d['splats']['count']}: {d['splats']['holes']:.5f} | "
-                     f"{d['points']['count']}: {d['points']['holes']:.5f}"
+        lines.append(f"| {name} | {d['splats']['count']}: {d['splats']['holes']:.5f}, {d['splats'].get('shading_error', float('nan')):.2f} | "
+                     f"{d['points']['count']}: {d['points']['holes']:.5f}, {d['points'].get('shading_error', float('nan')):.2f}"
                      + ("" if d["points"]["hole_free"] else " (limit reached)") + " | "
                      f"{d['points_at_splat_count']['count']}: {d['points_at_splat_count']['holes']:.4f} |")
     lines += ["", "ms/step: median over 5 timed batches after one warm-up (compile) step; one step is one frame "
