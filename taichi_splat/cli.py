@@ -248,7 +248,8 @@ def cmd_view(args):
         return 1
     built = _load(args)
     renderer = SceneRenderer(built)
-    Viewer(built.sim, renderer.splats, built.camera, show_window=True).run(max_frames=args.frames)
+    Viewer(built.sim, renderer.splats, built.camera, show_window=True,
+           draw_tools=renderer.draw_tools).run(max_frames=args.frames)
 
 
 def cmd_simulate(args):

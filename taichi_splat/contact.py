@@ -217,6 +217,7 @@ class Environment:
         self.handle_vel[None] = ti.Vector([0.0, 0.0, 0.0])
         self._handle_target = np.asarray(centre, np.float32)
         self._handle_np = np.asarray(centre, np.float32)  # host copy: no read-back per substep
+        self._grab_radius = float(radius)
         self.grab_count[None] = 0
         self._attach_grab(float(radius), int(obj))
         self._grab_active = True
@@ -226,6 +227,13 @@ class Environment:
         """Where the handle should be; it moves there at the next substep."""
         if self._grab_active:
             self._handle_target = np.asarray(point, np.float32)
+
+    def grab_handle(self):
+        """(position, grab radius) of the grab handle while a grab is active, else None
+        (host values: no read-back; the renderer draws the handle there)."""
+        if not self._grab_active:
+            return None
+        return np.asarray(self._handle_np, np.float64), self._grab_radius
 
     def release_grab(self):
         self.grabbed.fill(0)

@@ -13,9 +13,11 @@ from .sink import Mp4Sink, MultiSink, PngSequenceSink, Progress
 class SceneRenderer:
     """Draws a built scene's current state: splat objects with the splat
     rasteriser, point objects (the baseline) with the point renderer, composited
-    by depth."""
+    by depth; with `draw_tools` (default: the scene's render.draw_tools) the
+    probes, grab handle, blades and obstacles too (render/overlays.py)."""
 
-    def __init__(self, built: BuiltScene, resolution=None, supersample: int | None = None):
+    def __init__(self, built: BuiltScene, resolution=None, supersample: int | None = None,
+                 draw_tools: bool | None = None):
         from .render import PointRenderer, Shading, SplatRenderer
         cfg = built.config
         w, h = resolution or built.resolution
@@ -28,6 +30,8 @@ class SceneRenderer:
                           checker_size=0.25 * size, ground_fade=30.0 * size)
         sim = built.sim
         self.sim, self.camera = sim, built.camera
+        self.draw_tools = bool(cfg["render"]["draw_tools"] if draw_tools is None else draw_tools)
+        self.bounds = built.bounds  # the objects' rest box: where planes are drawn
         ss = supersample or cfg["render"]["supersample"]
         self.splats = SplatRenderer(w, h, sim.num_splats, supersample=ss, shading=shading)
         m = sim.model
@@ -38,8 +42,15 @@ class SceneRenderer:
             self.points = PointRenderer(w, h, len(self.point_ids), point_size=1, shading=shading)
             hide_point_primitives(sim, self.point_ids)
 
+    def tools(self) -> list:
+        """The tool and obstacle primitives of the current frame (none when hidden)."""
+        from .render.overlays import simulation_tools
+        return simulation_tools(self.sim, bounds=self.bounds) if self.draw_tools else []
+
     def render(self) -> np.ndarray:
         fields = self.sim.render_fields()
+        tools = self.tools()
+        self.splats.set_tools(tools)
         self.splats.render(self.camera, *fields)
         image = self.splats.to_numpy()
         if self.points is None:
@@ -48,6 +59,7 @@ class SceneRenderer:
         x = self.sim.state.position.to_numpy()[ids]
         n = self.sim.state.normal.to_numpy()[ids]
         col = self.sim.model.color.to_numpy()[ids]
+        self.points.set_tools(tools)  # both draw them: each image is right where its objects are nearer
         self.points.render(self.camera, x, n, col)
         pimg = self.points.to_numpy()
         nearer = self.points.depth_numpy() < self.splats.depth_numpy()

@@ -130,6 +130,8 @@ RENDER = {
     "output": Key("str", "renders/{name}.mp4", "MP4 path, relative to the working directory"),
     "background": Key("color", (0.92, 0.94, 0.97), "background colour"),
     "checker_floor": Key("bool", True, "draw a checker floor at the ground height"),
+    "draw_tools": Key("bool", True, "draw the probes, grab handles, blades and obstacles (boxes, spheres, "
+                      "planes) in steel grey; false hides them (the objects still feel them)"),
 }
 
 CAMERA = {

@@ -13,6 +13,8 @@ space                  pause / resume
 n or .                 single step (when paused)
 r                      reset the simulation
 f                      toggle fracture
+t                      show / hide the tools and obstacles (probes, grab
+                       handle, blades, boxes, spheres, planes)
 c                      cut with the plane through the camera target whose
                        normal is the camera's right vector
 escape                 close
@@ -36,6 +38,7 @@ import numpy as np
 
 from . import runtime
 from .render import Camera, SplatRenderer
+from .render.overlays import simulation_tools
 
 __all__ = ["SimLike", "Viewer", "ViewerUnavailable", "vulkan_available", "require_vulkan"]
 
@@ -58,6 +61,9 @@ class SimLike(Protocol):
     - ``grab_end()``: release.
     - ``set_fracture(enabled: bool)``.
     - ``cut_plane(point: np.ndarray, normal: np.ndarray)``: cut along the plane.
+
+    Optional: ``env`` (a contact.Environment) and ``time`` (seconds): then its
+    tools and obstacles are drawn too (``render.overlays.simulation_tools``).
     """
 
     num_splats: int
@@ -169,6 +175,7 @@ class Viewer:
         overlay: bool = True,
         fps_limit: int = 60,
         check: bool = True,
+        draw_tools: bool = True,
     ):
         runtime.ensure_init()
         if check:
@@ -183,6 +190,7 @@ class Viewer:
         self.overlay = overlay
         self.paused = False
         self.fracture = bool(fracture)
+        self.draw_tools = bool(draw_tools)
         self.frames = 0
         self.fps = 0.0
         self._step_once = False
@@ -252,6 +260,8 @@ class Viewer:
         elif k == "f":
             self.fracture = not self.fracture
             self.sim.set_fracture(self.fracture)
+        elif k == "t":
+            self.draw_tools = not self.draw_tools
         elif k == "c":
             _, right, _ = self.camera.basis()
             self.sim.cut_plane(np.array(self.camera.target, np.float64), right)
@@ -300,15 +310,17 @@ class Viewer:
         """Render the simulation's splats and put the image on the canvas."""
         out = self.sim.render_fields()
         c, u, v, nr, col, icol, n = out
+        self.renderer.set_tools(simulation_tools(self.sim) if self.draw_tools else [])
         self.renderer.render(self.camera, c, u, v, nr, col, icol, n=int(n))
         self.canvas.set_image(self.renderer.image)
         if self.gui is not None:
-            wf = min(1.0, 250.0 / self.renderer.width)  # about 250 x 66 pixels
+            wf = min(1.0, 300.0 / self.renderer.width)  # about 300 x 66 pixels
             hf = min(1.0, 66.0 / self.renderer.height)
             with self.gui.sub_window("stats", 0.0, 0.0, wf, hf) as g:
                 g.text(f"{self.fps:5.1f} fps   {int(getattr(self.sim, 'num_splats', n))} splats")
                 state = "paused" if self.paused else "running"
-                g.text(f"{state}   fracture {'on' if self.fracture else 'off'}")
+                g.text(f"{state}   fracture {'on' if self.fracture else 'off'}   "
+                       f"tools {'on' if self.draw_tools else 'off'}")
 
     def frame(self) -> None:
         """One iteration: input, simulation step (unless paused), draw, show."""

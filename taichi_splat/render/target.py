@@ -9,13 +9,16 @@ from .. import runtime
 from .camera import Camera, _normalize, _vec3
 from .constants import MAX_LIGHTS, NO_ID, NO_KEY
 from .floor import Floor
+from .overlays import Overlays
 from .shading import DEFAULT_LIGHTS, BlinnPhong, Light, Shading
 
 
 @ti.data_oriented
-class RasterTarget(BlinnPhong, Floor):
+class RasterTarget(BlinnPhong, Overlays, Floor):
     """Image buffers, camera and shading uniforms, ray helpers, the supersample
-    resolve and the outputs (image, ids, depth, picking) shared by both rasterisers."""
+    resolve and the outputs (image, ids, depth, picking) shared by both rasterisers;
+    tools and obstacles (``set_tools``) are composited with the objects and the
+    ground where each pixel's final colour is made (``_composite``)."""
 
     def __init__(self, width: int, height: int, supersample: int = 1, shading: Shading | None = None):
         runtime.ensure_init()
@@ -53,6 +56,7 @@ class RasterTarget(BlinnPhong, Floor):
         self.depth_out = ti.field(ti.f32, shape=(self.width, self.height))
         self.camera: Camera | None = None
         self._uploaded: dict = {}  # uniforms as last sent to the fields
+        self._init_overlays()
 
     # -- uniforms --------------------------------------------------------------
     def _upload_uniforms(self, camera: Camera, lights) -> None:
@@ -94,6 +98,7 @@ class RasterTarget(BlinnPhong, Floor):
         if last.get("n_lights") != len(lights):
             self.n_lights[None] = len(lights)
             last["n_lights"] = len(lights)
+        self._upload_tools(camera)
 
     # -- Taichi helpers -----------------------------------------------------------
     @ti.func
