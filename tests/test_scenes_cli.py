@@ -111,6 +111,8 @@ BAD_SCENES = [
     ("[[objects]]\nmesh = 'missing.obj'\n", "missing.obj: no such mesh file"),
     ("[scene]\nname = 'x'\n", "missing required key 'objects'"),
     ("[render]\nresolution = [10, 10]\n[[objects]]\nshape = 'sphere'\n", "render.resolution"),
+    ("[render]\ndraw_tools = 'yes'\n[[objects]]\nshape = 'sphere'\n",
+     "render.draw_tools = 'yes' is invalid; allowed: true or false"),
     ("this is not toml", "not valid TOML"),
     ("[[objects]]\nshape = 'sphere'\n[[tools.probes]]\nradius = 0.1\nkeyframes = [[1.0, 0, 0, 0], [0.0, 0, 0, 0]]\n",
      "sorted by time"),

@@ -150,6 +150,42 @@ def test_right_drag_orbits_and_keys(viewer):
     assert np.allclose(cut[2], viewer.camera.basis()[1])
 
 
+def test_tools_drawn_and_key_t_toggles(viewer):
+    """A simulation with an environment gets its tools drawn (the viewer shows the
+    renderer's image); `t` hides them; picking ids are the objects' either way."""
+    import types
+
+    from taichi_splat.contact import Sphere
+    _, right, _ = viewer.camera.basis()
+    centre = viewer.camera.target + 1.45 * right  # beside the unit sphere, seen from the current camera
+    sim = viewer.sim
+    sim.env = types.SimpleNamespace(spheres=[Sphere(tuple(centre), 0.3)], boxes=[], planes=[], ground=None,
+                                    probes=[], cuts=[])
+    sim.time = 0.0
+    viewer.paused = True
+    try:
+        assert viewer.draw_tools
+        viewer.frame()
+        shown, ids = viewer.renderer.to_numpy().astype(int), viewer.renderer.ids_numpy()
+        snap = viewer.snapshot().astype(int)
+        viewer.handle_key("t")
+        assert not viewer.draw_tools
+        viewer.frame()
+        hidden = viewer.renderer.to_numpy().astype(int)
+        changed = np.abs(shown - hidden).sum(-1) > 0
+        assert changed.sum() > 300  # the obstacle sphere
+        assert np.array_equal(ids, viewer.renderer.ids_numpy())
+        rows, cols = np.nonzero(changed)
+        below = rows > 70  # below the stats overlay
+        assert below.sum() > 50
+        assert np.abs(snap[rows[below], cols[below]] - shown[rows[below], cols[below]]).max() <= 3
+        viewer.handle_key("t")
+        assert viewer.draw_tools
+    finally:
+        del sim.env, sim.time
+        viewer.paused = False
+
+
 class _FakeEvent:
     def __init__(self, key):
         self.key = key
