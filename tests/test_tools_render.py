@@ -1,7 +1,6 @@
 """Tools and obstacles drawn in the frame (render/overlays.py): where the analytic
 primitive projects, depth-tested against the objects and the ground, colour only
 (ids, mask and depth stay the objects'), and hidden by the switch."""
-import types
 
 import numpy as np
 import pytest
@@ -72,7 +71,7 @@ def ray_box_depth(centre, half):
 
 def steel(img):
     """Greyish, blue above red: the tools' colours, not the (warm) object's or the white background."""
-    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    r, b = img[..., 0], img[..., 2]
     return (b > r) & (img.max(-1) - img.min(-1) < 70) & (img.max(-1) < 235)
 
 

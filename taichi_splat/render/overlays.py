@@ -3,31 +3,33 @@ static spheres, boxes and planes (issue #12: objects should not dent for no
 visible reason).
 
 Each is a small analytic primitive (sphere, oriented box, parallelogram quad,
-capsule) ray cast per high-resolution pixel where the final colour is
-composited (``_composite``, called in place of ``_ground_or_background``):
+capsule), ray cast per high-resolution pixel by one pass (``_tools_pass``)
+that runs after the rasteriser has drawn the objects, the ground and the
+background and before the supersample resolve, over the screen rectangle
+the primitives cover:
 
 1. opaque primitives: the nearest hit in front of the object's depth (so a
-   probe pressing into an object is partly hidden by it) is shaded with the
-   same Blinn-Phong as the objects and then competes with the ground exactly
-   as an object does (the floor is drawn only where it is nearer);
-2. translucent primitives (a blade's swept area, planes): blended over the
-   result where they are nearer than the object, the opaque tools and the
+   probe pressing into an object is partly hidden by it) and of the ground
+   plane replaces the pixel's colour, shaded with the same Blinn-Phong as the
+   objects;
+2. translucent primitives (a blade's swept area, planes): blended over that
+   colour where they are nearer than the object, the opaque tools and the
    ground, in list order.
 
 Tool pixels are colour only: ``ids`` stays -1 there and ``depth_out`` the
 object's depth (or far), so ``mask()``, ``pick()`` and coverage measurements
-see the objects alone. With no primitive set the per-pixel cost is one load of
-a count and the image is bit-identical to a frame drawn without this module.
+see the objects alone. With no primitive on screen the pass is not launched,
+so a frame without tools costs exactly what it did before and is
+bit-identical.
 
 The primitives' parameters are packed on the host into one float array and
 uploaded only when they (or the camera, which decides each primitive's
 screen rectangle) change, as the other uniforms are.
 
 ``simulation_tools(sim)`` builds the list from a Simulation's Environment at
-its current time (see its docstring for what is drawn and how)."""
+its current time (see ``environment_tools`` for what is drawn and how)."""
 
 import dataclasses
-import math
 
 import numpy as np
 import taichi as ti
@@ -59,6 +61,8 @@ PLANE_EXTENT = 1.5  # half size of a drawn plane, in bounding radii of the objec
 
 KINDS = {"sphere": 0, "box": 1, "quad": 2, "capsule": 3}
 # packed row: kind, alpha, colour (3), screen rect x0 x1 y0 y1 (4), p (3), a (3), b (3), c (3), d (3), radius
+# (sphere: p, radius; box: p, a = half extents, b c d = axes; quad: p, a b = dual vectors of its edges,
+# c = e1 x e2; capsule: p, a = q - p, radius)
 ROW = 26
 _K, _ALPHA, _COL, _RECT, _P, _A, _B, _C, _D, _R = 0, 1, 2, 5, 9, 12, 15, 18, 21, 24
 BIG = 3.0e38
@@ -125,7 +129,6 @@ class ToolPrimitive:
             axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
             row[_A:_A + 3] = half
             row[_B:_B + 3], row[_C:_C + 3], row[_D:_D + 3] = axes
-            row[_R] = float(np.linalg.norm(half))
         elif self.kind == "quad":
             e1, e2 = np.asarray(self.e1, np.float64), np.asarray(self.e2, np.float64)
             aa, bb, ab = e1 @ e1, e2 @ e2, e1 @ e2
@@ -136,51 +139,61 @@ class ToolPrimitive:
             row[_A:_A + 3] = (bb * e1 - ab * e2) / det
             row[_B:_B + 3] = (aa * e2 - ab * e1) / det
             row[_C:_C + 3] = np.cross(e1, e2)
-            row[_D:_D + 3] = p + 0.5 * (e1 + e2)  # centre, for the screen rect
-            row[_R] = 0.5 * max(np.linalg.norm(e1 + e2), np.linalg.norm(e1 - e2))
         else:  # capsule
             q = np.asarray(self.q, np.float64)
             if not self.radius > 0:
                 return None
             row[_A:_A + 3] = q - p
-            row[_D:_D + 3] = 0.5 * (p + q)
-            row[_R + 0] = self.radius
+            row[_R] = self.radius
         return row
 
+    def balls(self) -> np.ndarray:
+        """(8, 4) spheres (centre, radius) whose union's convex hull holds the
+        primitive: its screen rectangle is that of their projections."""
+        p = np.asarray(self.p, np.float64)
+        if self.kind == "sphere":
+            pts, r = p[None], self.radius
+        elif self.kind == "capsule":
+            pts, r = np.stack([p, np.asarray(self.q, np.float64)]), self.radius
+        elif self.kind == "box":
+            axes = np.eye(3) if self.axes is None else np.asarray(self.axes, np.float64).reshape(3, 3)
+            axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+            signs = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], np.float64)
+            pts, r = p + (signs * np.asarray(self.half, np.float64)) @ axes, 0.0
+        else:  # quad
+            e1, e2 = np.asarray(self.e1, np.float64), np.asarray(self.e2, np.float64)
+            pts, r = np.stack([p, p + e1, p + e2, p + e1 + e2]), 0.0
+        out = np.empty((8, 4))
+        out[:, :3] = pts[np.arange(8) % len(pts)]
+        out[:, 3] = r
+        return out
 
-def _bounding_sphere(rows: np.ndarray):
-    """Centres and radii of the packed primitives' bounding spheres."""
-    kind = rows[:, _K].astype(int)
-    centre = rows[:, _P:_P + 3].copy()
-    radius = rows[:, _R].copy()
-    quad, cap = kind == KINDS["quad"], kind == KINDS["capsule"]
-    centre[quad] = rows[quad, _D:_D + 3]
-    centre[cap] = rows[cap, _D:_D + 3]
-    radius[cap] = rows[cap, _R] + 0.5 * np.linalg.norm(rows[cap, _A:_A + 3], axis=1)
-    return centre, radius
+
 
 
 @ti.data_oriented
 class Overlays:
-    """Mixin of a raster target: the tool and obstacle primitives and their
-    compositing (``_composite``) with the objects and the ground."""
+    """Mixin of a raster target: the tool and obstacle primitives (``set_tools``)
+    and the pass that draws them (``_draw_tools``)."""
 
     def _init_overlays(self):
         self.tool_par = ti.field(ti.f32, shape=(MAX_TOOLS, ROW))
         self.tool_n = ti.field(ti.i32, shape=2)  # opaque ones, all (the opaque come first)
         self._tools = np.zeros((0, ROW), np.float64)
+        self._tool_balls = np.zeros((0, 8, 4), np.float64)
         self._tools_sent = None  # (rows with rects, counts) as last uploaded
 
     # -- host ------------------------------------------------------------------
     def set_tools(self, primitives) -> None:
         """The primitives drawn from the next frame on (a list of
         ToolPrimitive; empty: none). Kept until set again."""
-        rows = [r for r in (p.packed() for p in primitives) if r is not None]
-        if len(rows) > MAX_TOOLS:
-            raise ValueError(f"at most {MAX_TOOLS} tool primitives are drawn, got {len(rows)}")
-        rows = np.array(rows, np.float64).reshape(-1, ROW)
+        kept = [(r, p) for r, p in ((p.packed(), p) for p in primitives) if r is not None]
+        if len(kept) > MAX_TOOLS:
+            raise ValueError(f"at most {MAX_TOOLS} tool primitives are drawn, got {len(kept)}")
+        rows = np.array([r for r, _ in kept], np.float64).reshape(-1, ROW)
+        balls = np.array([p.balls() for _, p in kept], np.float64).reshape(-1, 8, 4)
         order = np.argsort(rows[:, _ALPHA] < 1.0, kind="stable")  # opaque first
-        self._tools = rows[order]
+        self._tools, self._tool_balls = rows[order], balls[order]
 
     def clear_tools(self) -> None:
         self.set_tools([])
@@ -196,7 +209,7 @@ class Overlays:
         n_op = int(np.count_nonzero(rows[:, _ALPHA] >= 1.0))
         if n_all:
             rows = rows.copy()
-            rows[:, _RECT:_RECT + 4] = self._tool_rects(camera, rows)
+            rows[:, _RECT:_RECT + 4] = self._tool_rects(camera)
             rows = rows[rows[:, _RECT] < rows[:, _RECT + 1]]  # off screen: not drawn
             rows = rows[rows[:, _RECT + 2] < rows[:, _RECT + 3]]
             n_all = len(rows)
@@ -213,28 +226,30 @@ class Overlays:
             self.tool_n.from_numpy(np.array(counts, np.int32))
         self._tools_sent = (rows, counts)
 
-    def _tool_rects(self, camera, rows) -> np.ndarray:
+    def _tool_rects(self, camera) -> np.ndarray:
         """Half-open high-res pixel rectangles holding each primitive's projection
-        (from its bounding sphere; the whole screen when it reaches the near plane)."""
+        (that of its balls' bounding cubes; the whole screen when one reaches the
+        near plane)."""
         f, r, u = camera.basis()
         tx, ty = camera.tan_half_fov(self.width / self.height)
-        centre, radius = _bounding_sphere(rows)
-        d = centre - camera.position
+        balls = self._tool_balls
+        d = balls[..., :3] - camera.position
+        radius = balls[..., 3]
         cx, cy, cz = d @ r, d @ u, d @ f
-        out = np.zeros((len(rows), 4))
-        full = cz - radius <= camera.near * 1.01
+        z0, z1 = cz - radius, cz + radius
+        full = (z0 <= camera.near * 1.01).any(axis=1)
+        z0 = np.maximum(z0, camera.near)
+        out = np.zeros((len(balls), 4))
+        for k, (c, tan, size) in enumerate(((cx, tx, self.wi), (cy, ty, self.hi))):
+            lo_c, hi_c = c - radius, c + radius
+            # x / z over a ball's bounding cube (z > 0) is extreme at its corners
+            lo = np.minimum(lo_c / z0, lo_c / z1).min(axis=1)
+            hi = np.maximum(hi_c / z0, hi_c / z1).max(axis=1)
+            lo_px = (lo / tan + 1.0) * 0.5 * size - 0.5
+            hi_px = (hi / tan + 1.0) * 0.5 * size - 0.5
+            out[:, 2 * k] = np.clip(np.floor(lo_px) - 1, 0, size)
+            out[:, 2 * k + 1] = np.clip(np.ceil(hi_px) + 2, 0, size)
         out[full] = (0, self.wi, 0, self.hi)
-        ok = ~full
-        if ok.any():
-            z0, z1 = (cz - radius)[ok], (cz + radius)[ok]
-            for k, (c, tan, size) in enumerate(((cx, tx, self.wi), (cy, ty, self.hi))):
-                lo_c, hi_c = (c - radius)[ok], (c + radius)[ok]
-                lo = np.minimum(lo_c / z0, lo_c / z1)
-                hi = np.maximum(hi_c / z0, hi_c / z1)
-                lo_px = (lo / tan + 1.0) * 0.5 * size - 0.5
-                hi_px = (hi / tan + 1.0) * 0.5 * size - 0.5
-                out[ok, 2 * k] = np.clip(np.floor(lo_px) - 1, 0, size)
-                out[ok, 2 * k + 1] = np.clip(np.ceil(hi_px) + 2, 0, size)
         return out
 
     # -- Taichi ----------------------------------------------------------------
@@ -356,22 +371,36 @@ class Overlays:
             nn = -nn
         return self._blinn_phong(nn, self._tool_vec(k, _COL), view)
 
-    @ti.func
-    def _composite(self, px: ti.i32, py: ti.i32, has_obj: ti.i32, zfront: ti.f32, obj: ti.math.vec3) -> ti.math.vec3:
-        """The pixel's final colour: object, tools and obstacles, ground and
-        background (each depth-tested against the others)."""
-        n_all = self.tool_n[1]
-        has = has_obj
-        zf = zfront
-        front = obj
-        if n_all > 0:
-            n_op = self.tool_n[0]
+    def _draw_tools(self) -> None:
+        """The tools pass, after the objects, ground and background are drawn and
+        before the supersample resolve: nothing at all when no primitive is on screen."""
+        rows, (n_op, n_all) = self._tools_sent if self._tools_sent is not None else (None, (0, 0))
+        if n_all:
+            rect = rows[:, _RECT:_RECT + 4]
+            self._tools_pass(int(rect[:, 0].min()), int(rect[:, 1].max()), int(rect[:, 2].min()),
+                             int(rect[:, 3].max()))
+
+    @ti.kernel
+    def _tools_pass(self, x0: ti.i32, x1: ti.i32, y0: ti.i32, y1: ti.i32):
+        """Per high-res pixel of the tools' screen rectangle: the nearest opaque tool
+        in front of the object and the ground replaces the colour; translucent ones
+        in front of all three are blended over it."""
+        for px, py in ti.ndrange((x0, x1), (y0, y1)):
             o = self.cam_vec[0]
             near = self.cam_par[2]
             dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
             zlim = BIG
-            if has_obj:
-                zlim = zfront
+            if ti.static(self.ss == 1):
+                zlim = ti.min(self.depth_out[px, py], BIG)
+            else:
+                zlim = ti.min(ti.bit_cast(self.depth[px, py], ti.f32), BIG)
+            if self.shade_par[3] > 0.5:  # the ground hides what is behind it
+                gy = self.shade_par[4]
+                if dw[1] * (gy - o[1]) > 0.0:
+                    tg = (gy - o[1]) / dw[1]
+                    if tg > near:
+                        zlim = ti.min(zlim, tg)
+            n_op, n_all = self.tool_n[0], self.tool_n[1]
             best = -1
             bn = ti.math.vec3(0.0, 1.0, 0.0)
             for k in range(n_op):
@@ -379,31 +408,27 @@ class Overlays:
                     hit, t, nrm = self._tool_hit(k, o, dw, near)
                     if hit and t < zlim:
                         zlim, best, bn = t, k, nrm
+            col = ti.math.vec3(0.0)
+            if ti.static(self.ss == 1):
+                col = self.image[px, py]
+            else:
+                col = self.color_hi[px, py]
+            changed = False
             if best >= 0:
-                has = True
-                zf = zlim
-                front = self._tool_shade(best, bn, dw)
-        col = self._ground_or_background(px, py, has, zf, front)
-        if n_all > self.tool_n[0]:
-            o = self.cam_vec[0]
-            near = self.cam_par[2]
-            dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
-            zlim = BIG
-            if has:
-                zlim = zf
-            if self.shade_par[3] > 0.5:  # the ground hides what is behind it too
-                gy = self.shade_par[4]
-                if dw[1] * (gy - o[1]) > 0.0:
-                    tg = (gy - o[1]) / dw[1]
-                    if tg > near:
-                        zlim = ti.min(zlim, tg)
-            for k in range(self.tool_n[0], n_all):
+                col = self._tool_shade(best, bn, dw)
+                changed = True
+            for k in range(n_op, n_all):
                 if self._tool_in_rect(k, px, py):
                     hit, t, nrm = self._tool_hit(k, o, dw, near)
                     if hit and t < zlim:
                         a = self.tool_par[k, _ALPHA]
                         col = (1.0 - a) * col + a * self._tool_shade(k, nrm, dw)
-        return col
+                        changed = True
+            if changed:
+                if ti.static(self.ss == 1):  # the output pixel itself (no resolve pass)
+                    self.image[px, py] = ti.math.clamp(col, 0.0, 1.0)
+                else:
+                    self.color_hi[px, py] = col
 
 
 # --------------------------------------------------------------------------- from a simulation

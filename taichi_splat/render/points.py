@@ -67,6 +67,7 @@ class PointRenderer(RasterTarget):
         if n > 0:
             self._points_depth(fields[0], n)
         self._points_resolve(*fields)
+        self._draw_tools()
         return self
 
     def render_like_splats(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None):
@@ -115,6 +116,6 @@ class PointRenderer(RasterTarget):
                         albedo = icol[i]
                 obj = self._blinn_phong(nn, albedo, view)
             # points render at ss = 1: the output pixel itself, no downsample pass
-            self.image[px, py] = ti.math.clamp(self._composite(px, py, has_obj, zf, obj), 0.0, 1.0)
+            self.image[px, py] = ti.math.clamp(self._ground_or_background(px, py, has_obj, zf, obj), 0.0, 1.0)
             self.ids[px, py] = -1 if i == NO_ID else i
             self.depth_out[px, py] = zf

@@ -166,6 +166,7 @@ class SplatRenderer(RasterTarget):
         if total > 0:
             self._fill(lst, n)
         self._tiles(lst)
+        self._draw_tools()  # tools and obstacles (overlays.py): no launch when there are none
         if self.ss > 1:
             self._downsample()
         return self
@@ -347,7 +348,7 @@ class SplatRenderer(RasterTarget):
                 empty = self.tile_cnt[t] == 0
             if empty:  # no splat touches this tile: ground or background only
                 for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
-                    colr = self._composite(px, py, False, 0.0, ti.math.vec3(0.0))
+                    colr = self._ground_or_background(px, py, False, 0.0, ti.math.vec3(0.0))
                     self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
                     self.ids[px, py] = -1
                     self.depth_out[px, py] = ti.bit_cast(DEPTH_FAR_BITS, ti.f32)
@@ -423,7 +424,7 @@ class SplatRenderer(RasterTarget):
                         if nsum.norm_sqr() > 0.0:
                             nn = nsum.normalized()
                         obj = self._blinn_phong(nn, albedo, view)
-                    colr = self._composite(px, py, has_obj, zf, obj)
+                    colr = self._ground_or_background(px, py, has_obj, zf, obj)
                     if ti.static(self.ss == 1):  # the output pixel itself: no downsample pass
                         self.image[px, py] = ti.math.clamp(colr, 0.0, 1.0)
                         idv = self.id_hi[px, py]

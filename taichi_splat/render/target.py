@@ -17,8 +17,8 @@ from .shading import DEFAULT_LIGHTS, BlinnPhong, Light, Shading
 class RasterTarget(BlinnPhong, Overlays, Floor):
     """Image buffers, camera and shading uniforms, ray helpers, the supersample
     resolve and the outputs (image, ids, depth, picking) shared by both rasterisers;
-    tools and obstacles (``set_tools``) are composited with the objects and the
-    ground where each pixel's final colour is made (``_composite``)."""
+    tools and obstacles (``set_tools``) are drawn over the finished colour by a
+    depth-tested pass (overlays.py) before the resolve."""
 
     def __init__(self, width: int, height: int, supersample: int = 1, shading: Shading | None = None):
         runtime.ensure_init()
