@@ -167,8 +167,8 @@ def presets_markdown(rows) -> str:
 def picture_strip(path, source: str = "liver", count: int = 8000, resolution=(320, 240)) -> Path:
     """A picture strip of one object with the default material: dropped from 0.3
     above the ground (at rest in the air, at impact, 1.4 s later), then pressed 0.1
-    deep at its centre by a probe of radius 0.12 (not drawn; 1.9-2.2 s), and 1 s
-    after the probe has lifted."""
+    deep at its centre by a probe of radius 0.12 (hidden, so that the dent shows;
+    1.9-2.2 s), and 1 s after the probe has lifted."""
     import imageio.v3 as iio
 
     from .. import scene
@@ -180,7 +180,7 @@ def picture_strip(path, source: str = "liver", count: int = 8000, resolution=(32
         config = scene.parse_scene({"render": {"resolution": list(resolution)}, "objects": [obj], "tools": tools},
                                    f"<strip {source}>")
         built = scene.build(config)
-        renderer, done, out = SceneRenderer(built), 0, []
+        renderer, done, out = SceneRenderer(built, draw_tools=False), 0, []  # the probe would hide the dent
         for t in times:
             target = int(round(t * built.fps))
             built.sim.step(target - done)

@@ -177,11 +177,14 @@ class Overlays:
     and the pass that draws them (``_draw_tools``)."""
 
     def _init_overlays(self):
-        self.tool_par = ti.field(ti.f32, shape=(MAX_TOOLS, ROW))
-        self.tool_n = ti.field(ti.i32, shape=2)  # opaque ones, all (the opaque come first)
+        # the primitives' fields are made when the first one is drawn: a renderer
+        # that never draws a tool has exactly the buffers (and memory layout) it had
+        self.tool_par = None  # (MAX_TOOLS, ROW) f32: the packed rows
+        self.tool_n = None  # opaque ones, all (the opaque come first)
         self._tools = np.zeros((0, ROW), np.float64)
         self._tool_balls = np.zeros((0, 8, 4), np.float64)
         self._tools_sent = None  # (rows with rects, counts) as last uploaded
+        self._counts_sent = None
 
     # -- host ------------------------------------------------------------------
     def set_tools(self, primitives) -> None:
@@ -218,12 +221,17 @@ class Overlays:
         counts = (n_op, n_all)
         if sent is not None and sent[1] == counts and np.array_equal(sent[0], rows):
             return
-        if n_all and (sent is None or not np.array_equal(sent[0], rows)):
+        if n_all:  # (none: the pass is not launched, nothing to send)
+            fresh = self.tool_par is None
+            if fresh:
+                self.tool_par = ti.field(ti.f32, shape=(MAX_TOOLS, ROW))
+                self.tool_n = ti.field(ti.i32, shape=2)
             buf = np.zeros((MAX_TOOLS, ROW), np.float32)
             buf[:n_all] = rows
             self.tool_par.from_numpy(buf)
-        if sent is None or sent[1] != counts:
-            self.tool_n.from_numpy(np.array(counts, np.int32))
+            if fresh or self._counts_sent != counts:
+                self.tool_n.from_numpy(np.array(counts, np.int32))
+                self._counts_sent = counts
         self._tools_sent = (rows, counts)
 
     def _tool_rects(self, camera) -> np.ndarray:
