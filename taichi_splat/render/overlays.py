@@ -394,6 +394,13 @@ class Overlays:
         in front of the object and the ground replaces the colour; translucent ones
         in front of all three are blended over it."""
         for px, py in ti.ndrange((x0, x1), (y0, y1)):
+            n_op, n_all = self.tool_n[0], self.tool_n[1]
+            inside = False
+            for k in range(n_all):
+                if self._tool_in_rect(k, px, py):
+                    inside = True
+            if not inside:  # between the primitives' rectangles
+                continue
             o = self.cam_vec[0]
             near = self.cam_par[2]
             dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
@@ -408,7 +415,6 @@ class Overlays:
                     tg = (gy - o[1]) / dw[1]
                     if tg > near:
                         zlim = ti.min(zlim, tg)
-            n_op, n_all = self.tool_n[0], self.tool_n[1]
             best = -1
             bn = ti.math.vec3(0.0, 1.0, 0.0)
             for k in range(n_op):
