@@ -597,8 +597,10 @@ class Solver:
                         if dx.norm_sqr() <= FRAME_REACH2 * dX.norm_sqr() and rest2 > 0.0:
                             s, t = dx.dot(da), dx.dot(db)
                             grow2 = ti.max(grow2, (s * s + t * t) / rest2)
-        # a little beyond (power 0.6, not 0.5): the gaps open between three splats, past the midpoints
-        return ti.pow(ti.min(grow2, FRAME_REACH2), 0.6)
+        # The midpoints only bound the gaps, which open between three splats: once
+        # the neighbourhood deforms, a margin of up to 8 % (none at rest, or rigid).
+        grow2 = ti.min(grow2, FRAME_REACH2)
+        return ti.sqrt(grow2) * (1.0 + 0.08 * ti.tanh(20.0 * (grow2 - 1.0)))
 
     @ti.func
     def update_splat_frame(self, i, f):

@@ -67,6 +67,7 @@ class PointRenderer(RasterTarget):
         if n > 0:
             self._points_depth(fields[0], n)
         self._points_resolve(*fields)
+        self._draw_tools()
         return self
 
     def render_like_splats(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None):

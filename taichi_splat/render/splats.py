@@ -238,6 +238,7 @@ class SplatRenderer(RasterTarget):
         if total > 0:
             self._fill(lst, n)
         self._tiles(lst)
+        self._draw_tools()  # tools and obstacles (overlays.py): no launch when there are none
         if self.ss > 1:
             self._downsample()
         return self
