@@ -531,7 +531,8 @@ class Solver:
         and the deformed surface stays covered. Exact under rigid motion (the
         prediction is then exact and the correction zero)."""
         for i in range(self.model.n):
-            if self.model.radius[i] > 0.0 and self.state.splat_piece[i] >= 0:
+            if (self.model.radius[i] > 0.0 and self.state.splat_piece[i] >= 0
+                    and not self.model.obj_points[self.model.object_id[i]]):  # points have no frame
                 self.follow_surface_frame(i)
 
     @ti.func

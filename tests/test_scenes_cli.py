@@ -156,3 +156,21 @@ def test_view_without_display_suggests_render():
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     res = run_cli("view", "elastic_drop", env=env, timeout=120)
     assert res.returncode == 1 and "taichi-splat render" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_point_primitives_stay_points_while_simulated():
+    """The point objects of points_vs_splats keep zero splat axes (the point
+    renderer draws them) however the drawn frames are formed."""
+    from taichi_splat import pipeline, scene
+
+    built = scene.build(scene.load_scene_dict(scene.find_scene("points_vs_splats")), resolution=(64, 48), frames=3)
+    renderer = pipeline.SceneRenderer(built, resolution=(64, 48))
+    ids = renderer.point_ids
+    assert len(ids) > 0
+    built.sim.step(3)
+    renderer.render()
+    axes = built.sim.state.axis_u.to_numpy()[ids]
+    assert np.abs(axes).max() == 0.0
+    # ...and the splat rasteriser draws none of them
+    drawn = renderer.splats.ids_numpy()
+    assert not np.isin(drawn[drawn >= 0], ids).any()
