@@ -606,7 +606,8 @@ def _have_meshes() -> bool:
     return all((SHARED_MESHES / f).exists() for f in MESHES.values())
 
 
-def run(width: int = 320, height: int = 240, quick: bool = False, out=sys.stdout, images: Path | None = None) -> dict:
+def run(width: int = 320, height: int = 240, quick: bool = False, out=sys.stdout, images: Path | None = None,
+        figure: Path | None = None) -> dict:
     """Measure everything and print the table; returns the figures as a dict."""
     import taichi as ti
 
@@ -736,6 +737,9 @@ def run(width: int = 320, height: int = 240, quick: bool = False, out=sys.stdout
     if images is not None:
         _save_images(images, saved)
         log(f"wrote images to {images}")
+    if figure is not None:
+        _save_figure(figure, saved)
+        log(f"wrote {figure}")
     return res
 
 
@@ -752,6 +756,25 @@ def _save_images(folder: Path, saved) -> None:
         iio.imwrite(folder / f"{name}.png", out)
 
 
+FIGURE = ("sphere_bench_fibonacci_500", "sphere_bench_fibonacci_2000", "iou_liver", "iou_bunny")
+
+
+def _save_figure(path: Path, saved) -> None:
+    """The README figure: renderer | ray-cast reference, one row each for the
+    sphere at 500 and 2000 splats and the shared meshes at 8000."""
+    import imageio.v3 as iio
+
+    pairs = {name: (img, ref) for name, img, ref in saved if ref is not None}
+    rows = [np.concatenate([pairs[k][0], np.full((pairs[k][0].shape[0], 4, 3), 255, np.uint8), pairs[k][1]], axis=1)
+            for k in FIGURE if k in pairs]
+    gap = np.full((4, rows[0].shape[1], 3), 255, np.uint8)
+    image = np.concatenate([x for r in rows for x in (r, gap)][:-1], axis=0)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.stem + ".partial.png")
+    iio.imwrite(tmp, image)
+    tmp.replace(path)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.fidelity", description=__doc__.splitlines()[0])
     ap.add_argument("--width", type=int, default=320)
@@ -760,11 +783,14 @@ def main(argv=None) -> int:
                     "in (b) and (d), the first 30 scene frames, every 3rd")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
     ap.add_argument("--images", default=None, help="folder for PNGs (renderer | reference side by side)")
+    ap.add_argument("--figure", default=None, help="PNG of the README figure (sphere at 500 and 2000 splats, the shared "
+                    "meshes at 8000: renderer | reference)")
     a = ap.parse_args(argv)
     w, h = (a.width, a.height)
     if a.quick and (w, h) == (320, 240):
         w, h = 160, 120
-    res = run(w, h, quick=a.quick, images=Path(a.images) if a.images else None)
+    res = run(w, h, quick=a.quick, images=Path(a.images) if a.images else None,
+              figure=Path(a.figure) if a.figure else None)
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1, default=float))
     return 0
