@@ -26,6 +26,12 @@ mat9 = ti.types.matrix(9, 9, ti.f32)
 
 MODES = {"rigid": 0, "linear": 1, "quadratic": 2}
 PRIMITIVES = {"splats": 0, "points": 1}
+# How the disk second moments enter a cluster's A_pq (Material.moments; METHOD.md section 4):
+# "cluster": R_c M_c, the cluster's rotation times its rest moment sum (the default);
+# "splat": the sum of every splat's rest moment turned by the splat's own frame, sum w_i R_i J_i^0
+# (the variant before the cluster-rotated moments; each splat's rotation is then updated every
+# substep); "off": none. True and False mean "cluster" and "off".
+MOMENTS = {"cluster": 1, "splat": 2, "off": 0}
 
 
 # The substep at which `alpha` is the fraction of the way to the goal per substep
@@ -52,7 +58,7 @@ class Material:
     creep: float = 5.0              # c_creep, 1/s
     max_plastic: float = 0.6        # c_max
     fracture: float = 0.0           # eps_frac; 0 disables fracture
-    moments: bool = True            # disk second moments in A_pq / A_qq (splats only)
+    moments: bool | str = "cluster"  # disk second moments in A_pq / A_qq (splats only): cluster | splat | off (MOMENTS)
     thickness: float = 0.0          # shell thickness for the moment; 0 means the splat spacing
     centred_quadratic: bool = True  # centre the quadratic terms (conserves momentum)
     volume_preserve: bool = True    # divide A by cbrt(det A)
@@ -62,6 +68,9 @@ class Material:
     def validate(self, where: str = "material") -> None:
         if self.mode not in MODES:
             raise InputError(f"{where}.mode: unknown mode {self.mode!r}; allowed: {', '.join(MODES)}")
+        if not isinstance(self.moments, bool) and not (isinstance(self.moments, str) and self.moments in MOMENTS):
+            raise InputError(f"{where}.moments: {self.moments!r} is invalid; allowed: {', '.join(MOMENTS)}, "
+                             "true (= cluster), false (= off)")
         if self.solid is not None and not (isinstance(self.solid, (int, float)) and not isinstance(self.solid, bool)
                                            and 0.0 <= self.solid <= 1.0):
             raise InputError(f"{where}.solid: {self.solid!r} is out of range; allowed: [0, 1]")
@@ -112,6 +121,12 @@ class Material:
         if half_angle >= math.pi / 6.0:
             return 1.0
         return min(1.0, 4.0 * math.sin(half_angle) ** 2)
+
+    def moments_mode(self) -> str:
+        """How the disk moments enter A_pq: "cluster", "splat" or "off" (True/False: cluster/off)."""
+        if isinstance(self.moments, bool):
+            return "cluster" if self.moments else "off"
+        return self.moments
 
     def solid_share(self) -> float:
         """Share of the whole-piece goal; by default all of it in rigid mode (a rigid body)."""
@@ -311,7 +326,9 @@ class Model:
         parts = np.concatenate([np.zeros(len(b.splats), np.int64) if b.splats.components is None
                                 else b.splats.components.astype(np.int64) for b in bodies])
         self.host_shading_neighbours = shading_neighbours(self.host_rest_position, self.host_object.astype(np.int64) * (1 << 32) + parts)
-        moments_on = np.array([b.material.moments and b.primitive == "splats" for b in bodies])[self.host_object]
+        self.object_moments = [MOMENTS[b.material.moments_mode()] if b.primitive == "splats" else 0 for b in bodies]
+        self.splat_moments = any(m == MOMENTS["splat"] for m in self.object_moments)  # a splat frame every substep
+        moments_on = np.array([m > 0 for m in self.object_moments], bool)[self.host_object]
         self.host_moment_used = self.host_moment * moments_on[:, None, None]
         # Initial memberships, sorted by cluster (global splat and cluster indices).
         mem_splat, mem_cluster = [], []
@@ -326,7 +343,7 @@ class Model:
 
         obj = self.host_cluster_object
         mats = [b.material for b in bodies]
-        self.cluster_moments_on = np.array([mats[o].moments and bodies[o].primitive == "splats" for o in obj])
+        self.cluster_moments_on = np.array([self.object_moments[o] > 0 for o in obj], bool)
         self.cluster_centred = np.array([mats[o].centred_quadratic for o in obj])
 
         # Per-splat rest data.
@@ -354,7 +371,7 @@ class Model:
         self.obj_creep = ti.field(ti.f32, no)
         self.obj_max_plastic = ti.field(ti.f32, no)
         self.obj_fracture = ti.field(ti.f32, no)
-        self.obj_moments = ti.field(ti.i32, no)
+        self.obj_moments = ti.field(ti.i32, no)      # MOMENTS: 0 off, 1 cluster (R_c M_c), 2 splat (sum R_i J_i)
         self.obj_volume = ti.field(ti.i32, no)
         self.obj_friction = ti.field(ti.f32, no)
         self.obj_restitution = ti.field(ti.f32, no)
@@ -388,7 +405,7 @@ class Model:
         mats = [b.material for b in self.bodies]
         ints = [[MODES[m.mode] for m in mats], [PRIMITIVES[b.primitive] for b in self.bodies],
                 [int(m.plastic and m.mode != "rigid") for m in mats],
-                [int(m.moments and b.primitive == "splats") for m, b in zip(mats, self.bodies)],
+                self.object_moments,
                 [int(m.volume_preserve) for m in mats]]
         floats = [[m.alpha for m in mats], [m.beta for m in mats], [m.damping for m in mats], [m.yield_ for m in mats],
                   [m.creep for m in mats], [m.max_plastic for m in mats], [m.fracture for m in mats],

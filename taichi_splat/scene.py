@@ -21,7 +21,7 @@ PACKAGE_SCENES = Path(__file__).resolve().parent / "scenes"  # (the top-level sc
 # --------------------------------------------------------------------------- schema
 @dataclasses.dataclass(frozen=True)
 class Key:
-    kind: str                 # float, int, bool, str, vec3, size2, color, keyframes, table, tables, indices
+    kind: str                 # float, int, bool, str, str/bool (a choice or true/false), vec3, size2, color, keyframes, table, tables, indices
     default: object = None
     help: str = ""
     lo: float | None = None
@@ -52,7 +52,10 @@ def _material_schema() -> dict:
         "creep": ("float", "c_creep, 1/s", dict(lo=0.0, hi=1e6)),
         "max_plastic": ("float", "c_max", dict(lo=0.0, hi=1e3)),
         "fracture": ("float", "eps_frac; 0 disables fracture", dict(lo=0.0, hi=1e6)),
-        "moments": ("bool", "disk second moments in A_pq/A_qq (splats)", {}),
+        "moments": ("str/bool", "disk second moments in A_pq/A_qq (splats): cluster = R_c M_c (cluster rotation "
+                    "times its rest moment sum), splat = each splat's moment turned by its own frame (the older "
+                    "variant, a rotation per splat per substep), off; true = cluster, false = off",
+                    dict(choices=("cluster", "splat", "off"))),
         "thickness": ("float", "shell thickness for the moments; 0 = splat spacing", dict(lo=0.0, hi=1e6)),
         "centred_quadratic": ("bool", "centre the quadratic terms (conserves momentum)", {}),
         "volume_preserve": ("bool", "divide A by cbrt(det A)", {}),
@@ -211,6 +214,12 @@ def _check_value(key: Key, value, where: str, src: str):
             bad("a string")
         if key.choices and value not in key.choices:
             bad(", ".join(key.choices))
+        return value
+    elif kind == "str/bool":  # one of the choices, or true / false
+        if isinstance(value, bool):
+            return value
+        if not isinstance(value, str) or value not in key.choices:
+            bad(", ".join(key.choices) + ", true, false")
         return value
     elif kind in ("vec3", "color"):
         if not (isinstance(value, list) and len(value) == 3 and all(_is_number(x) and math.isfinite(x) for x in value)):

@@ -18,7 +18,7 @@ import taichi as ti
 from . import runtime
 from .contact import Environment, cut_problem
 from .errors import InputError
-from .model import MODES, Body, Model, mat3, vec6
+from .model import MODES, MOMENTS, Body, Model, mat3, vec6
 from .render.frames import fit_normal_gradients
 from .state import State
 
@@ -33,6 +33,7 @@ SUM_BLOCK = 64                 # splats per partial sum in match_piece
 FRAME_CREASE_COS = 0.77       # cos 40 deg: neighbours across a sharper crease do not shape a drawn frame
 FRAME_REACH2 = 25.0            # a neighbour 5x farther than at rest is torn away: it shapes no drawn frame
 CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)
+CLUSTER_MOMENTS, SPLAT_MOMENTS = MOMENTS["cluster"], MOMENTS["splat"]  # Model.obj_moments values
 
 
 # ---------------------------------------------------------------------- math helpers
@@ -230,9 +231,13 @@ class Solver:
         ref = self.state.cm[c]
         full = self.needs_local_goals(o)
         quadratic = self.model.obj_mode[o] == 2
+        per_splat = 0
+        if ti.static(self.model.splat_moments):
+            per_splat = full and self.model.obj_moments[o] == SPLAT_MOMENTS
         msum = 0.0
         ysum = ti.Vector([0.0, 0.0, 0.0])
         apq9 = ti.Matrix.zero(ti.f32, 3, 9)
+        splat_disks = mat3(0.0)  # moments = "splat": sum w_i R_i J_i^0 (each splat's own frame)
         for j in range(start, end):
             i = self.state.mem_splat[j]
             wm = self.state.mem_mass_weight[j]
@@ -249,27 +254,40 @@ class Solver:
                     for r in ti.static(range(3)):
                         for k in ti.static(range(6)):
                             apq9[r, 3 + k] += y[r] * quad[k]
+                if ti.static(self.model.splat_moments):
+                    if per_splat:
+                        splat_disks += self.state.mem_weight[j] * self.state.splat_moment[i]
         if msum > 0:
             d = ysum / msum
             self.state.cm[c] = ref + d
             self.state.cm_ref[c] = ref
             if full:
-                self.cluster_goal(c, o, h, iterations, d, apq9)
+                self.cluster_goal(c, o, h, iterations, d, apq9, splat_disks)
 
     @ti.func
-    def cluster_goal(self, c, o, h, iterations, d, apq9):
-        """Rotation, goal matrix and plastic flow of cluster c from its A_pq sums."""
+    def cluster_goal(self, c, o, h, iterations, d, apq9, splat_disks):
+        """Rotation, goal matrix and plastic flow of cluster c from its A_pq sums.
+
+        Disk moments (Material.moments): "cluster" adds R_c M_c, R_c the rotation
+        being extracted (it adds no torque, only tr(M_c) to the extraction's
+        denominator); "splat" adds `splat_disks`, the sum of every member's rest
+        moment turned by its own frame, to A_pq before the rotation is extracted
+        (the variant before commit 1e917bf; zero otherwise)."""
         apq9 -= d.outer_product(self.state.rest_lift_sum[c])
         moment = mat3(0.0)
-        if self.model.obj_moments[o]:
+        if self.model.obj_moments[o] == CLUSTER_MOMENTS:
             moment = self.state.rest_moment[c]
         apq0 = ti.Matrix([[apq9[r, k] for k in range(3)] for r in range(3)])
+        if ti.static(self.model.splat_moments):
+            apq0 += splat_disks
         sp = self.state.plastic[c]
         disk = moment @ sp.transpose()
         qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations, disk.trace())
         rot = quat_to_matrix(qr)
         disk_term = rot @ moment
         apq0 += disk_term
+        if ti.static(self.model.splat_moments):
+            disk_term += splat_disks
         for r in ti.static(range(3)):
             for k in ti.static(range(3)):
                 apq9[r, k] += disk_term[r, k]
@@ -433,6 +451,10 @@ class Solver:
         wsum = 0.0
         points = self.model.obj_points[o]
         with_frame = not points and frames
+        # moments = "splat": the splat's rotation (and the moment it turns) every substep.
+        rotate = with_frame
+        if ti.static(self.model.splat_moments):
+            rotate = not points and (frames or self.model.obj_moments[o] == SPLAT_MOMENTS)
         tear = fracture_on and self.model.obj_fracture[o] > 0
         quadratic = self.model.obj_mode[o] == 2
         solid = self.model.obj_solid[o]
@@ -446,7 +468,7 @@ class Solver:
                 jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
                 d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
                 if quadratic:
-                    if with_frame:
+                    if rotate:
                         # The quadratic terms are homogeneous of degree 2, so their
                         # value is half their Jacobian times q0 (Euler).
                         quad_jac = quadratic_part_jacobian(goal_m, q0)
@@ -461,7 +483,7 @@ class Solver:
                     self.mem_goal[self.state.splat_mem[jj]] = x + d
                 gsum += w * d
                 wsum += w
-                if with_frame:
+                if rotate:
                     fsum += w * jac
         disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
         frame = mat3(0.0)
@@ -503,6 +525,11 @@ class Solver:
         self.state.position[i] = x
         if with_frame and (wsum > 0 or p >= 0):
             self.update_splat_frame(i, frame)
+        elif rotate and (wsum > 0 or p >= 0):
+            self.update_splat_rotation(i, frame)
+        if ti.static(self.model.splat_moments):
+            if rotate and self.model.obj_moments[o] == SPLAT_MOMENTS:
+                self.state.splat_moment[i] = quat_to_matrix(self.state.rotation[i]) @ self.model.moment[i]
 
     @ti.func
     def piece_plastic_flow(self, i, p, o, offset, rest, h):
@@ -607,10 +634,16 @@ class Solver:
     def update_splat_frame(self, i, f):
         """Frame of a drawn splat: rotation of F (warm-started), ellipse axes F t r
         and normal F^-T n0 (METHOD.md 5)."""
+        qr = self.update_splat_rotation(i, f)
+        self.update_splat_axes(i, f, qr)
+
+    @ti.func
+    def update_splat_rotation(self, i, f):
+        """The rotation of F (warm-started from the last one), stored and returned."""
         qr = extract_rotation_within(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS, 0.0,
                                      SPLAT_ROTATION_TOLERANCE)
         self.state.rotation[i] = qr
-        self.update_splat_axes(i, f, qr)
+        return qr
 
     @ti.func
     def update_splat_axes(self, i, f, qr):

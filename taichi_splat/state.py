@@ -21,6 +21,9 @@ class State:
         self.position = ti.Vector.field(3, ti.f32, n)
         self.velocity = ti.Vector.field(3, ti.f32, n)
         self.rotation = ti.Vector.field(4, ti.f32, n)      # quaternion (w, x, y, z) of the splat frame (drawn frames)
+        # R_i J_i^0: a splat's rest disk moment turned by its frame, for the "splat" moments
+        # variant (Material.moments); one unused element when no object uses it.
+        self.splat_moment = ti.Matrix.field(3, 3, ti.f32, n if model.splat_moments else 1)
         self.axis_u = ti.Vector.field(3, ti.f32, n)        # semi-axes of the (elliptical) splat, world
         self.axis_v = ti.Vector.field(3, ti.f32, n)
         self.normal = ti.Vector.field(3, ti.f32, n)
@@ -109,6 +112,8 @@ class State:
         self.open_surface.from_numpy(self.host_open_surface.astype(np.int32))
         self.upload_memberships(self.host_mem_splat, self.host_mem_cluster, plastic_rest=m.host_rest_position)
         self._reset_clusters()
+        if m.splat_moments:
+            self._reset_splat_moments()
 
     # One kernel per group instead of a from_numpy per field: each from_numpy
     # compiles its own small kernel (~30 ms), which made setting up a
@@ -129,6 +134,12 @@ class State:
             self.interior_color[i] = interior[i]
             self.pinned[i] = pinned[i]
             self.contact[i] = pinned[i]
+
+    @ti.kernel
+    def _reset_splat_moments(self):
+        """Frames at rest (identity rotations): each splat's moment is its rest moment."""
+        for i in range(self.model.n):
+            self.splat_moment[i] = self.model.moment[i]
 
     @ti.kernel
     def _reset_clusters(self):
