@@ -1,11 +1,13 @@
 """Benchmarks, apart from the runtime stages: `compare` (splats vs points at equal
 visual quality, and the runner behind `taichi-splat bench`), `solver`, `render`,
 `geometry`, `solid`, `fidelity` (render fidelity against an independent ray-cast
-reference, issue #12), `gallery` (the README's scene pictures), and `numpy_reference` (the NumPy float64 reference step the
+reference, issue #12), `gallery` (the README's scene pictures), `peer` (the same shape-matching
+block in pypbd and taichi_splat, issue #13; pypbd optional), `moments` (the disk-moment variants
+on every shipped scene), and `numpy_reference` (the NumPy float64 reference step the
 solver benchmark times and the tests check against).
 
     python -m taichi_splat.bench [--what all|geometry|solver|render|compare|scaling] [--quick]
-    python -m taichi_splat.bench.solver | .render | .geometry | .solid | .fidelity | .gallery
+    python -m taichi_splat.bench.solver | .render | .geometry | .solid | .fidelity | .gallery | .peer | .moments
 """
 
 
