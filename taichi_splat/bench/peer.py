@@ -242,7 +242,7 @@ def environment() -> dict:
             "python": platform.python_version(), "machine": platform.machine(), "cpu": cpu,
             "cores": os.cpu_count(), "taichi_threads": int(ti.lang.impl.current_cfg().cpu_max_num_threads),
             "pypbd_threads": pypbd_threads(), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS"),
-            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY"), "load_before": os.getloadavg()[0]}
+            "OMP_WAIT_POLICY": os.environ.get("OMP_WAIT_POLICY")}
 
 
 def check_dynamics(blk: Block, sims: dict, steps: int, solid_check: bool = True) -> list[dict]:
@@ -297,6 +297,7 @@ def run(n: int = 20, spacing: float = 0.1, rounds: int = 9, steps: int = 20, eng
     Returns {"env", "memberships", "rows" (one per engine: best, median, rounds),
     "dynamics" (check_dynamics: displacements after `check_steps` steps from rest),
     "pypbd_missing"}."""
+    load_before = os.getloadavg()[0]
     blk = block(n, spacing)
     engines = list(engines)
     missing = None
@@ -333,7 +334,7 @@ def run(n: int = 20, spacing: float = 0.1, rounds: int = 9, steps: int = 20, eng
             for e in engines]
     dynamics = check_dynamics(blk, sims, check_steps, solid_check)
     env = environment()
-    env["load_after"] = os.getloadavg()[0]
+    env["load_before"], env["load_after"] = load_before, os.getloadavg()[0]
     return {"env": env, "n": n, "spacing": spacing, "memberships": blk.memberships, "clusters": len(blk.offsets) - 1,
             "particles": len(blk.positions), "steps_per_round": steps, "rounds": rounds, "rows": rows,
             "dynamics": dynamics, "pypbd_missing": missing,
@@ -346,8 +347,8 @@ def tables(result: dict) -> str:
              f"numpy {env['numpy']}  Python {env['python']}",
              f"machine {env['machine']} ({env['cpu']}), {env['cores']} cores; threads: taichi cpu_max_num_threads="
              f"{env['taichi_threads']}, pypbd OpenMP {env['pypbd_threads']} (OMP_NUM_THREADS={env['OMP_NUM_THREADS']}, "
-             f"OMP_WAIT_POLICY={env['OMP_WAIT_POLICY']}); load average {env['load_before']:.2f} before, "
-             f"{env['load_after']:.2f} after",
+             f"OMP_WAIT_POLICY={env['OMP_WAIT_POLICY']}); 1-min load average {env['load_before']:.2f} at the start, "
+             f"{env['load_after']:.2f} at the end",
              f"block {result['n']}^3 = {result['particles']} particles, spacing {result['spacing']}, "
              f"{result['clusters']} clusters, {result['memberships']} memberships; dt {DT}, {SUBSTEPS} substeps; "
              f"{result['rounds']} alternating rounds of {result['steps_per_round']} steps"
