@@ -5,7 +5,8 @@ Per substep, all objects at once, in one kernel (`Solver.substep`):
      rotation (warm-started Mueller 2016 extraction), goal matrix, plastic flow;
   2. `integrate_splat` one thread per splat: averaged goal over its clusters,
      fracture test, velocity/position update, contact (contact.py: obstacles,
-     probes, pins, grabbers), splat frame (rotation; ellipse axes and normal);
+     probes, pins, grabbers), splat frame (rotation; ellipse axes and normal;
+     the rotation every substep for objects with per-splat moments, moments = "splat");
 then, once an object has broken, collisions between its pieces (cluster-sphere
 proxies). On the CPU every parallel loop costs a thread-pool hand-off (about
 0.1 ms on a 2-core VM), hence two loops per substep and contact in the second.
@@ -219,7 +220,9 @@ class Solver:
         offsets q0, and S_p enters only through the rigid part R q = R S_p q0.
         The goal matrix stored acts on the uncentred rest lift [q0, quad(q0)];
         the centring of the quadratic terms is in the per-cluster goal offset.
-        The disk moments enter as R_c M_c (cluster rotation, rest moment sum).
+        The disk moments enter as R_c M_c (cluster rotation, rest moment sum), or
+        with Material.moments = "splat" as the sum of the members' own R_i J_i^0
+        (cluster_goal).
 
         One pass: with y = x - ref (ref: last centre, so y is small) and d the
         new centre minus ref, sum w m (x - cm) q~^T = sum w m y q~^T - d (sum w m q~)^T,

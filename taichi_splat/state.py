@@ -56,6 +56,7 @@ class State:
         self.rest_lift_sum = ti.Vector.field(9, ti.f32, k)  # sum of w m [q0, quadratic terms of q0]
         self.proxy_radius = ti.field(ti.f32, k)
         self.rest_moment = ti.Matrix.field(3, 3, ti.f32, k)  # M_c: sum of rest disk moments; enters A_pq as R_c M_c
+        # (in A_qq in any case; with moments = "splat", A_pq gets the members' R_i J_i^0 instead)
         self.piece = ti.field(ti.i32, k)
         self.cm = ti.Vector.field(3, ti.f32, k)
         # Goal of a membership: x + (cm_ref - x) + goal_offset + G [q0, quad(q0)]. The small
