@@ -3,7 +3,7 @@ the default ("cluster": R_c M_c) and the per-splat variant ("splat": each splat'
 moment turned by its own frame, sum w_i R_i J_i^0) take every shipped scene, and
 what each costs.
 
-    python -m taichi_splat.bench.moments [--scenes all|name,...] [--times 1,2,3] [--n 20000] [--rounds 4]
+    python -m taichi_splat.bench.moments [--scenes all|none|name,...] [--times 1,2,3] [--n 20000] [--rounds 4]
 
 Differences: every scene in taichi_splat/scenes/ is built twice from its file,
 once with `moments = "cluster"` and once with `moments = "splat"` on every object
@@ -191,7 +191,7 @@ def cost_markdown(rows) -> str:
 def main(argv=None) -> dict:
     """Prints both tables and returns {"arch", "differences", "cost"}."""
     ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.moments", description=__doc__.splitlines()[0])
-    ap.add_argument("--scenes", default="all", help="all, or scene names (file stems) separated by commas")
+    ap.add_argument("--scenes", default="all", help="all, none, or scene names (file stems) separated by commas")
     ap.add_argument("--times", default="1,2,3", help="simulated seconds at which to compare")
     ap.add_argument("--n", type=int, default=20000, help="splats of the cost case (0: skip it)")
     ap.add_argument("--rounds", type=int, default=4)
@@ -200,7 +200,9 @@ def main(argv=None) -> dict:
     args = ap.parse_args(argv)
     runtime.init(args.arch)
     paths = shipped_scenes()
-    if args.scenes != "all":
+    if args.scenes == "none":
+        paths = []
+    elif args.scenes != "all":
         wanted = args.scenes.split(",")
         paths = [p for p in paths if p.stem in wanted]
         unknown = set(wanted) - {p.stem for p in paths}
