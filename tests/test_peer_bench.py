@@ -26,7 +26,7 @@ def test_ours_alone_runs_without_pypbd(monkeypatch):
     assert "pypbd is not installed" in result["pypbd_missing"]
     assert [r["engine"] for r in result["rows"]] == ["points", "splats"]
     for r in result["rows"]:
-        assert r["memberships"] == 1000 and np.isfinite(r["best_ns"]) and 0 < r["best_ns"] <= r["median_ns"]
+        assert r["memberships"] == 1000 and r["clusters"] == 64 and np.isfinite(r["best_ns"]) and 0 < r["best_ns"] <= r["median_ns"]
     for d in result["dynamics"]:
         assert d["pinned"] < 1e-6 and 0 < d["tip_sag"] < 0.5  # the pinned face holds, the block sags
     text = peer.tables(result)
@@ -40,6 +40,8 @@ def test_peer_benchmark_tiny():
     rows = {r["engine"]: r for r in result["rows"]}
     assert set(rows) == set(peer.ENGINES)
     assert all(np.isfinite(r["best_ns"]) and r["best_ns"] > 0 and len(r["rounds_ns"]) == 2 for r in rows.values())
+    # the same work: every engine holds the same clusters and memberships
+    assert {(r["clusters"], r["memberships"]) for r in rows.values()} == {(64, 1000)}
     dyn = {d["engine"]: d for d in result["dynamics"]}
     assert set(dyn) == {"pypbd", "points", "splats", "splats, solid 0.5"}
     for d in dyn.values():

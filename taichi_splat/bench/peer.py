@@ -158,8 +158,9 @@ class PypbdBlock:
         for c in range(len(blk.offsets) - 1):
             mem = members[blk.offsets[c]:blk.offsets[c + 1]]
             model.addShapeMatchingConstraint(len(mem), mem, counts[mem].tolist(), 1.0)
-        self.constraints = len(model.getConstraints())
-        self.memberships = blk.memberships
+        constraints = model.getConstraints()
+        self.constraints = len(constraints)
+        self.memberships = int(sum(len(c.bodies) for c in constraints))  # as pypbd holds them
         step = sim.getTimeStep()
         step.setValueUInt(pbd.TimeStepController.NUM_SUB_STEPS, SUBSTEPS)
         step.setValueUInt(pbd.TimeStepController.MAX_ITERATIONS, 1)
@@ -329,7 +330,8 @@ def run(n: int = 20, spacing: float = 0.1, rounds: int = 9, steps: int = 20, eng
                 times[engine].append(time_ours(sim, steps))
         progress(f"[peer] round {r + 1}/{rounds}: " + "  ".join(f"{e} {times[e][-1]:.1f}" for e in engines)
                  + " ns/membership-sweep", flush=True)
-    rows = [{"engine": e, "memberships": blk.memberships, "best_ns": min(times[e]),
+    rows = [{"engine": e, "memberships": sims[e].memberships if e.startswith("pypbd") else sims[e].model.m,
+             "clusters": sims[e].constraints if e.startswith("pypbd") else sims[e].model.k, "best_ns": min(times[e]),
              "median_ns": statistics.median(times[e]), "rounds_ns": times[e], "build_s": build_s[e]}
             for e in engines]
     dynamics = check_dynamics(blk, sims, check_steps, solid_check)
@@ -357,12 +359,12 @@ def tables(result: dict) -> str:
         lines += [f"SKIPPED pypbd: {result['pypbd_missing']}", ""]
     rows = {r["engine"]: r for r in result["rows"]}
     ref = rows.get("pypbd")
-    lines.append(f"{'engine':<9} {'best ns/memb-sweep':>19} {'median':>8} {'best / pypbd':>13} {'median / pypbd':>15} "
-                 f"{'build+warm-up s':>15}")
+    lines.append(f"{'engine':<9} {'clusters':>8} {'memberships':>11} {'best ns/memb-sweep':>19} {'median':>8} "
+                 f"{'best / pypbd':>13} {'median / pypbd':>15} {'build+warm-up s':>15}")
     for r in result["rows"]:
         ratio = (f"{r['best_ns'] / ref['best_ns']:>13.2f}", f"{r['median_ns'] / ref['median_ns']:>15.2f}") \
             if ref else (f"{'—':>13}", f"{'—':>15}")
-        lines.append(f"{r['engine']:<9} {r['best_ns']:>19.1f} {r['median_ns']:>8.1f} {ratio[0]} {ratio[1]} "
+        lines.append(f"{r['engine']:<9} {r['clusters']:>8} {r['memberships']:>11} {r['best_ns']:>19.1f} {r['median_ns']:>8.1f} {ratio[0]} {ratio[1]} "
                      f"{r['build_s']:>15.1f}")
     lines.append("(best: the fastest round of each; median: over the rounds; ratios against pypbd with its default "
                  "OpenMP threads; pypbd-1t: the same pypbd block with omp_set_num_threads(1); aim of issue #13: "
