@@ -140,11 +140,24 @@ def normal_gradients(centers, axes_u, axes_v, normals, neighbours=None) -> tuple
     n = len(centers)
     if neighbours is None:
         neighbours = shading_neighbours(centers)
-    k = neighbours.shape[1]
-    fields = [ti.Vector.field(3, ti.f32, shape=max(n, 1)) for _ in range(6)]
-    nb = ti.Vector.field(k, ti.i32, shape=max(n, 1))
+    fields, nb = _scratch_fields(n, neighbours.shape[1])
+    pad = lambda a, dtype: np.pad(np.ascontiguousarray(a, dtype), [(0, nb.shape[0] - n)] + [(0, 0)] * (np.ndim(a) - 1))  # noqa: E731
     for f, a in zip(fields[:4], (centers, axes_u, axes_v, normals)):
-        f.from_numpy(np.ascontiguousarray(a, np.float32))
-    nb.from_numpy(np.ascontiguousarray(neighbours, np.int32))
+        f.from_numpy(pad(a, np.float32))
+    nb.from_numpy(pad(neighbours, np.int32))
     fit_normal_gradients(*fields[:4], nb, fields[4], fields[5], n)
-    return fields[4].to_numpy(), fields[5].to_numpy()
+    return fields[4].to_numpy()[:n], fields[5].to_numpy()[:n]
+
+
+_SCRATCH: dict = {}
+
+
+def _scratch_fields(n: int, k: int):
+    """Fields for normal_gradients, reused while large enough (grown by powers
+    of two): a new field after a kernel launch starts a new SNode tree, and
+    Taichi's CPU backend holds at most 512 of them."""
+    have = _SCRATCH.get(k)
+    if have is None or have[1].shape[0] < n:
+        cap = 1 << max(10, int(np.ceil(np.log2(max(n, 1)))))
+        _SCRATCH[k] = ([ti.Vector.field(3, ti.f32, shape=cap) for _ in range(6)], ti.Vector.field(k, ti.i32, shape=cap))
+    return _SCRATCH[k]

@@ -102,8 +102,12 @@ class SplatRenderer(RasterTarget):
         self.acc_c = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self.acc_n = ti.Vector.field(3, ti.i32, shape=(self.wi, self.hi))
         self._inputs = None  # internal fields for numpy inputs, made on demand
-        self._gradient_inputs = None  # (du, dv) fields for numpy gradients, or zeros
-        self._open_input = None  # per-splat open flags for numpy or constant input
+        # (du, dv) for numpy gradients or none given (zeros), and open flags for numpy or
+        # constant input: made with the other fields (each field made after a kernel
+        # launch starts a new SNode tree, and Taichi's CPU backend holds at most 512)
+        self._gradient_inputs = tuple(ti.Vector.field(3, ti.f32, shape=self.capacity) for _ in range(2))
+        self._gradients_zero = True
+        self._open_input = ti.field(ti.i32, shape=self.capacity)
         self._open_sent = None
         self._params_sent = None
         # per-splat frame, computed once per frame and shared by both passes
@@ -168,9 +172,6 @@ class SplatRenderer(RasterTarget):
         """(du, dv) as fields: the caller's fields, numpy arrays copied in, or zeros."""
         if gradients is not None and all(isinstance(g, ti.Field) for g in gradients):
             return tuple(gradients)
-        if self._gradient_inputs is None:
-            self._gradient_inputs = tuple(ti.Vector.field(3, ti.f32, shape=self.capacity) for _ in range(2))
-            self._gradients_zero = True
         if gradients is None:
             if not self._gradients_zero:
                 for f in self._gradient_inputs:
@@ -191,8 +192,6 @@ class SplatRenderer(RasterTarget):
         """Per-splat open-surface flags as an i32 field (a bool: the same for all)."""
         if isinstance(open_splats, ti.Field):
             return open_splats
-        if self._open_input is None:
-            self._open_input = ti.field(ti.i32, shape=self.capacity)
         if open_splats is None or isinstance(open_splats, (bool, np.bool_)):
             value = int(bool(open_splats))
             if self._open_sent != value:
