@@ -81,6 +81,40 @@ def current_arch() -> str | None:
     return _current_arch
 
 
+# Every group of fields made between two kernel launches is one SNode tree, and
+# Taichi's LLVM (CPU, CUDA) backends hold at most 512 of them in a process, never
+# freed: a long-lived process that builds many simulations (a notebook, a test
+# suite) runs out after about 80 of them. restart() frees them all.
+SNODE_TREE_LIMIT = 512
+_restart_hooks: list = []
+
+
+def on_restart(hook):
+    """Register a function that drops module-level caches of Taichi objects
+    before a restart (usable as a decorator)."""
+    _restart_hooks.append(hook)
+    return hook
+
+
+def snode_trees() -> int:
+    """SNode trees (field groups) this process holds; 0 before initialisation."""
+    return int(ti.lang.impl.get_runtime().prog.get_snode_tree_size()) if _current_arch is not None else 0
+
+
+def restart() -> str | None:
+    """Free every Taichi field and compiled kernel and start Taichi again on the
+    same arch. Every simulation, renderer and field made before is unusable."""
+    global _current_arch, _requested_arch
+    arch = _requested_arch
+    if arch is None:
+        return None
+    for hook in _restart_hooks:
+        hook()
+    ti.reset()
+    _current_arch = _requested_arch = None
+    return init(arch)
+
+
 # Taichi 1.7's CPU runtime hands a range-for to its threads in blocks of 512
 # iterations (neither ti.loop_config(block_dim=...) nor cpu_block_dim_adaptive=False
 # changes that; measured), so a loop over a few hundred clusters runs on one core.

@@ -3,6 +3,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -29,3 +31,14 @@ def run_cli(*args, cwd=None, timeout=600, **kw):
     """`taichi-splat ARGS` in a subprocess, from the repository root."""
     return subprocess.run([sys.executable, "-m", "taichi_splat.cli", *args], capture_output=True, text=True,
                           cwd=cwd or ROOT, timeout=timeout, **kw)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _room_for_fields():
+    """After a test module, start Taichi afresh when its field trees near the
+    backend's limit (runtime.SNODE_TREE_LIMIT): the suite builds hundreds of
+    simulations in one process."""
+    yield
+    from taichi_splat import runtime
+    if runtime.snode_trees() > runtime.SNODE_TREE_LIMIT // 3:  # one module makes up to ~210
+        runtime.restart()

@@ -211,3 +211,24 @@ fracture = 0.5
         assert res.returncode == 0, res.stderr
         outs.append([p.read_bytes() for p in sorted(d.glob("*.ply"))])
     assert len(outs[0]) == 3 and outs[0] == outs[1]
+
+
+def test_restart_frees_the_field_trees_and_taichi_runs_again():
+    """runtime.restart(): a long-lived process that built many simulations gets
+    Taichi's field trees back (the CPU backend holds at most 512) and goes on."""
+    from taichi_splat import geometry, runtime
+    from taichi_splat.model import Body
+    from taichi_splat.solver import Simulation
+
+    runtime.ensure_init()
+    mesh, _ = geometry.load_mesh("sphere", size=0.3)
+    splats = geometry.sample_splats(mesh, count=300)
+    for _ in range(3):
+        Simulation([Body.from_splats(splats, 6, area=mesh.area)]).step(1)
+    before = runtime.snode_trees()
+    arch = runtime.current_arch()
+    assert runtime.restart() == arch
+    assert runtime.snode_trees() < before
+    sim = Simulation([Body.from_splats(splats, 6, area=mesh.area)])
+    sim.step(2)
+    assert np.isfinite(sim.positions()).all()

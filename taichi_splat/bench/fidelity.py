@@ -508,6 +508,18 @@ def interior_measure(name: str, count: int, width: int = 320, height: int = 240,
 _REF_CACHE: dict = {}
 
 
+def _drop_renderers() -> None:
+    _RENDERERS.clear()
+
+
+def _register_restart() -> None:
+    from .. import runtime
+    runtime.on_restart(_drop_renderers)
+
+
+_register_restart()
+
+
 def silhouette_measure(name: str, count: int, width: int = 320, height: int = 240, color=DEFAULT_COLOR) -> dict:
     """Silhouette IoU (and shading error) of splats from geometry.sample_splats
     against the ray-cast mesh reference, framing_camera view."""

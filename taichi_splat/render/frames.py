@@ -4,6 +4,8 @@ deformed ellipse axes and normals from per-splat deformation gradients."""
 import numpy as np
 import taichi as ti
 
+from .. import runtime
+
 __all__ = ["tangent_frame", "splat_axes_from_deformation", "shading_neighbours", "fit_normal_gradients", "normal_gradients"]
 
 
@@ -150,6 +152,7 @@ def normal_gradients(centers, axes_u, axes_v, normals, neighbours=None) -> tuple
 
 
 _SCRATCH: dict = {}
+runtime.on_restart(_SCRATCH.clear)
 
 
 def _scratch_fields(n: int, k: int):
