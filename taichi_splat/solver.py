@@ -576,7 +576,11 @@ class Solver:
         eb = ti.Vector([0.0, 0.0, 0.0])
         piece = self.state.splat_piece[i]
         nb = self.model.shading_neighbours[i]
-        for k in ti.static(range(nb.n)):
+        k_max = ti.static(nb.n)
+        # the neighbours' offsets, kept in registers for the growth below (one load each)
+        offsets = ti.Matrix.zero(ti.f32, k_max, 3)
+        rest2 = ti.Vector.zero(ti.f32, k_max)  # in-plane rest distance^2; 0: not a neighbour that counts
+        for k in ti.static(range(k_max)):
             j = nb[k]
             if j >= 0:
                 if self.state.splat_piece[j] == piece and self.model.rest_normal[j].dot(n0) > FRAME_CREASE_COS:
@@ -590,6 +594,9 @@ class Solver:
                         m11 += b * b
                         ea += a * e
                         eb += b * e
+                        for d in ti.static(range(3)):
+                            offsets[k, d] = dx[d]
+                        rest2[k] = a * a + b * b
         ridge = 1e-3 * (m00 + m11)
         m00 += ridge
         m11 += ridge
@@ -603,31 +610,27 @@ class Solver:
         # A linear fit smooths a sharp stretch (next to a pin or a grabber) and
         # leaves the disks short of each other: grow the splat until it reaches
         # the midpoint to every neighbour as far, in its own radii, as at rest.
-        grow = self.coverage_growth(i, x, x0, u, v, nb, piece, n0)
+        grow = self.coverage_growth(u, v, offsets, rest2)
         self.state.axis_u[i] = u * (r * grow)
         self.state.axis_v[i] = v * (r * grow)
         self.state.normal[i] = nf
 
     @ti.func
-    def coverage_growth(self, i, x, x0, u, v, nb, piece, n0):
-        """Factor (1 to sqrt(FRAME_REACH2)) by which the frame (u, v) must grow so that every
-        neighbour's midpoint lies as deep inside the disk as at rest."""
+    def coverage_growth(self, u, v, offsets, rest2):
+        """Factor (1 to sqrt(FRAME_REACH2)) by which the frame (u, v) must grow so
+        that every neighbour's midpoint (offsets: rows, rest2: in-plane rest
+        distance^2, 0 for none) lies as deep inside the disk as at rest."""
         uu, vv, uv = u.dot(u), v.dot(v), u.dot(v)
         det = uu * vv - uv * uv
         grow2 = 1.0
         if det > 1e-12 * uu * vv:
             da = (vv * u - uv * v) / det  # dual axes: disk coordinates of an offset in its plane
             db = (uu * v - uv * u) / det
-            for k in ti.static(range(nb.n)):
-                j = nb[k]
-                if j >= 0:
-                    if self.state.splat_piece[j] == piece and self.model.rest_normal[j].dot(n0) > FRAME_CREASE_COS:
-                        dX = self.model.rest_position[j] - x0
-                        dx = self.state.position[j] - x
-                        rest2 = dX.norm_sqr() - dX.dot(n0) ** 2
-                        if dx.norm_sqr() <= FRAME_REACH2 * dX.norm_sqr() and rest2 > 0.0:
-                            s, t = dx.dot(da), dx.dot(db)
-                            grow2 = ti.max(grow2, (s * s + t * t) / rest2)
+            for k in ti.static(range(rest2.n)):
+                if rest2[k] > 0.0:
+                    dx = ti.Vector([offsets[k, 0], offsets[k, 1], offsets[k, 2]])
+                    s, t = dx.dot(da), dx.dot(db)
+                    grow2 = ti.max(grow2, (s * s + t * t) / rest2[k])
         # The midpoints only bound the gaps, which open between three splats: once
         # the neighbourhood deforms, a margin of up to 8 % (none at rest, or rigid).
         grow2 = ti.min(grow2, FRAME_REACH2)
