@@ -296,40 +296,124 @@ def tangent_frames(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t1, t2
 
 
+# Crease rule (METHOD.md 2.2): an edge is a crease when the normals of its two faces
+# differ by more than this; vertex normals are averaged over smooth fans only.
+CREASE_ANGLE = 60.0  # degrees
+
+
+@dataclasses.dataclass
+class MeshFeatures:
+    """Per mesh: the normal at every face corner (the angle-weighted mean of the face
+    normals of the corner's smooth fan: the faces around the vertex reached without
+    crossing a crease, a border or a non-manifold edge), and the feature half-edges
+    (the face edges that are not shared smoothly with a neighbour: creases, borders,
+    non-manifold edges), each with its face, end points and the unit direction in
+    the face's plane pointing into the face."""
+    corner_normals: np.ndarray  # (F, 3, 3)
+    edge_face: np.ndarray       # (E,) int
+    edge_a: np.ndarray          # (E, 3)
+    edge_b: np.ndarray          # (E, 3)
+    edge_inward: np.ndarray     # (E, 3)
+    crease_angle: float = CREASE_ANGLE
+
+    @property
+    def n_features(self) -> int:
+        return len(self.edge_face)
+
+
+def mesh_features(mesh: trimesh.Trimesh, crease_angle: float = CREASE_ANGLE) -> MeshFeatures:
+    """Creases from the edge dihedral angles, smooth-fan corner normals, feature half-edges.
+
+    Coincident vertices are merged first (seams a file split are not creases); faces
+    keep their order. Faces of zero area never make a crease (their normal is undefined)."""
+    merged = mesh.copy()
+    merged.merge_vertices(merge_tex=True, merge_norm=True)
+    if len(merged.faces) != len(mesh.faces):
+        merged = mesh
+    faces = np.asarray(merged.faces)
+    n_faces = len(faces)
+    face_n = np.asarray(mesh.face_normals, np.float64)
+    area = np.asarray(mesh.area_faces, np.float64)
+    degenerate = ~(area > 1e-14 * max(float(area.max()), 1e-300)) | ~(np.linalg.norm(face_n, axis=1) > 0.5)
+    pairs = np.asarray(merged.face_adjacency, np.int64).reshape(-1, 2)
+    edges = np.asarray(merged.face_adjacency_edges, np.int64).reshape(-1, 2)
+    angles = np.nan_to_num(np.asarray(merged.face_adjacency_angles, np.float64), nan=np.pi)
+    smooth = (angles <= np.radians(crease_angle)) | degenerate[pairs[:, 0]] | degenerate[pairs[:, 1]]
+    pairs, edges = pairs[smooth], edges[smooth]
+
+    def corner(f, v):  # local corner (0..2) of vertex v in face f
+        return np.argmax(faces[f] == v[:, None], axis=1)
+
+    local = [(pairs[:, s], corner(pairs[:, s], edges[:, 0]), corner(pairs[:, s], edges[:, 1])) for s in (0, 1)]
+    # Corners joined across smooth edges form the fans.
+    rows = np.concatenate([3 * local[0][0] + local[0][1], 3 * local[0][0] + local[0][2]])
+    cols = np.concatenate([3 * local[1][0] + local[1][1], 3 * local[1][0] + local[1][2]])
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    graph = coo_matrix((np.ones(len(rows), np.int8), (rows, cols)), shape=(3 * n_faces, 3 * n_faces))
+    n_fans, fan = connected_components(graph, directed=False)
+    weight = np.nan_to_num(np.asarray(merged.face_angles, np.float64)).reshape(-1)
+    contrib = np.repeat(face_n, 3, axis=0) * weight[:, None]
+    sums = np.stack([np.bincount(fan, contrib[:, d], minlength=n_fans) for d in range(3)], axis=1)
+    corner_n = sums[fan]
+    norm = np.linalg.norm(corner_n, axis=1, keepdims=True)
+    fallback = np.repeat(face_n, 3, axis=0)
+    corner_n = np.where(norm > 1e-12, corner_n / np.maximum(norm, 1e-300), fallback).reshape(n_faces, 3, 3)
+    # Feature half-edges: face edge k joins corners k and k + 1.
+    smooth_edge = np.zeros(3 * n_faces, bool)
+    for f, ca, cb in local:
+        k = np.where((ca + 1) % 3 == cb, ca, cb)
+        smooth_edge[3 * f + k] = True
+    feature = np.flatnonzero(~smooth_edge & ~np.repeat(degenerate, 3))
+    f, k = feature // 3, feature % 3
+    verts = np.asarray(mesh.vertices, np.float64)
+    a, b, c = verts[mesh.faces[f, k]], verts[mesh.faces[f, (k + 1) % 3]], verts[mesh.faces[f, (k + 2) % 3]]
+    keep = np.linalg.norm(b - a, axis=1) > 0
+    f, a, b, c = f[keep], a[keep], b[keep], c[keep]
+    inward = _normalise(np.cross(face_n[f], b - a))
+    inward *= np.where(np.einsum("nd,nd->n", inward, c - a) < 0, -1.0, 1.0)[:, None]
+    return MeshFeatures(corner_n, f, a, b, inward, float(crease_angle))
+
+
 def _surface_normals(mesh: trimesh.Trimesh, points: np.ndarray, faces: np.ndarray,
-                     crease_cos: float = np.cos(np.radians(30))) -> np.ndarray:
-    """Face normals, smoothed by interpolated vertex normals away from sharp creases."""
-    face_n = mesh.face_normals[faces]
-    tri = mesh.triangles[faces]
-    bary = trimesh.triangles.points_to_barycentric(tri, points)
-    vn = mesh.vertex_normals[mesh.faces[faces]]            # (n, 3 corners, 3)
-    smooth = _normalise(np.einsum("nc,ncd->nd", bary, vn))
-    corner_ok = np.all(np.einsum("ncd,nd->nc", vn, face_n) > crease_cos, axis=1)
-    return np.where(corner_ok[:, None], smooth, face_n)
+                     features: MeshFeatures | None = None) -> np.ndarray:
+    """Smooth normals: the corner normals of each point's face (mesh_features),
+    interpolated barycentrically. They equal the face normal where all three
+    corners lie on creases (a box), and are smooth across every smooth edge."""
+    if features is None:
+        features = mesh_features(mesh)
+    face_n = np.asarray(mesh.face_normals, np.float64)[faces]
+    bary = trimesh.triangles.points_to_barycentric(mesh.triangles[faces], points)
+    bary = np.nan_to_num(bary, nan=1.0 / 3.0)
+    n = np.einsum("nc,ncd->nd", bary, features.corner_normals[faces])
+    norm = np.linalg.norm(n, axis=1, keepdims=True)
+    n = n / np.maximum(norm, 1e-300)
+    # Guard: a fan normal far from the face's own (a sharp cone's apex) is no smoothing.
+    bad = (norm[:, 0] < 1e-9) | (np.einsum("nd,nd->n", n, face_n) < 0.5)
+    return np.where(bad[:, None], face_n, n)
 
 
-def poisson_disk_sample(mesh: trimesh.Trimesh, spacing: float, seed: int = 0,
-                        oversample: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
-    """Blue-noise points on the surface with no two closer than `spacing`.
-
-    Dart throwing in a random order, computed in parallel rounds (Luby's maximal
-    independent set with fixed priorities gives exactly the sequential
-    dart-throwing result): a candidate is accepted when it outranks every live
-    candidate within `spacing`; the neighbours of accepted ones die.
-    """
-    area = float(mesh.area)
-    n_candidates = int(oversample * area / (spacing * spacing)) + 16
-    if n_candidates > 40 * MAX_SPLATS:
-        raise InputError(f"spacing {spacing:g} is too fine for a surface of area {area:g} "
-                         f"(about {int(0.7 * area / spacing**2)} splats; limit {MAX_SPLATS})")
-    points, faces = trimesh.sample.sample_surface(mesh, n_candidates, seed=seed)
-    rng = np.random.default_rng(seed + 1)
-    priority = rng.permutation(n_candidates)
-    pairs = cKDTree(points).query_pairs(spacing, output_type="ndarray")
-    state = np.zeros(n_candidates, np.int8)  # 0 live, 1 accepted, -1 dead
-    a, b = pairs[:, 0], pairs[:, 1]          # invariant: only pairs of two live candidates
+def _dart_throw(points: np.ndarray, priority: np.ndarray, spacing, alive: np.ndarray | None = None) -> np.ndarray:
+    """Indices of the points that sequential dart throwing in `priority` order
+    (highest first) accepts, no two closer than `spacing` (a scalar, or one value
+    per point: two points conflict when closer than the mean of theirs). Computed
+    in parallel rounds (Luby's maximal independent set with fixed priorities gives
+    exactly the sequential result): a candidate is accepted when it outranks every
+    live candidate it conflicts with; those conflicting with accepted ones die.
+    Points not `alive` take no part."""
+    n = len(points)
+    state = np.zeros(n, np.int8)  # 0 live, 1 accepted, -1 dead
+    if alive is not None:
+        state[~alive] = -1
+    live = np.flatnonzero(state == 0)
+    sep = np.broadcast_to(np.asarray(spacing, np.float64), (n,))
+    pairs = cKDTree(points[live]).query_pairs(float(sep[live].max()) if len(live) else 0.0, output_type="ndarray")
+    a, b = live[pairs[:, 0]], live[pairs[:, 1]]
+    if np.ndim(spacing):
+        close = np.einsum("nd,nd->n", points[a] - points[b], points[a] - points[b]) < (0.5 * (sep[a] + sep[b])) ** 2
+        a, b = a[close], b[close]
     while (state == 0).any():
-        beaten = np.zeros(n_candidates, bool)
+        beaten = np.zeros(n, bool)
         a_wins = priority[a] > priority[b]
         beaten[b[a_wins]] = True
         beaten[a[~a_wins]] = True
@@ -339,11 +423,33 @@ def poisson_disk_sample(mesh: trimesh.Trimesh, spacing: float, seed: int = 0,
         state[a[state[b] == 1]] = -1
         keep = (state[a] == 0) & (state[b] == 0)
         a, b = a[keep], b[keep]
-    chosen = np.flatnonzero(state == 1)
+    return np.flatnonzero(state == 1)
+
+
+def poisson_disk_sample(mesh: trimesh.Trimesh, spacing: float, seed: int = 0,
+                        oversample: float = 6.0) -> tuple[np.ndarray, np.ndarray]:
+    """Blue-noise points on the surface with no two closer than `spacing`.
+
+    Dart throwing in a random order over `oversample` candidates per spacing^2 of
+    area (see _dart_throw); returned in spatial (Morton) order, with their faces.
+    """
+    points, faces, priority = _poisson_candidates(mesh, spacing, seed, oversample)
+    chosen = _dart_throw(points, priority, spacing)
     # Spatial (Morton) order: neighbours on the surface are neighbours in memory,
     # which keeps the solver's per-cluster gathers in cache. Deterministic.
     chosen = chosen[morton_order(points[chosen])]
     return points[chosen], faces[chosen]
+
+
+def _poisson_candidates(mesh: trimesh.Trimesh, spacing: float, seed: int, oversample: float = 6.0):
+    area = float(mesh.area)
+    n_candidates = int(oversample * area / (spacing * spacing)) + 16
+    if n_candidates > 40 * MAX_SPLATS:
+        raise InputError(f"spacing {spacing:g} is too fine for a surface of area {area:g} "
+                         f"(about {int(0.7 * area / spacing**2)} splats; limit {MAX_SPLATS})")
+    points, faces = trimesh.sample.sample_surface(mesh, n_candidates, seed=seed)
+    priority = np.random.default_rng(seed + 1).permutation(n_candidates)
+    return points, faces, priority
 
 
 def morton_order(points: np.ndarray, bits: int = 10) -> np.ndarray:
@@ -416,10 +522,212 @@ def spacing_for_count(area: float, count: int) -> float:
     return float(np.sqrt(0.565 * area / count))  # measured for oversample 6 on smooth shapes
 
 
+# --------------------------------------------------------------------------- fitting disks to the mesh
+# Radii are bounded so that no disk stands off the surface by more than about
+# OVERHANG x spacing (METHOD.md 2.3): past a feature edge (crease, border) the disk
+# may reach that far, and on a curved surface its rim may rise that far off it
+# (the sag r^2 kappa / 2 of a tangent disk). No radius exceeds MAX_RADIUS x spacing.
+# Holes this leaves are filled with more splats, not bigger ones.
+MAX_RADIUS = 1.5
+OVERHANG = 0.1
+_ROW_OFFSET = 1.0           # feature rows: distance from the feature edge, x spacing
+
+
+def _closest_barycentric(p, a, ab, ac):
+    """Barycentric (v, w) of the closest point a + v ab + w ac of each triangle to
+    each point (paired; (3, M) component arrays; Ericson, Real-Time Collision
+    Detection 5.1.5). Triangles must not be degenerate."""
+    ap = p - a
+    d1 = ab[0] * ap[0] + ab[1] * ap[1] + ab[2] * ap[2]
+    d2 = ac[0] * ap[0] + ac[1] * ap[1] + ac[2] * ap[2]
+    aa = ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2]
+    cc = ac[0] * ac[0] + ac[1] * ac[1] + ac[2] * ac[2]
+    ac_ab = ab[0] * ac[0] + ab[1] * ac[1] + ab[2] * ac[2]
+    d3, d4 = d1 - aa, d2 - ac_ab
+    d5, d6 = d1 - ac_ab, d2 - cc
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s = va + vb + vc
+        v, w = vb / s, vc / s                              # inside the face
+        e, f = d4 - d3, d5 - d6
+        m = (va <= 0) & (e >= 0) & (f >= 0)                # edge bc
+        t = np.clip(e / (e + f), 0, 1)
+        v, w = np.where(m, 1 - t, v), np.where(m, t, w)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)              # edge ac
+        t = np.clip(d2 / (d2 - d6), 0, 1)
+        v, w = np.where(m, 0.0, v), np.where(m, t, w)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)              # edge ab
+        t = np.clip(d1 / (d1 - d3), 0, 1)
+        v, w = np.where(m, t, v), np.where(m, 0.0, w)
+    m = (d6 >= 0) & (d5 <= d6)                             # vertex c
+    v, w = np.where(m, 0.0, v), np.where(m, 1.0, w)
+    m = (d3 >= 0) & (d4 <= d3)                             # vertex b
+    v, w = np.where(m, 1.0, v), np.where(m, 0.0, w)
+    m = (d1 <= 0) & (d2 <= 0)                              # vertex a
+    v, w = np.where(m, 0.0, v), np.where(m, 0.0, w)
+    bad = ~(np.isfinite(v) & np.isfinite(w))
+    return np.where(bad, 0.0, v), np.where(bad, 0.0, w)
+
+
+class _Fit:
+    """What the radius bounds need of a mesh: its feature edges (cut into pieces
+    for nearest-piece queries), the curvature of its smooth normal field, and
+    closest-point queries (exact to the faces of the nearest reference points:
+    every face's centroid and an area-weighted sample)."""
+
+    def __init__(self, mesh: trimesh.Trimesh, features: MeshFeatures, spacing: float, seed: int,
+                 n_samples: int = 20_000):
+        self.features, self.spacing = features, spacing
+        tri = np.asarray(mesh.triangles, np.float64)
+        area = np.asarray(mesh.area_faces, np.float64)
+        good = np.flatnonzero(area > 1e-14 * max(float(area.max()), 1e-300))
+        self.a = np.ascontiguousarray(tri[:, 0].T)
+        self.ab = np.ascontiguousarray((tri[:, 1] - tri[:, 0]).T)
+        self.ac = np.ascontiguousarray((tri[:, 2] - tri[:, 0]).T)
+        pts, fid = trimesh.sample.sample_surface(mesh, n_samples, seed=seed)
+        self.ref_face = np.concatenate([good, fid])
+        self.ref_tree = cKDTree(np.concatenate([tri[good].mean(axis=1), pts]))
+        # Curvature of the normal field each face interpolates: the largest change of
+        # corner normal per length between its corners (0 on a flat or faceted face).
+        cn = features.corner_normals
+        kappa = np.zeros(len(tri))
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            dn = np.linalg.norm(cn[:, i] - cn[:, j], axis=1)
+            dp = np.linalg.norm(tri[:, i] - tri[:, j], axis=1)
+            kappa = np.maximum(kappa, np.where(dp > 0, dn / np.maximum(dp, 1e-300), 0.0))
+        self.face_kappa = kappa
+        self.vertex_kappa = np.zeros(len(mesh.vertices))
+        np.maximum.at(self.vertex_kappa, np.asarray(mesh.faces).reshape(-1), np.repeat(kappa, 3))
+        self.vertex_tree = cKDTree(np.asarray(mesh.vertices, np.float64))
+
+    def feature_distance(self, x: np.ndarray) -> np.ndarray:
+        f = self.features
+        return _segment_distance(x, f.edge_a, f.edge_b, piece=self.spacing)
+
+    def radii(self, points: np.ndarray, faces: np.ndarray, r_max: float, tol: float) -> np.ndarray:
+        """Per splat (centre on face `faces`), about the largest radius up to r_max
+        that stands off the surface by at most `tol`: the distance to the nearest
+        feature edge plus tol, and sqrt(2 tol / kappa) for the largest normal-field
+        curvature kappa of its face and of the mesh vertices the disk reaches."""
+        r = np.full(len(points), float(r_max))
+        if len(points) == 0:
+            return r
+        if self.features.n_features:
+            r = np.minimum(r, self.feature_distance(points) + tol)
+        k = min(8, self.vertex_tree.n)
+        vertex_kappa = np.concatenate([self.vertex_kappa, [0.0]])
+        own = self.face_kappa[faces]
+
+        dist, idx = self.vertex_tree.query(points, k=k, workers=-1)
+        dist = dist.reshape(len(points), k)
+        near_kappa = vertex_kappa[np.minimum(idx, self.vertex_tree.n)].reshape(len(points), k)
+
+        def sag_bound(reach):  # the sag bound of a disk reaching `reach` (per splat)
+            vk = np.where(dist <= reach[:, None], near_kappa, 0.0)
+            with np.errstate(divide="ignore"):
+                return np.sqrt(2.0 * tol / np.maximum(own, vk.max(axis=1)))
+
+        # The bound falls as the reach grows: the bound for reach r_max is safe, and
+        # so is the bound for that smaller reach wherever it is no larger than its own.
+        safe = np.minimum(r, sag_bound(r))
+        wider = np.minimum(r, sag_bound(safe))
+        ok = wider <= sag_bound(wider)
+        return np.where(ok, np.maximum(safe, wider), safe)
+
+    def closest(self, x: np.ndarray, k: int = 8) -> tuple[np.ndarray, np.ndarray]:
+        """Closest points on the mesh and their faces."""
+        k = min(k, self.ref_tree.n)
+        _, idx = self.ref_tree.query(x, k=k, workers=-1)
+        cand = self.ref_face[idx.reshape(len(x), k)]
+        f = cand.reshape(-1)
+        p = np.repeat(x, k, axis=0).T
+        a, ab, ac = self.a[:, f], self.ab[:, f], self.ac[:, f]
+        v, w = _closest_barycentric(p, a, ab, ac)
+        q = a + v * ab + w * ac
+        d2 = ((q - p) ** 2).sum(axis=0).reshape(len(x), k)
+        sel = np.arange(len(x)) * k + np.argmin(d2, axis=1)
+        return q[:, sel].T, f[sel]
+
+
+def _segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray, piece: float, k: int = 6) -> np.ndarray:
+    """Distance of points x to the union of segments (a, b), exact to the k nearest
+    pieces (segments cut into pieces no longer than `piece`)."""
+    if len(a) == 0:
+        return np.full(len(x), np.inf)
+    n_cut = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / piece)).astype(np.int64)
+    seg = np.repeat(np.arange(len(a)), n_cut)
+    j = np.arange(len(seg)) - np.repeat(np.cumsum(n_cut) - n_cut, n_cut)
+    t0, t1 = j / n_cut[seg], (j + 1) / n_cut[seg]
+    pa = a[seg] + t0[:, None] * (b - a)[seg]
+    pb = a[seg] + t1[:, None] * (b - a)[seg]
+    k = min(k, len(pa))
+    _, idx = cKDTree(0.5 * (pa + pb)).query(x, k=k, workers=-1)
+    idx = idx.reshape(len(x), k)
+    d = pb[idx] - pa[idx]
+    t = np.clip(np.einsum("nkd,nkd->nk", x[:, None, :] - pa[idx], d)
+                / np.maximum(np.einsum("nkd,nkd->nk", d, d), 1e-300), 0.0, 1.0)
+    off = pa[idx] + t[..., None] * d - x[:, None, :]
+    return np.sqrt(np.einsum("nkd,nkd->nk", off, off).min(axis=1))
+
+
+def _feature_rows(fit: _Fit, spacing: float, tol: float):
+    """Splat centres in rows along the feature edges (creases, borders), about
+    _ROW_OFFSET x spacing inside each face that a feature bounds, closer where the
+    face region is narrower (a thin part), at the spacing along the row at which
+    disks reaching `tol` past the feature cover it without gaps.
+
+    Returns the centres, their faces and the separation each needs (for dart throwing)."""
+    e0 = _ROW_OFFSET * spacing
+    chord = lambda e: 2.0 * np.sqrt(2.0 * e * tol + tol * tol)  # noqa: E731  (disk at e, radius e + tol)
+    a, b, inward = fit.features.edge_a, fit.features.edge_b, fit.features.edge_inward
+    length = np.linalg.norm(b - a, axis=1)
+    step = 0.3 * chord(0.35 * e0)                       # dense candidates along each edge
+    n_cut = np.maximum(1, np.ceil(length / step)).astype(np.int64)
+    edge = np.repeat(np.arange(len(a)), n_cut)
+    j = np.arange(len(edge)) - np.repeat(np.cumsum(n_cut) - n_cut, n_cut)
+    on_edge = a[edge] + ((j + 0.5) / n_cut[edge])[:, None] * (b - a)[edge]
+    best = np.full((len(edge), 3), np.nan)
+    best_face = np.zeros(len(edge), np.int64)
+    best_e = np.zeros(len(edge))
+    todo = np.arange(len(edge))
+    for e in (e0, 0.7 * e0, 0.5 * e0, 0.35 * e0):
+        if len(todo) == 0:
+            break
+        want = on_edge[todo] + e * inward[edge[todo]]
+        q, qf = fit.closest(want)
+        ok = np.linalg.norm(q - want, axis=1) <= 0.2 * e
+        ok[ok] = fit.feature_distance(q[ok]) >= 0.85 * e
+        best[todo[ok]], best_face[todo[ok]], best_e[todo[ok]] = q[ok], qf[ok], e
+        todo = todo[~ok]
+    found = np.isfinite(best[:, 0])
+    pts, faces, sep = best[found], best_face[found], 0.8 * chord(best_e[found])
+    if len(pts) == 0:
+        return pts, faces, sep
+    # Sequential along each edge (priority falls along the candidates' order).
+    chosen = _dart_throw(pts, -np.arange(len(pts)), sep)
+    return pts[chosen], faces[chosen], sep[chosen]
+
+
 def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count: int | None = None,
                   coverage: float = 0.999, seed: int = 0, knn: int = 6, kappa: float = 0.55,
                   color=(0.85, 0.45, 0.40), label: str = "mesh") -> Splats:
-    """Splats on `mesh` at a target spacing or count, sized to cover it hole-free."""
+    """Splats on `mesh` at a target spacing or count, sized to cover it hole-free
+    without standing off it (METHOD.md section 2).
+
+    Centres: rows along the creases and borders (mesh_features), then blue noise
+    (dart throwing at `spacing`) on the rest. Radii: a start from the neighbour
+    distances and the local Voronoi cells, never above MAX_RADIUS x spacing nor
+    above the radius at which the disk leaves the mesh by more than OVERHANG x
+    spacing (_Fit.radii). Coverage is then verified on random surface points: a
+    splat that can reach an uncovered point within its bound grows; where none
+    can, new splats are placed at (a blue-noise subset of) the uncovered points.
+
+    `count` sets the spacing so that the centres number about `count` (within
+    about 2 %); the splats added to close holes come on top (a few % on shapes
+    with creases or thin parts, none on smooth ones).
+    """
     if (spacing is None) == (count is None):
         raise InputError(f"{label}: give exactly one of spacing and count")
     area = float(mesh.area)
@@ -434,17 +742,16 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
                          f"on area {area:g}, above the limit of {MAX_SPLATS}")
     if not (0.0 < coverage <= 1.0):
         raise InputError(f"{label}: coverage must be in (0, 1], got {coverage!r}")
-    points, faces = poisson_disk_sample(mesh, spacing, seed=seed)
+    features = mesh_features(mesh)
+    fit = _Fit(mesh, features, spacing, seed + 7)
+    points, faces = _centres(mesh, fit, spacing, seed)
     if count is not None and len(points) > 0 and abs(len(points) / count - 1) > 0.02:
-        # One correction: saturation density varies a little with curvature.
+        # One correction: saturation density varies a little with curvature and creases.
         spacing *= float(np.sqrt(len(points) / count))
-        points, faces = poisson_disk_sample(mesh, spacing, seed=seed)
+        points, faces = _centres(mesh, fit, spacing, seed)
     if len(points) < 4:
         raise InputError(f"{label}: spacing {spacing:g} is too coarse: only {len(points)} splats fit")
-    normals = _surface_normals(mesh, points, faces)
-    parts = face_components(mesh)[faces]
-    _, parts = np.unique(parts, return_inverse=True)  # parts that got splats, numbered 0..C-1
-    n_parts = int(parts.max()) + 1
+    normals = _surface_normals(mesh, points, faces, features)
     t1, t2 = tangent_frames(normals)
     k = min(knn, len(points) - 1)
     m = min(max(k, _CELL_NEIGHBOURS), len(points) - 1)
@@ -453,18 +760,59 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     # Start no smaller than each splat's local Voronoi cell needs (a planar
     # covering bound), so that the sampled coverage loop below has little left to do.
     radii = np.maximum(radii, cell_radii(points, normals, t1, t2, idx[:, 1:], radii))
-    splats = Splats(points, normals, t1, t2, radii,
-                    colors=np.tile(np.asarray(color, np.float32), (len(points), 1)), spacing=spacing,
-                    components=parts if n_parts > 1 else None)
+    tol = OVERHANG * spacing
+    limit = fit.radii(points, faces, MAX_RADIUS * spacing, tol)
+    state = _SplatSet(points, faces, normals, t1, t2, np.minimum(radii, limit), limit)
+    measured = _cover(state, mesh, target=coverage, seed=seed,
+                      insert=dict(fit=fit, spacing=spacing, tol=tol))
+    order = morton_order(state.positions)
+    parts = face_components(mesh)[state.faces[order]]
+    _, parts = np.unique(parts, return_inverse=True)  # parts that got splats, numbered 0..C-1
+    n_parts = int(parts.max()) + 1
+    splats = Splats(state.positions[order], state.normals[order], state.t1[order], state.t2[order],
+                    state.radii[order], colors=np.tile(np.asarray(color, np.float32), (len(order), 1)),
+                    spacing=spacing, coverage=measured, components=parts if n_parts > 1 else None)
     if n_parts > 1:
         warnings.warn(f"{label}: the mesh has {n_parts} disconnected parts; their splats never share a cluster, "
                       "so each part is a separate piece when simulated", stacklevel=2)
-    grow_radii_to_cover(splats, mesh, target=coverage, seed=seed)
     if splats.coverage < coverage:
         warnings.warn(f"{label}: the splats cover {splats.coverage:.2%} of the surface, below the target "
                       f"{coverage:.2%} (thin parts or a rough mesh; more splats, a finer spacing or a lower "
                       "coverage target may help)", stacklevel=2)
     return splats
+
+
+def _centres(mesh, fit: _Fit, spacing: float, seed: int):
+    """Feature rows, then dart throwing at `spacing` on the rest of the surface: no
+    candidate nearer than `spacing` to a row centre, nor in the band along the
+    features that the rows cover."""
+    cand, cand_faces, priority = _poisson_candidates(mesh, spacing, seed)
+    rows, row_faces = np.zeros((0, 3)), np.zeros(0, np.int64)
+    alive = None
+    if fit.features.n_features:
+        rows, row_faces, _ = _feature_rows(fit, spacing, OVERHANG * spacing)
+        alive = fit.feature_distance(cand) >= 0.9 * _ROW_OFFSET * spacing
+        if len(rows):
+            near, _ = cKDTree(rows).query(cand, distance_upper_bound=spacing, workers=-1)
+            alive &= ~np.isfinite(near)
+    chosen = _dart_throw(cand, priority, spacing, alive)
+    return np.concatenate([rows, cand[chosen]]), np.concatenate([row_faces, cand_faces[chosen]])
+
+
+@dataclasses.dataclass
+class _SplatSet:
+    """Growing host arrays of splats while they are sized (float64)."""
+    positions: np.ndarray
+    faces: np.ndarray
+    normals: np.ndarray
+    t1: np.ndarray
+    t2: np.ndarray
+    radii: np.ndarray
+    limit: np.ndarray   # largest radius each may grow to
+
+    def append(self, **arrays) -> None:
+        for name, value in arrays.items():
+            setattr(self, name, np.concatenate([getattr(self, name), value]))
 
 
 # --------------------------------------------------------------------------- coverage
@@ -473,10 +821,11 @@ def surface_test_points(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[np.nd
     return points, mesh.face_normals[faces]
 
 
-def _covering(splats: Splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
-              k: int = 8, plane_tol: float = 0.5, normal_cos: float = 0.3):
-    """Per test point: covered?, and the nearest splat that could cover it with its in-plane distance."""
-    k = min(k, len(splats))
+def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
+              k: int = 8, plane_tol: float = 0.5, normal_cos: float = 0.3, limit: np.ndarray | None = None):
+    """Per test point: covered?, and the nearest splat that could cover it with its
+    in-plane distance (within `limit`, the largest radius of each splat, if given)."""
+    k = min(k, len(splats.positions))
     _, idx = tree.query(points, k=k, workers=-1)
     idx = idx.reshape(len(points), k)
     offset = points[:, None, :] - splats.positions[idx]
@@ -488,6 +837,8 @@ def _covering(splats: Splats, tree: cKDTree, points: np.ndarray, normals: np.nda
     near_plane = np.abs(height) <= plane_tol * np.maximum(radius, np.sqrt(inplane_sq))
     candidate = facing & near_plane
     covered = np.any(candidate & (inplane_sq <= radius**2), axis=1)
+    if limit is not None:
+        candidate &= inplane_sq <= limit[idx] ** 2
     # Grow candidate: the compatible splat with the smallest in-plane distance.
     cost = np.where(candidate, inplane_sq, np.inf)
     best = np.argmin(cost, axis=1)
@@ -507,7 +858,8 @@ def coverage_fraction(splats: Splats, mesh: trimesh.Trimesh, n_samples: int = 20
 
 def grow_radii_to_cover(splats: Splats, mesh: trimesh.Trimesh, target: float = 0.999, seed: int = 0,
                         max_rounds: int = 40, growth: float = 1.05) -> float:
-    """Grow the radii of splats nearest to uncovered points until `target` is met.
+    """Grow the radii of splats nearest to uncovered points until `target` is met
+    (no radius bound, no splats added: sample_splats does both).
 
     Each round draws fresh surface points, so coverage is not fitted to one
     sample: a round whose sample already meets the target (with a margin) before
@@ -517,27 +869,62 @@ def grow_radii_to_cover(splats: Splats, mesh: trimesh.Trimesh, target: float = 0
     """
     if len(splats) == 0:
         raise InputError("splats: cannot cover a surface with no splats")
-    tree = cKDTree(splats.positions)
-    n_test = int(np.clip(10 * len(splats), 50_000, 300_000))
+    radii = splats.radii.astype(np.float64)
+    state = _SplatSet(splats.positions, np.zeros(len(splats), np.int64), splats.normals, splats.tangent_u,
+                      splats.tangent_v, radii, np.full(len(splats), np.inf))
+    measured = _cover(state, mesh, target=target, seed=seed, max_rounds=max_rounds, growth=growth)
+    splats.radii[:] = state.radii
+    splats.coverage = measured
+    return measured
+
+
+def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, max_rounds: int = 40,
+           growth: float = 1.05, insert: dict | None = None) -> float:
+    """The coverage loop of sample_splats and grow_radii_to_cover (see there): per
+    round, fresh test points; a splat that can cover an uncovered one within its
+    limit grows to it; the rest get new splats (`insert`) or, without, their
+    nearest splat grows a little. Returns the covered fraction measured."""
+    n_test = int(np.clip(10 * len(state.positions), 50_000, 300_000))
     goal = min(1.0, target + 0.5 * (1 - target))  # a margin, so other samples also meet the target
     measured = float("nan")
     for round_ in range(max_rounds):
-        points, normals = surface_test_points(mesh, n_test, seed + 1000 + round_)
-        covered, best_idx, best_dist, has_candidate = _covering(splats, tree, points, normals)
+        tree = cKDTree(state.positions)
+        points, faces = trimesh.sample.sample_surface(mesh, n_test, seed=seed + 1000 + round_)
+        covered, best_idx, best_dist, has_candidate = _covering(state, tree, points, mesh.face_normals[faces],
+                                                                limit=state.limit)
         measured = float(covered.mean())
         if measured >= goal:
             break
         miss = ~covered & has_candidate
-        np.maximum.at(splats.radii, best_idx[miss], (best_dist[miss] * growth).astype(np.float32))
-        lost = ~covered & ~has_candidate
-        if lost.any():  # no compatible splat near: grow the nearest one a little
-            _, nearest = tree.query(points[lost])
-            splats.radii[np.unique(nearest)] *= growth
+        np.maximum.at(state.radii, best_idx[miss],
+                      np.minimum(best_dist[miss] * growth, state.limit[best_idx[miss]]))
+        stuck = ~covered & ~has_candidate
+        if not stuck.any():
+            continue
+        if insert is None:  # no compatible splat near: grow the nearest one a little
+            _, nearest = tree.query(points[stuck])
+            state.radii[np.unique(nearest)] *= growth
+            continue
+        _insert_splats(state, mesh, points[stuck], faces[stuck], seed + round_, **insert)
     else:
         # Rounds ran out while still growing: measure the final radii on a fresh sample.
-        measured = coverage_fraction(splats, mesh, n_samples=n_test, seed=seed + 99_991)
-    splats.coverage = measured
+        points, normals = surface_test_points(mesh, n_test, seed + 99_991)
+        covered, *_ = _covering(state, cKDTree(state.positions), points, normals)
+        measured = float(covered.mean())
     return measured
+
+
+def _insert_splats(state: _SplatSet, mesh, points, faces, seed: int, *, fit: _Fit,
+                   spacing: float, tol: float) -> None:
+    """New splats at a blue-noise subset (half the spacing apart) of uncovered points
+    that no splat can reach, each as large as its fit allows, up to the spacing."""
+    priority = np.random.default_rng(seed).permutation(len(points))
+    chosen = _dart_throw(points, priority, 0.5 * spacing)
+    p, f = points[chosen], faces[chosen]
+    n = _surface_normals(mesh, p, f, fit.features)
+    t1, t2 = tangent_frames(n)
+    limit = fit.radii(p, f, MAX_RADIUS * spacing, tol)
+    state.append(positions=p, faces=f, normals=n, t1=t1, t2=t2, radii=np.minimum(limit, spacing), limit=limit)
 
 
 # --------------------------------------------------------------------------- PLY

@@ -1,0 +1,131 @@
+"""Sampling fidelity benchmark (issue #12): how well splats respect the mesh outline.
+
+    python -m taichi_splat.bench.sampling [--counts 1200,8000] [--objects liver,bunny,box,sphere] [--json out.json]
+
+Per object and requested count: the splat count sample_splats returns, the
+largest / median radius ratio, the coverage it stored and an independent one
+(coverage_fraction on a fresh sample), the fraction of splats whose normal is
+their triangle's face normal, the time of sample_splats, and the silhouette IoU
+of the splats (drawn by SplatRenderer at 320x240, axes = tangent frame x radius,
+as the pipeline does at rest) against a ray cast of the mesh
+(render.mesh_silhouette) from three directions framed on the mesh bounds.
+
+Objects: the shared real meshes (loaded with geometry.load_mesh, in their own
+units), procedural shapes by name (make_shape, size 1) and "plate" (a thin box
+2 x 2 x 0.1). Imports are absolute, so the file also runs against another
+checkout put first on PYTHONPATH (for before/after figures).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+SHARED_MESHES = Path(os.environ.get("TAICHI_SPLAT_MESHES", Path(__file__).resolve().parents[3] / "shared" / "meshes"))
+MESHES = {"liver": SHARED_MESHES / "sofa_liver2.obj", "bunny": SHARED_MESHES / "sofa_Bunny.stl"}
+DIRECTIONS = ((0.55, 0.4, 1.0), (-1.0, 0.25, -0.4), (0.2, -0.9, 0.5))
+WIDTH, HEIGHT = 320, 240
+
+
+def load(name: str):
+    import trimesh
+
+    from taichi_splat import geometry
+    if name in MESHES:
+        return geometry.load_mesh(str(MESHES[name]))[0]
+    if name == "plate":
+        return trimesh.creation.box(extents=(2.0, 2.0, 0.1))
+    return geometry.make_shape(name)
+
+
+def face_normal_fraction(mesh, splats, tol_deg: float = 0.01) -> float:
+    """Fraction of splats whose normal is (within tol_deg) the face normal of the
+    nearest triangle."""
+    import trimesh
+    _, _, tri = trimesh.proximity.closest_point(mesh, splats.positions.astype(np.float64))
+    cos = np.einsum("nd,nd->n", splats.normals.astype(np.float64), mesh.face_normals[tri])
+    return float(np.mean(cos > np.cos(np.radians(tol_deg))))
+
+
+_SIL_CACHE: dict = {}
+
+
+def silhouettes(name: str, mesh):
+    from taichi_splat.render import Camera, mesh_silhouette
+    if name not in _SIL_CACHE:
+        cams = [Camera.framing(*mesh.bounds, direction=d, aspect=WIDTH / HEIGHT) for d in DIRECTIONS]
+        _SIL_CACHE[name] = [(c, mesh_silhouette(mesh.vertices, mesh.faces, c, WIDTH, HEIGHT)) for c in cams]
+    return _SIL_CACHE[name]
+
+
+def splat_ious(splats, sils, renderer=None) -> list[float]:
+    from taichi_splat.render import SplatRenderer, iou
+    r = splats.radii.astype(np.float32)[:, None]
+    au, av = splats.tangent_u * r, splats.tangent_v * r
+    col = np.tile(np.float32([0.85, 0.45, 0.40]), (len(splats), 1))
+    if renderer is None or renderer.capacity < len(splats):
+        renderer = SplatRenderer(WIDTH, HEIGHT, max(len(splats), 1))
+    out = []
+    for cam, sil in sils:
+        renderer.render(cam, splats.positions, au, av, splats.normals, col, n=len(splats))
+        out.append(iou(renderer.mask(), sil))
+    return out
+
+
+def measure(name: str, count: int, seed: int = 0) -> dict:
+    from taichi_splat import geometry
+    mesh = load(name)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        t0 = time.perf_counter()
+        s = geometry.sample_splats(mesh, count=count, seed=seed)
+        dt = time.perf_counter() - t0
+    radii = s.radii.astype(np.float64)
+    ious = splat_ious(s, silhouettes(name, mesh))
+    return {"object": name, "requested": count, "splats": len(s), "count_ratio": len(s) / count,
+            "max_over_median_radius": float(radii.max() / np.median(radii)),
+            "max_radius_over_spacing": float(radii.max() / s.spacing),
+            "coverage": float(s.coverage),
+            "coverage_independent": geometry.coverage_fraction(s, mesh, n_samples=200_000, seed=777),
+            "face_normal_fraction": face_normal_fraction(mesh, s),
+            "iou": ious, "iou_min": min(ious), "sample_s": dt,
+            "warnings": [str(w.message) for w in caught]}
+
+
+def main(argv=None) -> list[dict]:
+    from taichi_splat import runtime
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.sampling", description=__doc__.splitlines()[0])
+    ap.add_argument("--counts", default="1200,8000")
+    ap.add_argument("--objects", default="liver,bunny,box,sphere")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args(argv)
+    runtime.ensure_init()
+    rows = []
+    print(f"{'object':8} {'req':>6} {'splats':>6} {'ratio':>6} {'max/med r':>9} {'max r/d':>7} {'cover':>7} "
+          f"{'indep':>7} {'facen':>6} {'IoU (3 views)':>22} {'time s':>7}")
+    for name in args.objects.split(","):
+        if name in MESHES and not MESHES[name].exists():
+            print(f"{name}: {MESHES[name]} missing, skipped")
+            continue
+        for count in (int(c) for c in args.counts.split(",")):
+            row = measure(name, count, args.seed)
+            rows.append(row)
+            print(f"{name:8} {count:6d} {row['splats']:6d} {row['count_ratio']:6.3f} "
+                  f"{row['max_over_median_radius']:9.2f} {row['max_radius_over_spacing']:7.2f} "
+                  f"{row['coverage']:7.4f} {row['coverage_independent']:7.4f} {row['face_normal_fraction']:6.3f} "
+                  f"{' '.join(f'{v:.4f}' for v in row['iou']):>22} {row['sample_s']:7.2f}", flush=True)
+            for w in row["warnings"]:
+                print(f"    warning: {w}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
