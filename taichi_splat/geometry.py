@@ -529,8 +529,9 @@ def spacing_for_count(area: float, count: int) -> float:
 # (the sag r^2 kappa / 2 of a tangent disk). No radius exceeds MAX_RADIUS x spacing.
 # Holes this leaves are filled with more splats, not bigger ones.
 MAX_RADIUS = 1.5
-OVERHANG = 0.1
-_ROW_OFFSET = 1.0           # feature rows: distance from the feature edge, x spacing
+OVERHANG = 0.1              # x spacing: past a feature edge, and off a curved surface
+MIN_RADIUS = 0.25           # no bound below this, x spacing
+_ROW_OFFSET = 0.5           # feature rows: distance from the feature edge, x spacing
 
 
 def _closest_barycentric(p, a, ab, ac):
@@ -580,6 +581,7 @@ class _Fit:
     def __init__(self, mesh: trimesh.Trimesh, features: MeshFeatures, spacing: float, seed: int,
                  n_samples: int = 20_000):
         self.features, self.spacing = features, spacing
+        self.segments = _Segments(features.edge_a, features.edge_b, piece=spacing)
         tri = np.asarray(mesh.triangles, np.float64)
         area = np.asarray(mesh.area_faces, np.float64)
         good = np.flatnonzero(area > 1e-14 * max(float(area.max()), 1e-300))
@@ -602,20 +604,40 @@ class _Fit:
         np.maximum.at(self.vertex_kappa, np.asarray(mesh.faces).reshape(-1), np.repeat(kappa, 3))
         self.vertex_tree = cKDTree(np.asarray(mesh.vertices, np.float64))
 
-    def feature_distance(self, x: np.ndarray) -> np.ndarray:
-        f = self.features
-        return _segment_distance(x, f.edge_a, f.edge_b, piece=self.spacing)
+    def feature_distance(self, x: np.ndarray, upper: float = np.inf) -> np.ndarray:
+        """Distance to the nearest feature edge (inf where above `upper`)."""
+        return self.segments.distance(x, upper)
 
-    def radii(self, points: np.ndarray, faces: np.ndarray, r_max: float, tol: float) -> np.ndarray:
+    def away_from_features(self, points: np.ndarray, faces: np.ndarray, offset: float, mesh):
+        """Points moved on the surface to `offset` from the nearest feature edge,
+        perpendicular to it, where they are closer (others unchanged), with their faces."""
+        dist, foot, along = self.segments.nearest(points, upper=offset)
+        move = np.flatnonzero(np.isfinite(dist) & (dist < offset))
+        out, out_faces = points.copy(), faces.copy()
+        if len(move) == 0:
+            return out, out_faces
+        face_n = np.asarray(mesh.face_normals, np.float64)[faces[move]]
+        inward = _normalise(np.cross(face_n, along[move]))
+        centre = np.asarray(mesh.triangles_center, np.float64)[faces[move]]
+        side = np.einsum("nd,nd->n", points[move] - foot[move], inward)
+        side = np.where(np.abs(side) > 1e-9 * offset, side,
+                        np.einsum("nd,nd->n", centre - foot[move], inward))
+        inward *= np.where(side < 0, -1.0, 1.0)[:, None]
+        q, qf = self.closest(foot[move] + offset * inward)
+        out[move], out_faces[move] = q, qf
+        return out, out_faces
+
+    def radii(self, points: np.ndarray, faces: np.ndarray, r_max: float, tol: float, sag: float) -> np.ndarray:
         """Per splat (centre on face `faces`), about the largest radius up to r_max
-        that stands off the surface by at most `tol`: the distance to the nearest
-        feature edge plus tol, and sqrt(2 tol / kappa) for the largest normal-field
-        curvature kappa of its face and of the mesh vertices the disk reaches."""
+        that stands off the surface by at most `tol` past a feature and `sag` on a
+        curved surface: the distance to the nearest feature edge plus tol, and
+        sqrt(2 sag / kappa) for the largest normal-field curvature kappa of its face
+        and of the mesh vertices the disk reaches."""
         r = np.full(len(points), float(r_max))
         if len(points) == 0:
             return r
         if self.features.n_features:
-            r = np.minimum(r, self.feature_distance(points) + tol)
+            r = np.minimum(r, self.feature_distance(points, upper=r_max) + tol)
         k = min(8, self.vertex_tree.n)
         vertex_kappa = np.concatenate([self.vertex_kappa, [0.0]])
         own = self.face_kappa[faces]
@@ -627,14 +649,17 @@ class _Fit:
         def sag_bound(reach):  # the sag bound of a disk reaching `reach` (per splat)
             vk = np.where(dist <= reach[:, None], near_kappa, 0.0)
             with np.errstate(divide="ignore"):
-                return np.sqrt(2.0 * tol / np.maximum(own, vk.max(axis=1)))
+                return np.sqrt(2.0 * sag / np.maximum(own, vk.max(axis=1)))
 
         # The bound falls as the reach grows: the bound for reach r_max is safe, and
         # so is the bound for that smaller reach wherever it is no larger than its own.
         safe = np.minimum(r, sag_bound(r))
         wider = np.minimum(r, sag_bound(safe))
         ok = wider <= sag_bound(wider)
-        return np.where(ok, np.maximum(safe, wider), safe)
+        r = np.where(ok, np.maximum(safe, wider), safe)
+        # A floor: where features crowd (corners, a crease-ridden coarse part) a few
+        # disks that overhang a little beat a swarm of tiny ones.
+        return np.maximum(r, min(MIN_RADIUS * self.spacing, r_max))
 
     def closest(self, x: np.ndarray, k: int = 8) -> tuple[np.ndarray, np.ndarray]:
         """Closest points on the mesh and their faces."""
@@ -651,82 +676,142 @@ class _Fit:
         return q[:, sel].T, f[sel]
 
 
-def _segment_distance(x: np.ndarray, a: np.ndarray, b: np.ndarray, piece: float, k: int = 6) -> np.ndarray:
-    """Distance of points x to the union of segments (a, b), exact to the k nearest
-    pieces (segments cut into pieces no longer than `piece`)."""
-    if len(a) == 0:
-        return np.full(len(x), np.inf)
-    n_cut = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / piece)).astype(np.int64)
-    seg = np.repeat(np.arange(len(a)), n_cut)
-    j = np.arange(len(seg)) - np.repeat(np.cumsum(n_cut) - n_cut, n_cut)
-    t0, t1 = j / n_cut[seg], (j + 1) / n_cut[seg]
-    pa = a[seg] + t0[:, None] * (b - a)[seg]
-    pb = a[seg] + t1[:, None] * (b - a)[seg]
-    k = min(k, len(pa))
-    _, idx = cKDTree(0.5 * (pa + pb)).query(x, k=k, workers=-1)
-    idx = idx.reshape(len(x), k)
-    d = pb[idx] - pa[idx]
-    t = np.clip(np.einsum("nkd,nkd->nk", x[:, None, :] - pa[idx], d)
-                / np.maximum(np.einsum("nkd,nkd->nk", d, d), 1e-300), 0.0, 1.0)
-    off = pa[idx] + t[..., None] * d - x[:, None, :]
-    return np.sqrt(np.einsum("nkd,nkd->nk", off, off).min(axis=1))
+class _Segments:
+    """Distances to a union of segments, exact to the k nearest pieces (the segments
+    cut into pieces no longer than `piece`, so that the nearest piece is among the
+    pieces with the nearest midpoints)."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, piece: float, k: int = 6):
+        if len(a):  # a crease is listed once per face: keep one copy
+            diff = a - b
+            a_first = diff[np.arange(len(a)), np.argmax(diff != 0, axis=1)] < 0  # a before b, lexicographically
+            lo, hi = np.where(a_first[:, None], a, b), np.where(a_first[:, None], b, a)
+            _, first = np.unique(np.c_[lo, hi], axis=0, return_index=True)
+            a, b = a[np.sort(first)], b[np.sort(first)]
+        n_cut = np.maximum(1, np.ceil(np.linalg.norm(b - a, axis=1) / piece)).astype(np.int64)
+        seg = np.repeat(np.arange(len(a)), n_cut)
+        j = np.arange(len(seg)) - np.repeat(np.cumsum(n_cut) - n_cut, n_cut)
+        self.pa = a[seg] + (j / n_cut[seg])[:, None] * (b - a)[seg]
+        self.pb = a[seg] + ((j + 1) / n_cut[seg])[:, None] * (b - a)[seg]
+        self.piece, self.k = piece, min(k, len(seg))
+        self.tree = cKDTree(0.5 * (self.pa + self.pb)) if len(seg) else None
+
+    def distance(self, x: np.ndarray, upper: float = np.inf) -> np.ndarray:
+        """Distance of each point to the segments; inf where it is above `upper`."""
+        return self.nearest(x, upper)[0]
+
+    def nearest(self, x: np.ndarray, upper: float = np.inf):
+        """Distance of each point to the segments (inf where above `upper`), the
+        nearest point on them and the unit direction of that segment."""
+        dist = np.full(len(x), np.inf)
+        foot, along = np.zeros((len(x), 3)), np.zeros((len(x), 3))
+        if self.tree is None or len(x) == 0:
+            return dist, foot, along
+        _, idx = self.tree.query(x, k=self.k, distance_upper_bound=upper + 0.5 * self.piece, workers=-1)
+        idx = idx.reshape(len(x), self.k)
+        near = np.flatnonzero(idx[:, 0] < self.tree.n)
+        idx = idx[near]
+        idx = np.where(idx < self.tree.n, idx, idx[:, :1])  # missing neighbours: repeat the nearest
+        pa, d = self.pa[idx], self.pb[idx] - self.pa[idx]
+        xn = x[near]
+        t = np.clip(np.einsum("nkd,nkd->nk", xn[:, None, :] - pa, d)
+                    / np.maximum(np.einsum("nkd,nkd->nk", d, d), 1e-300), 0.0, 1.0)
+        q = pa + t[..., None] * d
+        off = q - xn[:, None, :]
+        r2 = np.einsum("nkd,nkd->nk", off, off)
+        best = np.argmin(r2, axis=1)
+        rows = np.arange(len(near))
+        r = np.sqrt(r2[rows, best])
+        inside = r <= upper
+        dist[near] = np.where(inside, r, np.inf)
+        foot[near], along[near] = q[rows, best], _normalise(d[rows, best])
+        return dist, foot, along
 
 
-def _feature_rows(fit: _Fit, spacing: float, tol: float):
+_ROW_FALLBACK = (1.0, 0.7, 0.5, 0.35)  # offsets tried, x _ROW_OFFSET x spacing, where the face region is narrow
+
+
+def _feature_rows(fit: _Fit, spacing: float, tol: float, seed: int = 0):
     """Splat centres in rows along the feature edges (creases, borders), about
-    _ROW_OFFSET x spacing inside each face that a feature bounds, closer where the
-    face region is narrower (a thin part), at the spacing along the row at which
-    disks reaching `tol` past the feature cover it without gaps.
+    _ROW_OFFSET x spacing inside each face that a feature bounds (closer where the
+    face region is narrower: a thin part), evenly spaced along each edge at the
+    spacing at which disks reaching `tol` past the feature cover it without gaps
+    (a disk at distance e with radius e + tol covers 2 sqrt(2 e tol + tol^2) of it).
 
-    Returns the centres, their faces and the separation each needs (for dart throwing)."""
+    Returns the centres and their faces."""
     e0 = _ROW_OFFSET * spacing
-    chord = lambda e: 2.0 * np.sqrt(2.0 * e * tol + tol * tol)  # noqa: E731  (disk at e, radius e + tol)
+    chord = lambda e: 2.0 * np.sqrt(2.0 * e * tol + tol * tol)  # noqa: E731
     a, b, inward = fit.features.edge_a, fit.features.edge_b, fit.features.edge_inward
     length = np.linalg.norm(b - a, axis=1)
-    step = 0.3 * chord(0.35 * e0)                       # dense candidates along each edge
-    n_cut = np.maximum(1, np.ceil(length / step)).astype(np.int64)
-    edge = np.repeat(np.arange(len(a)), n_cut)
-    j = np.arange(len(edge)) - np.repeat(np.cumsum(n_cut) - n_cut, n_cut)
-    on_edge = a[edge] + ((j + 0.5) / n_cut[edge])[:, None] * (b - a)[edge]
-    best = np.full((len(edge), 3), np.nan)
-    best_face = np.zeros(len(edge), np.int64)
-    best_e = np.zeros(len(edge))
-    todo = np.arange(len(edge))
-    for e in (e0, 0.7 * e0, 0.5 * e0, 0.35 * e0):
-        if len(todo) == 0:
-            break
-        want = on_edge[todo] + e * inward[edge[todo]]
-        q, qf = fit.closest(want)
-        ok = np.linalg.norm(q - want, axis=1) <= 0.2 * e
-        ok[ok] = fit.feature_distance(q[ok]) >= 0.85 * e
-        best[todo[ok]], best_face[todo[ok]], best_e[todo[ok]] = q[ok], qf[ok], e
-        todo = todo[~ok]
-    found = np.isfinite(best[:, 0])
-    pts, faces, sep = best[found], best_face[found], 0.8 * chord(best_e[found])
+
+    def place(edges, offset):  # evenly spaced row points along `edges` at `offset` (per edge)
+        n = np.maximum(1, np.ceil(length[edges] / (0.8 * chord(offset)))).astype(np.int64)
+        edge = np.repeat(edges, n)
+        j = np.arange(len(edge)) - np.repeat(np.cumsum(n) - n, n)
+        on_edge = a[edge] + ((j + 0.5) / np.repeat(n, n))[:, None] * (b - a)[edge]
+        pts, faces = np.full((len(edge), 3), np.nan), np.zeros(len(edge), np.int64)
+        used = np.zeros(len(edge))
+        todo = np.arange(len(edge))
+        for f in _ROW_FALLBACK:
+            e = f * np.repeat(offset, n)[todo]
+            if len(todo) == 0 or e.max() < 0.3 * e0:
+                break
+            want = on_edge[todo] + e[:, None] * inward[edge[todo]]
+            q, qf = fit.closest(want)
+            ok = np.linalg.norm(q - want, axis=1) <= 0.2 * e
+            ok[ok] = fit.feature_distance(q[ok], upper=0.85 * e0) >= 0.85 * e[ok]
+            pts[todo[ok]], faces[todo[ok]], used[todo[ok]] = q[ok], qf[ok], e[ok]
+            todo = todo[~ok]
+        return edge, pts, faces, used
+
+    edges = np.arange(len(a))
+    edge, pts, faces, used = place(edges, np.full(len(a), e0))
+    # Edges along a narrow face region (most of their row had to come closer): place
+    # again, as densely as the closest one needs. Elsewhere a closer point is a corner's
+    # (too short a stretch to matter): it is dropped, and the coverage loop fills in.
+    found = np.isfinite(pts[:, 0])
+    close = found & (used < e0)
+    n_close = np.bincount(edge, close, minlength=len(a))
+    n_all = np.bincount(edge, minlength=len(a))
+    redo = np.flatnonzero(n_close > 0.5 * n_all)
+    if len(redo):
+        closest_used = np.full(len(a), e0)
+        np.minimum.at(closest_used, edge[close], used[close])
+        keep = ~np.isin(edge, redo)
+        e2, p2, f2, u2 = place(redo, closest_used[redo])
+        edge, pts, faces, used = np.r_[edge[keep], e2], np.r_[pts[keep], p2], np.r_[faces[keep], f2], np.r_[used[keep], u2]
+        found = np.isfinite(pts[:, 0])
+        close = found & ~np.isin(edge, redo) & (used < e0)
+    found &= ~close
+    pts, faces = pts[found], faces[found]
     if len(pts) == 0:
-        return pts, faces, sep
-    # Sequential along each edge (priority falls along the candidates' order).
-    chosen = _dart_throw(pts, -np.arange(len(pts)), sep)
-    return pts[chosen], faces[chosen], sep[chosen]
+        return pts, faces
+    # Rows of different edges may meet (corners, short edges): drop near duplicates.
+    chosen = np.sort(_dart_throw(pts, np.random.default_rng(seed).permutation(len(pts)), 0.3 * chord(0.35 * e0)))
+    return pts[chosen], faces[chosen]
 
 
 def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count: int | None = None,
                   coverage: float = 0.999, seed: int = 0, knn: int = 6, kappa: float = 0.55,
-                  color=(0.85, 0.45, 0.40), label: str = "mesh") -> Splats:
+                  overhang: float = OVERHANG, color=(0.85, 0.45, 0.40), label: str = "mesh") -> Splats:
     """Splats on `mesh` at a target spacing or count, sized to cover it hole-free
     without standing off it (METHOD.md section 2).
 
     Centres: rows along the creases and borders (mesh_features), then blue noise
-    (dart throwing at `spacing`) on the rest. Radii: a start from the neighbour
-    distances and the local Voronoi cells, never above MAX_RADIUS x spacing nor
-    above the radius at which the disk leaves the mesh by more than OVERHANG x
-    spacing (_Fit.radii). Coverage is then verified on random surface points: a
-    splat that can reach an uncovered point within its bound grows; where none
-    can, new splats are placed at (a blue-noise subset of) the uncovered points.
+    (dart throwing at `spacing`) on the rest. Normals: smooth across smooth edges,
+    the face's own at creases (mesh_features). Radii: a start from the neighbour
+    distances and the local Voronoi cells, bounded by MAX_RADIUS x spacing and by
+    what keeps each disk within `overhang` x spacing of the surface (past a feature
+    edge, and off a curved surface: _Fit.radii). Coverage is then verified on
+    random surface points: a splat that can reach an uncovered point within its
+    bound grows to it; where none can, new splats fill in (_insert_splats).
 
     `count` sets the spacing so that the centres number about `count` (within
-    about 2 %); the splats added to close holes come on top (a few % on shapes
-    with creases or thin parts, none on smooth ones).
+    about 2 %); the splats added to close holes come on top: none on smooth shapes
+    whose curvature the spacing resolves, more where a bound holds many radii below
+    the spacing (thin parts, tight curves, crease-ridden coarse meshes; up to about
+    2x on the shared bunny at 1200). A larger `overhang` trades outline fidelity
+    for fewer splats.
     """
     if (spacing is None) == (count is None):
         raise InputError(f"{label}: give exactly one of spacing and count")
@@ -742,13 +827,16 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
                          f"on area {area:g}, above the limit of {MAX_SPLATS}")
     if not (0.0 < coverage <= 1.0):
         raise InputError(f"{label}: coverage must be in (0, 1], got {coverage!r}")
+    if not (np.isfinite(overhang) and overhang > 0):
+        raise InputError(f"{label}: overhang must be a positive number, got {overhang!r}")
     features = mesh_features(mesh)
     fit = _Fit(mesh, features, spacing, seed + 7)
-    points, faces = _centres(mesh, fit, spacing, seed)
+    points, faces = _centres(mesh, fit, spacing, overhang * spacing, seed)
     if count is not None and len(points) > 0 and abs(len(points) / count - 1) > 0.02:
         # One correction: saturation density varies a little with curvature and creases.
         spacing *= float(np.sqrt(len(points) / count))
-        points, faces = _centres(mesh, fit, spacing, seed)
+        fit.spacing = spacing
+        points, faces = _centres(mesh, fit, spacing, overhang * spacing, seed)
     if len(points) < 4:
         raise InputError(f"{label}: spacing {spacing:g} is too coarse: only {len(points)} splats fit")
     normals = _surface_normals(mesh, points, faces, features)
@@ -760,11 +848,11 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     # Start no smaller than each splat's local Voronoi cell needs (a planar
     # covering bound), so that the sampled coverage loop below has little left to do.
     radii = np.maximum(radii, cell_radii(points, normals, t1, t2, idx[:, 1:], radii))
-    tol = OVERHANG * spacing
-    limit = fit.radii(points, faces, MAX_RADIUS * spacing, tol)
+    bounds = dict(spacing=spacing, tol=overhang * spacing, sag=overhang * spacing)
+    limit = fit.radii(points, faces, MAX_RADIUS * spacing, bounds["tol"], bounds["sag"])
     state = _SplatSet(points, faces, normals, t1, t2, np.minimum(radii, limit), limit)
-    measured = _cover(state, mesh, target=coverage, seed=seed,
-                      insert=dict(fit=fit, spacing=spacing, tol=tol))
+    # Growth overshoots a little (within the bounds): fewer rounds.
+    measured = _cover(state, mesh, target=coverage, seed=seed, growth=1.3, insert=dict(fit=fit, **bounds))
     order = morton_order(state.positions)
     parts = face_components(mesh)[state.faces[order]]
     _, parts = np.unique(parts, return_inverse=True)  # parts that got splats, numbered 0..C-1
@@ -782,7 +870,7 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     return splats
 
 
-def _centres(mesh, fit: _Fit, spacing: float, seed: int):
+def _centres(mesh, fit: _Fit, spacing: float, tol: float, seed: int):
     """Feature rows, then dart throwing at `spacing` on the rest of the surface: no
     candidate nearer than `spacing` to a row centre, nor in the band along the
     features that the rows cover."""
@@ -790,8 +878,9 @@ def _centres(mesh, fit: _Fit, spacing: float, seed: int):
     rows, row_faces = np.zeros((0, 3)), np.zeros(0, np.int64)
     alive = None
     if fit.features.n_features:
-        rows, row_faces, _ = _feature_rows(fit, spacing, OVERHANG * spacing)
-        alive = fit.feature_distance(cand) >= 0.9 * _ROW_OFFSET * spacing
+        rows, row_faces = _feature_rows(fit, spacing, tol, seed)
+        band = 0.9 * _ROW_OFFSET * spacing
+        alive = fit.feature_distance(cand, upper=band) >= band
         if len(rows):
             near, _ = cKDTree(rows).query(cand, distance_upper_bound=spacing, workers=-1)
             alive &= ~np.isfinite(near)
@@ -905,7 +994,7 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
             _, nearest = tree.query(points[stuck])
             state.radii[np.unique(nearest)] *= growth
             continue
-        _insert_splats(state, mesh, points[stuck], faces[stuck], seed + round_, **insert)
+        _insert_splats(state, mesh, points[stuck], faces[stuck], seed + 64 * round_, growth=growth, **insert)
     else:
         # Rounds ran out while still growing: measure the final radii on a fresh sample.
         points, normals = surface_test_points(mesh, n_test, seed + 99_991)
@@ -914,17 +1003,54 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
     return measured
 
 
+def _pair_covers(pos, nrm, radius, points, normals, plane_tol: float = 0.5, normal_cos: float = 0.3):
+    """Whether each disk covers its paired point, by the test of _covering."""
+    off = points - pos
+    h = np.einsum("nd,nd->n", off, nrm)
+    inplane = np.sqrt(np.maximum(np.einsum("nd,nd->n", off, off) - h * h, 0.0))
+    return ((np.einsum("nd,nd->n", nrm, normals) > normal_cos)
+            & (np.abs(h) <= plane_tol * np.maximum(radius, inplane)) & (inplane <= radius))
+
+
 def _insert_splats(state: _SplatSet, mesh, points, faces, seed: int, *, fit: _Fit,
-                   spacing: float, tol: float) -> None:
-    """New splats at a blue-noise subset (half the spacing apart) of uncovered points
-    that no splat can reach, each as large as its fit allows, up to the spacing."""
-    priority = np.random.default_rng(seed).permutation(len(points))
-    chosen = _dart_throw(points, priority, 0.5 * spacing)
-    p, f = points[chosen], faces[chosen]
-    n = _surface_normals(mesh, p, f, fit.features)
-    t1, t2 = tangent_frames(n)
-    limit = fit.radii(p, f, MAX_RADIUS * spacing, tol)
-    state.append(positions=p, faces=f, normals=n, t1=t1, t2=t2, radii=np.minimum(limit, spacing), limit=limit)
+                   spacing: float, tol: float, sag: float, growth: float = 1.05, max_passes: int = 16) -> None:
+    """Cover `points` (uncovered, out of every splat's reach) with new splats: at a
+    blue-noise subset of them (half the spacing apart), each as large as its bound
+    allows up to the spacing (near a feature edge, moved away from it: see below);
+    new splats grow to the points they can reach, and the points still left get
+    the next pass."""
+    normals = np.asarray(mesh.face_normals, np.float64)[faces]
+    r_max = MAX_RADIUS * spacing
+    for pass_ in range(max_passes):
+        if len(points) == 0:
+            break
+        priority = np.random.default_rng(seed + pass_).permutation(len(points))
+        chosen = _dart_throw(points, priority, 0.5 * spacing)
+        p, f = points[chosen], faces[chosen]
+        n = _surface_normals(mesh, p, f, fit.features)
+        limit = fit.radii(p, f, r_max, tol, sag)
+        if fit.features.n_features:
+            # Near a feature edge a splat at the point itself can only be about tol
+            # large: put it a row's distance from the edge instead, where it still
+            # covers the point and a long stretch of the edge, if that holds.
+            q, qf = fit.away_from_features(p, f, _ROW_OFFSET * spacing, mesh)
+            moved = np.flatnonzero(np.any(q != p, axis=1))
+            qn = _surface_normals(mesh, q[moved], qf[moved], fit.features)
+            ql = fit.radii(q[moved], qf[moved], r_max, tol, sag)
+            ok = (_pair_covers(q[moved], qn, np.minimum(0.95 * ql, spacing), p[moved], normals[chosen[moved]])
+                  & (ql > limit[moved]))
+            sel = moved[ok]
+            p, f, n, limit = p.copy(), f.copy(), n.copy(), limit.copy()
+            p[sel], f[sel], n[sel], limit[sel] = q[sel], qf[sel], qn[ok], ql[ok]
+        t1, t2 = tangent_frames(n)
+        new = _SplatSet(p, f, n, t1, t2, np.minimum(limit, spacing), limit)
+        covered, best_idx, best_dist, reach = _covering(new, cKDTree(p), points, normals, limit=limit)
+        grow = ~covered & reach
+        np.maximum.at(new.radii, best_idx[grow], np.minimum(best_dist[grow] * growth, limit[best_idx[grow]]))
+        state.append(**dataclasses.asdict(new))
+        left = ~covered & ~reach
+        left[chosen] = False  # not covered even by its own splat (a degenerate spot): give up on it
+        points, faces, normals = points[left], faces[left], normals[left]
 
 
 # --------------------------------------------------------------------------- PLY
