@@ -1,5 +1,6 @@
 """Geometry stage: meshes in, splats out (METHOD.md section 2)."""
 import warnings
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -8,6 +9,10 @@ from scipy.spatial import cKDTree
 
 from taichi_splat import geometry as g
 from taichi_splat.errors import InputError
+
+MESHES = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
+needs_meshes = pytest.mark.skipif(not (MESHES / "sofa_liver2.obj").exists(), reason="../shared/meshes not present")
+SHARED = {"liver": MESHES / "sofa_liver2.obj", "bunny": MESHES / "sofa_Bunny.stl"}
 
 
 def l_prism(size=1.0, depth=0.6):
@@ -130,6 +135,140 @@ def test_bad_arguments():
         g.sample_splats(mesh, count=100, coverage=1.5)
     with pytest.raises(InputError, match="unknown shape"):
         g.make_shape("teapot")
+
+
+# --------------------------------------------------------------------------- outline fidelity (issue #12)
+def thin_plate(thickness=0.05):
+    return trimesh.creation.box(extents=(2.0, 2.0, thickness))
+
+
+def box_overhang(splats, half_extents):
+    """Per splat on an axis-aligned box centred at the origin: how far (in units of
+    the spacing) its disk reaches past the edges of its face."""
+    n, c, r = splats.normals.astype(float), splats.positions.astype(float), splats.radii.astype(float)
+    axis = np.argmax(np.abs(n), axis=1)
+    out = np.zeros(len(splats))
+    for a in range(3):
+        sel = axis == a
+        out[sel] = np.max([np.abs(c[sel, b]) + r[sel] - half_extents[b] for b in range(3) if b != a], axis=0)
+    return out / splats.spacing
+
+
+def face_normal_fraction(mesh, splats, tol_deg=0.01):
+    """Fraction of splats whose normal is the face normal of their triangle."""
+    _, _, tri = trimesh.proximity.closest_point(mesh, splats.positions.astype(float))
+    cos = np.einsum("nd,nd->n", splats.normals.astype(float), mesh.face_normals[tri])
+    return float(np.mean(cos > np.cos(np.radians(tol_deg))))
+
+
+@pytest.fixture(scope="module")
+def creased_splats():
+    out = {}
+    for name, mesh in (("box", g.make_shape("box")), ("plate", thin_plate()), ("torus", g.make_shape("torus"))):
+        out[name] = mesh, g.sample_splats(mesh, count=3000, seed=1)
+    return out
+
+
+@pytest.mark.parametrize("name", ["box", "plate", "torus"])
+def test_no_oversized_splats_on_creases_and_thin_parts(creased_splats, name):
+    mesh, s = creased_splats[name]
+    r = s.radii
+    assert r.max() <= g.MAX_RADIUS * s.spacing * (1 + 1e-6)
+    assert r.max() <= 2.0 * np.median(r), (name, r.max() / np.median(r))
+    # More splats rather than bigger ones, but not many more.
+    assert 0.95 * 3000 <= len(s) <= 1.2 * 3000, len(s)
+    assert s.coverage >= 0.999
+    assert g.coverage_fraction(s, mesh, seed=31) >= 0.999
+
+
+@pytest.mark.parametrize("name", ["box", "plate"])
+def test_disks_stop_at_the_edges(creased_splats, name):
+    """Past a box's or a thin plate's edges a disk reaches at most OVERHANG x spacing
+    (a few at corners up to the radius floor)."""
+    mesh, s = creased_splats[name]
+    over = box_overhang(s, mesh.bounds[1])
+    assert np.percentile(over, 99) <= g.OVERHANG + 1e-4
+    assert over.max() <= g.MIN_RADIUS + 1e-4
+
+
+@needs_meshes
+@pytest.mark.parametrize("name", ["liver", "bunny"])
+@pytest.mark.parametrize("count", [1200, 8000])
+def test_shared_meshes_radius_ratio_and_coverage(name, count):
+    mesh, _ = g.load_mesh(SHARED[name])
+    s = g.sample_splats(mesh, count=count, seed=0)
+    assert s.radii.max() <= 2.5 * np.median(s.radii)
+    assert s.coverage >= 0.999
+    # The count: exceeded where thin parts and curvature need smaller disks (the
+    # bunny's ears at 1200), within 10 % at 8000.
+    assert count * 0.97 <= len(s) <= count * (2.3 if count < 8000 else 1.1), len(s)
+
+
+def test_smooth_normals_on_smooth_meshes_face_normals_at_creases(creased_splats):
+    sphere = trimesh.creation.icosphere(subdivisions=3)
+    assert face_normal_fraction(sphere, g.sample_splats(sphere, count=2000, seed=0)) < 0.01
+    box, s = creased_splats["box"]
+    assert face_normal_fraction(box, s) == 1.0
+    # Corner normals: vertex normals on a smooth mesh, face normals on a box.
+    f = g.mesh_features(sphere)
+    assert f.n_features == 0 and np.allclose(f.corner_normals, sphere.vertex_normals[sphere.faces], atol=1e-9)
+    f = g.mesh_features(box)
+    assert f.n_features == 24 and np.allclose(f.corner_normals, box.face_normals[:, None, :], atol=1e-12)
+
+
+def test_crease_rule_splits_fans_only_across_creases():
+    """A cylinder: smooth around its side (adjacent faces 11.25 degrees apart, more
+    than a 30-degree-per-corner rule on a coarse mesh tolerates), creased at the caps."""
+    cyl = trimesh.creation.cylinder(radius=1.0, height=2.0, sections=12)  # 30 degrees between side faces
+    f = g.mesh_features(cyl)
+    side = np.abs(cyl.face_normals[:, 2]) < 0.5
+    cn = f.corner_normals[side]
+    assert np.allclose(cn[..., 2], 0.0, atol=1e-9)          # side corners: no cap contribution
+    assert not np.allclose(cn, cyl.face_normals[side][:, None, :])  # but smooth around the side
+    s = g.sample_splats(cyl, count=1500, seed=0)
+    on_side = np.abs(s.normals[:, 2]) < 0.5
+    assert face_normal_fraction(cyl, g.Splats.from_arrays(s.positions[on_side], s.normals[on_side],
+                                                          s.radii[on_side])) < 0.05
+    assert np.allclose(np.abs(s.normals[~on_side, 2]), 1.0, atol=1e-5)  # caps: face normals
+
+
+@needs_meshes
+def test_shared_liver_gets_smooth_normals():
+    mesh, _ = g.load_mesh(SHARED["liver"])
+    assert face_normal_fraction(mesh, g.sample_splats(mesh, count=4000, seed=0)) < 0.01
+
+
+def test_determinism_with_features_and_insertion():
+    mesh = thin_plate()
+    a = g.sample_splats(mesh, count=1500, seed=2)
+    b = g.sample_splats(mesh, count=1500, seed=2)
+    for name in ("positions", "normals", "tangent_u", "tangent_v", "radii"):
+        assert np.array_equal(getattr(a, name), getattr(b, name)), name
+    assert a.coverage == b.coverage
+
+
+def test_raster_silhouette_is_the_ray_cast():
+    """The benchmark's fast reference silhouette gives render.mesh_silhouette's pixels."""
+    from taichi_splat.bench.sampling import raster_silhouette
+    from taichi_splat.render import Camera, mesh_silhouette
+    for mesh in (l_prism(), g.make_shape("torus", subdivisions=2)):
+        cam = Camera.framing(*mesh.bounds, direction=(0.3, 0.5, 1.0), aspect=64 / 48)
+        assert np.array_equal(raster_silhouette(mesh.vertices, mesh.faces, cam, 64, 48),
+                              mesh_silhouette(mesh.vertices, mesh.faces, cam, 64, 48))
+
+
+@needs_meshes
+@pytest.mark.parametrize("name", ["liver", "bunny"])
+def test_silhouette_iou_at_8000_on_shared_meshes(name):
+    """Splats drawn as the pipeline draws them at rest (axes = tangent frame x radius)
+    against the mesh's silhouette (bench.sampling: 320x240, three directions)."""
+    from taichi_splat import runtime
+    from taichi_splat.bench import sampling
+    runtime.ensure_init()
+    mesh, _ = g.load_mesh(SHARED[name])
+    s = g.sample_splats(mesh, count=8000, seed=0)
+    scores = sampling.splat_ious(s, sampling.silhouettes(name, mesh))
+    assert np.mean(scores) >= 0.99 and min(scores) >= 0.988, scores
 
 
 # --------------------------------------------------------------------------- meshes

@@ -8,7 +8,9 @@ largest / median radius ratio, the coverage it stored and an independent one
 their triangle's face normal, the time of sample_splats, and the silhouette IoU
 of the splats (drawn by SplatRenderer at 320x240, axes = tangent frame x radius,
 as the pipeline does at rest) against a ray cast of the mesh
-(render.mesh_silhouette) from three directions framed on the mesh bounds.
+(render.mesh_silhouette; by default computed as raster_silhouette, which gives
+the same pixels much faster; --raycast for the ray cast itself) from three
+directions framed on the mesh bounds (Camera.framing).
 
 Objects: the shared real meshes (loaded with geometry.load_mesh, in their own
 units), procedural shapes by name (make_shape, size 1) and "plate" (a thin box
@@ -52,14 +54,45 @@ def face_normal_fraction(mesh, splats, tol_deg: float = 0.01) -> float:
     return float(np.mean(cos > np.cos(np.radians(tol_deg))))
 
 
+def raster_silhouette(vertices, faces, camera, width: int, height: int) -> np.ndarray:
+    """The silhouette render.mesh_silhouette ray casts (pixels whose centre ray meets
+    the mesh), computed by testing pixel centres against the projected triangles:
+    the same pixels (when the whole mesh is in front of the eye; otherwise this
+    falls back to the ray cast), some thousand times faster."""
+    from taichi_splat.render import mesh_silhouette
+    px, py, z = camera.project(np.asarray(vertices, np.float64), width, height)
+    tri = np.asarray(faces)
+    if not np.all(z > camera.near):
+        return mesh_silhouette(vertices, faces, camera, width, height)
+    X, Y = px[tri], py[tri]                                   # (T, 3) pixel coordinates
+    x0 = np.clip(np.ceil(X.min(1) - 0.5), 0, width).astype(np.int64)
+    x1 = np.clip(np.floor(X.max(1) - 0.5) + 1, 0, width).astype(np.int64)
+    y0 = np.clip(np.ceil(Y.min(1) - 0.5), 0, height).astype(np.int64)
+    y1 = np.clip(np.floor(Y.max(1) - 0.5) + 1, 0, height).astype(np.int64)
+    w, h = np.maximum(x1 - x0, 0), np.maximum(y1 - y0, 0)
+    n = w * h
+    t = np.repeat(np.arange(len(tri)), n)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    cx, cy = x0[t] + k % np.maximum(w[t], 1), y0[t] + k // np.maximum(w[t], 1)
+    sx, sy = cx + 0.5, cy + 0.5
+    e = [(X[t, j1] - X[t, j0]) * (sy - Y[t, j0]) - (Y[t, j1] - Y[t, j0]) * (sx - X[t, j0])
+         for j0, j1 in ((0, 1), (1, 2), (2, 0))]
+    inside = ((e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0)) | ((e[0] <= 0) & (e[1] <= 0) & (e[2] <= 0))
+    out = np.zeros((height, width), bool)
+    out[cy[inside], cx[inside]] = True
+    return out
+
+
 _SIL_CACHE: dict = {}
+RAYCAST = False  # --raycast: the reference silhouettes by render.mesh_silhouette itself
 
 
 def silhouettes(name: str, mesh):
     from taichi_splat.render import Camera, mesh_silhouette
     if name not in _SIL_CACHE:
         cams = [Camera.framing(*mesh.bounds, direction=d, aspect=WIDTH / HEIGHT) for d in DIRECTIONS]
-        _SIL_CACHE[name] = [(c, mesh_silhouette(mesh.vertices, mesh.faces, c, WIDTH, HEIGHT)) for c in cams]
+        sil = mesh_silhouette if RAYCAST else raster_silhouette
+        _SIL_CACHE[name] = [(c, sil(mesh.vertices, mesh.faces, c, WIDTH, HEIGHT)) for c in cams]
     return _SIL_CACHE[name]
 
 
@@ -104,7 +137,10 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--objects", default="liver,bunny,box,sphere")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--raycast", action="store_true", help="reference silhouettes by render.mesh_silhouette")
     args = ap.parse_args(argv)
+    global RAYCAST
+    RAYCAST = args.raycast
     runtime.ensure_init()
     rows = []
     print(f"{'object':8} {'req':>6} {'splats':>6} {'ratio':>6} {'max/med r':>9} {'max r/d':>7} {'cover':>7} "
