@@ -523,13 +523,16 @@ def spacing_for_count(area: float, count: int) -> float:
 
 
 # --------------------------------------------------------------------------- fitting disks to the mesh
-# Radii are bounded so that no disk stands off the surface by more than about
-# OVERHANG x spacing (METHOD.md 2.3): past a feature edge (crease, border) the disk
-# may reach that far, and on a curved surface its rim may rise that far off it
-# (the sag r^2 kappa / 2 of a tangent disk). No radius exceeds MAX_RADIUS x spacing.
-# Holes this leaves are filled with more splats, not bigger ones.
+# Radii are bounded so that no disk stands off the surface by much (METHOD.md 2.3):
+# past a feature edge (crease, border) a disk may reach OVERHANG x spacing, and on a
+# curved surface its rim may rise _SAG_FACTOR times that off it (the sag r^2 kappa / 2
+# of a tangent disk; it shows on the outline only where the rim points outward,
+# while the rows along a feature reach past it all along). No radius exceeds
+# MAX_RADIUS x spacing, and no bound goes below MIN_RADIUS x spacing. Holes this
+# leaves are filled with more splats, not bigger ones.
 MAX_RADIUS = 1.5
-OVERHANG = 0.1              # x spacing: past a feature edge, and off a curved surface
+OVERHANG = 0.1              # x spacing: past a feature edge
+_SAG_FACTOR = 2.0           # off a curved surface: this x OVERHANG (see _Fit.radii)
 MIN_RADIUS = 0.25           # no bound below this, x spacing
 _ROW_OFFSET = 0.5           # feature rows: distance from the feature edge, x spacing
 
@@ -801,17 +804,18 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     (dart throwing at `spacing`) on the rest. Normals: smooth across smooth edges,
     the face's own at creases (mesh_features). Radii: a start from the neighbour
     distances and the local Voronoi cells, bounded by MAX_RADIUS x spacing and by
-    what keeps each disk within `overhang` x spacing of the surface (past a feature
-    edge, and off a curved surface: _Fit.radii). Coverage is then verified on
+    what keeps each disk near the surface: `overhang` x spacing past a feature edge,
+    twice that off a curved surface (_Fit.radii). Coverage is then verified on
     random surface points: a splat that can reach an uncovered point within its
     bound grows to it; where none can, new splats fill in (_insert_splats).
 
     `count` sets the spacing so that the centres number about `count` (within
     about 2 %); the splats added to close holes come on top: none on smooth shapes
     whose curvature the spacing resolves, more where a bound holds many radii below
-    the spacing (thin parts, tight curves, crease-ridden coarse meshes; up to about
-    2x on the shared bunny at 1200). A larger `overhang` trades outline fidelity
-    for fewer splats.
+    the spacing (thin parts, tight curves, crease-ridden coarse meshes: +40 % on
+    the shared bunny at 1200, whose ears are about one spacing thick; +1-2 % on
+    shapes with creases at 8000). A larger `overhang` trades outline fidelity for
+    fewer splats.
     """
     if (spacing is None) == (count is None):
         raise InputError(f"{label}: give exactly one of spacing and count")
@@ -848,7 +852,7 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     # Start no smaller than each splat's local Voronoi cell needs (a planar
     # covering bound), so that the sampled coverage loop below has little left to do.
     radii = np.maximum(radii, cell_radii(points, normals, t1, t2, idx[:, 1:], radii))
-    bounds = dict(spacing=spacing, tol=overhang * spacing, sag=overhang * spacing)
+    bounds = dict(spacing=spacing, tol=overhang * spacing, sag=_SAG_FACTOR * overhang * spacing)
     limit = fit.radii(points, faces, MAX_RADIUS * spacing, bounds["tol"], bounds["sag"])
     state = _SplatSet(points, faces, normals, t1, t2, np.minimum(radii, limit), limit)
     # Growth overshoots a little (within the bounds): fewer rounds.

@@ -200,8 +200,8 @@ def test_shared_meshes_radius_ratio_and_coverage(name, count):
     assert s.radii.max() <= 2.5 * np.median(s.radii)
     assert s.coverage >= 0.999
     # The count: exceeded where thin parts and curvature need smaller disks (the
-    # bunny's ears at 1200), within 10 % at 8000.
-    assert count * 0.97 <= len(s) <= count * (2.3 if count < 8000 else 1.1), len(s)
+    # bunny's ears at 1200), within 5 % at 8000.
+    assert count * 0.97 <= len(s) <= count * (1.5 if count < 8000 else 1.05), len(s)
 
 
 def test_smooth_normals_on_smooth_meshes_face_normals_at_creases(creased_splats):

@@ -3,7 +3,8 @@
     python -m taichi_splat.bench.sampling [--counts 1200,8000] [--objects liver,bunny,box,sphere] [--json out.json]
 
 Per object and requested count: the splat count sample_splats returns, the
-largest / median radius ratio, the coverage it stored and an independent one
+largest / median radius ratio, on the box and the plate how far disks reach past
+the face edges (in spacings), the coverage it stored and an independent one
 (coverage_fraction on a fresh sample), the fraction of splats whose normal is
 their triangle's face normal, the time of sample_splats, and the silhouette IoU
 of the splats (drawn by SplatRenderer at 320x240, axes = tangent frame x radius,
@@ -43,6 +44,18 @@ def load(name: str):
     if name == "plate":
         return trimesh.creation.box(extents=(2.0, 2.0, 0.1))
     return geometry.make_shape(name)
+
+
+def box_overhang(splats, half_extents) -> np.ndarray:
+    """Per splat on an axis-aligned box centred at the origin (box, plate): how far,
+    in units of the spacing, its disk reaches past the edges of its face."""
+    n, c, r = splats.normals.astype(float), splats.positions.astype(float), splats.radii.astype(float)
+    axis = np.argmax(np.abs(n), axis=1)
+    out = np.zeros(len(splats))
+    for a in range(3):
+        sel = axis == a
+        out[sel] = np.max([np.abs(c[sel, b]) + r[sel] - half_extents[b] for b in range(3) if b != a], axis=0)
+    return out / splats.spacing
 
 
 def face_normal_fraction(mesh, splats, tol_deg: float = 0.01) -> float:
@@ -127,6 +140,8 @@ def measure(name: str, count: int, seed: int = 0) -> dict:
             "coverage_independent": geometry.coverage_fraction(s, mesh, n_samples=200_000, seed=777),
             "face_normal_fraction": face_normal_fraction(mesh, s),
             "iou": ious, "iou_min": min(ious), "sample_s": dt,
+            "overhang_max": float(box_overhang(s, mesh.bounds[1]).max()) if name in ("box", "plate") else None,
+            "overhang_p99": float(np.percentile(box_overhang(s, mesh.bounds[1]), 99)) if name in ("box", "plate") else None,
             "warnings": [str(w.message) for w in caught]}
 
 
@@ -144,7 +159,7 @@ def main(argv=None) -> list[dict]:
     runtime.ensure_init()
     rows = []
     print(f"{'object':8} {'req':>6} {'splats':>6} {'ratio':>6} {'max/med r':>9} {'max r/d':>7} {'cover':>7} "
-          f"{'indep':>7} {'facen':>6} {'IoU (3 views)':>22} {'time s':>7}")
+          f"{'indep':>7} {'facen':>6} {'IoU (3 views)':>22} {'time s':>7} {'over/d max,p99':>14}")
     for name in args.objects.split(","):
         if name in MESHES and not MESHES[name].exists():
             print(f"{name}: {MESHES[name]} missing, skipped")
@@ -155,7 +170,9 @@ def main(argv=None) -> list[dict]:
             print(f"{name:8} {count:6d} {row['splats']:6d} {row['count_ratio']:6.3f} "
                   f"{row['max_over_median_radius']:9.2f} {row['max_radius_over_spacing']:7.2f} "
                   f"{row['coverage']:7.4f} {row['coverage_independent']:7.4f} {row['face_normal_fraction']:6.3f} "
-                  f"{' '.join(f'{v:.4f}' for v in row['iou']):>22} {row['sample_s']:7.2f}", flush=True)
+                  f"{' '.join(f'{v:.4f}' for v in row['iou']):>22} {row['sample_s']:7.2f}"
+                  + (f" {row['overhang_max']:6.2f},{row['overhang_p99']:5.2f}" if row["overhang_max"] is not None else ""),
+                  flush=True)
             for w in row["warnings"]:
                 print(f"    warning: {w}")
     if args.json:
