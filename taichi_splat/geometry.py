@@ -605,7 +605,7 @@ class _Fit:
         self.face_kappa = kappa
         self.vertex_kappa = np.zeros(len(mesh.vertices))
         np.maximum.at(self.vertex_kappa, np.asarray(mesh.faces).reshape(-1), np.repeat(kappa, 3))
-        self.vertex_tree = cKDTree(np.asarray(mesh.vertices, np.float64))
+        self.vertices = np.asarray(mesh.vertices, np.float64)
 
     def feature_distance(self, x: np.ndarray, upper: float = np.inf) -> np.ndarray:
         """Distance to the nearest feature edge (inf where above `upper`)."""
@@ -635,24 +635,30 @@ class _Fit:
         that stands off the surface by at most `tol` past a feature and `sag` on a
         curved surface: the distance to the nearest feature edge plus tol, and
         sqrt(2 sag / kappa) for the largest normal-field curvature kappa of its face
-        and of the mesh vertices the disk reaches."""
+        and of the mesh vertices the disk reaches (all of them, however fine the mesh)."""
         r = np.full(len(points), float(r_max))
         if len(points) == 0:
             return r
         if self.features.n_features:
             r = np.minimum(r, self.feature_distance(points, upper=r_max) + tol)
-        k = min(8, self.vertex_tree.n)
-        vertex_kappa = np.concatenate([self.vertex_kappa, [0.0]])
         own = self.face_kappa[faces]
-
-        dist, idx = self.vertex_tree.query(points, k=k, workers=-1)
-        dist = dist.reshape(len(points), k)
-        near_kappa = vertex_kappa[np.minimum(idx, self.vertex_tree.n)].reshape(len(points), k)
+        # Curved vertices that can bound a disk at all (their sag bound is below r_max),
+        # with every splat within r_max of them.
+        curved = np.flatnonzero(self.vertex_kappa > 2.0 * sag / r_max**2)
+        pairs = None
+        if len(curved):
+            near = cKDTree(points).sparse_distance_matrix(
+                cKDTree(self.vertices[curved]), r_max, output_type="ndarray")
+            pairs = near["i"], self.vertex_kappa[curved][near["j"]], near["v"]
 
         def sag_bound(reach):  # the sag bound of a disk reaching `reach` (per splat)
-            vk = np.where(dist <= reach[:, None], near_kappa, 0.0)
+            kappa = own.copy()
+            if pairs is not None:
+                i, vk, dist = pairs
+                sel = dist <= reach[i]
+                np.maximum.at(kappa, i[sel], vk[sel])
             with np.errstate(divide="ignore"):
-                return np.sqrt(2.0 * sag / np.maximum(own, vk.max(axis=1)))
+                return np.sqrt(2.0 * sag / kappa)
 
         # The bound falls as the reach grows: the bound for reach r_max is safe, and
         # so is the bound for that smaller reach wherever it is no larger than its own.

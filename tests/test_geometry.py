@@ -191,6 +191,21 @@ def test_disks_stop_at_the_edges(creased_splats, name):
     assert over.max() <= g.MIN_RADIUS + 1e-4
 
 
+def test_disks_stop_at_a_thin_smooth_rim():
+    """A lens (a sphere squashed to a tenth): its rim is smooth on the mesh (no crease)
+    but far tighter than the spacing; disks near it must not reach past the outline."""
+    lens = trimesh.creation.icosphere(subdivisions=4)
+    lens.apply_scale((1.0, 1.0, 0.1))
+    s = g.sample_splats(lens, count=1500, seed=0)
+    c, n, r = s.positions.astype(float), s.normals.astype(float), s.radii.astype(float)
+    rho = np.linalg.norm(c[:, :2], axis=1)
+    radial = np.c_[c[:, :2] / rho[:, None], np.zeros(len(c))]
+    in_plane = radial - np.einsum("nd,nd->n", radial, n)[:, None] * n
+    reach = (rho + r * np.linalg.norm(in_plane[:, :2], axis=1) - 1.0) / s.spacing  # past the equator
+    assert reach.max() <= 0.3, reach.max()   # (before issue #12: 1.3)
+    assert s.coverage >= 0.999
+
+
 @needs_meshes
 @pytest.mark.parametrize("name", ["liver", "bunny"])
 @pytest.mark.parametrize("count", [1200, 8000])

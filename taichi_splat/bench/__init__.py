@@ -1,10 +1,11 @@
 """Benchmarks, apart from the runtime stages: `compare` (splats vs points at equal
 visual quality, and the runner behind `taichi-splat bench`), `solver`, `render`,
-`geometry`, `solid`, and `numpy_reference` (the NumPy float64 reference step the
+`geometry`, `sampling` (outline fidelity of the sampled splats), `solid`, and
+`numpy_reference` (the NumPy float64 reference step the
 solver benchmark times and the tests check against).
 
     python -m taichi_splat.bench [--what all|geometry|solver|render|compare|scaling] [--quick]
-    python -m taichi_splat.bench.solver | .render | .geometry | .solid
+    python -m taichi_splat.bench.solver | .render | .geometry | .sampling | .solid
 """
 
 
