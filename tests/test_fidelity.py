@@ -190,7 +190,7 @@ def test_closed_object_shows_no_interior_colour(name, count):
 @needs_meshes
 @pytest.mark.parametrize("name", [
     "liver",  # passes today (0.995 at this view; the issue measured 0.985)
-    pytest.param("bunny", marks=pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: overhanging splats, IoU 0.980")),
+    "bunny",
 ])
 def test_silhouette_iou_at_8000_splats(name):
     m = F.silhouette_measure(name, 8000, W, H)

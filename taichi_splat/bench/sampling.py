@@ -1,0 +1,184 @@
+"""Sampling fidelity benchmark (issue #12): how well splats respect the mesh outline.
+
+    python -m taichi_splat.bench.sampling [--counts 1200,8000] [--objects liver,bunny,box,sphere] [--json out.json]
+
+Per object and requested count: the splat count sample_splats returns, the
+largest / median radius ratio, on the box and the plate how far disks reach past
+the face edges (in spacings), the coverage it stored and an independent one
+(coverage_fraction on a fresh sample), the fraction of splats whose normal is
+their triangle's face normal, the time of sample_splats, and the silhouette IoU
+of the splats (drawn by SplatRenderer at 320x240, axes = tangent frame x radius,
+as the pipeline does at rest) against a ray cast of the mesh
+(render.mesh_silhouette; by default computed as raster_silhouette, which gives
+the same pixels much faster; --raycast for the ray cast itself) from three
+directions framed on the mesh bounds (Camera.framing).
+
+Objects: the shared real meshes (loaded with geometry.load_mesh, in their own
+units), procedural shapes by name (make_shape, size 1) and "plate" (a thin box
+2 x 2 x 0.1). Imports are absolute, so the file also runs against another
+checkout put first on PYTHONPATH (for before/after figures).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+SHARED_MESHES = Path(os.environ.get("TAICHI_SPLAT_MESHES", Path(__file__).resolve().parents[3] / "shared" / "meshes"))
+MESHES = {"liver": SHARED_MESHES / "sofa_liver2.obj", "bunny": SHARED_MESHES / "sofa_Bunny.stl"}
+DIRECTIONS = ((0.55, 0.4, 1.0), (-1.0, 0.25, -0.4), (0.2, -0.9, 0.5))
+WIDTH, HEIGHT = 320, 240
+
+
+def load(name: str):
+    import trimesh
+
+    from taichi_splat import geometry
+    if name in MESHES:
+        return geometry.load_mesh(str(MESHES[name]))[0]
+    if name == "plate":
+        return trimesh.creation.box(extents=(2.0, 2.0, 0.1))
+    return geometry.make_shape(name)
+
+
+def box_overhang(splats, half_extents) -> np.ndarray:
+    """Per splat on an axis-aligned box centred at the origin (box, plate): how far,
+    in units of the spacing, its disk reaches past the edges of its face."""
+    n, c, r = splats.normals.astype(float), splats.positions.astype(float), splats.radii.astype(float)
+    axis = np.argmax(np.abs(n), axis=1)
+    out = np.zeros(len(splats))
+    for a in range(3):
+        sel = axis == a
+        out[sel] = np.max([np.abs(c[sel, b]) + r[sel] - half_extents[b] for b in range(3) if b != a], axis=0)
+    return out / splats.spacing
+
+
+def face_normal_fraction(mesh, splats, tol_deg: float = 0.01) -> float:
+    """Fraction of splats whose normal is (within tol_deg) the face normal of the
+    nearest triangle."""
+    import trimesh
+    _, _, tri = trimesh.proximity.closest_point(mesh, splats.positions.astype(np.float64))
+    cos = np.einsum("nd,nd->n", splats.normals.astype(np.float64), mesh.face_normals[tri])
+    return float(np.mean(cos > np.cos(np.radians(tol_deg))))
+
+
+def raster_silhouette(vertices, faces, camera, width: int, height: int) -> np.ndarray:
+    """The silhouette render.mesh_silhouette ray casts (pixels whose centre ray meets
+    the mesh), computed by testing pixel centres against the projected triangles:
+    the same pixels (when the whole mesh is in front of the eye; otherwise this
+    falls back to the ray cast), some thousand times faster."""
+    from taichi_splat.render import mesh_silhouette
+    px, py, z = camera.project(np.asarray(vertices, np.float64), width, height)
+    tri = np.asarray(faces)
+    if not np.all(z > camera.near):
+        return mesh_silhouette(vertices, faces, camera, width, height)
+    X, Y = px[tri], py[tri]                                   # (T, 3) pixel coordinates
+    x0 = np.clip(np.ceil(X.min(1) - 0.5), 0, width).astype(np.int64)
+    x1 = np.clip(np.floor(X.max(1) - 0.5) + 1, 0, width).astype(np.int64)
+    y0 = np.clip(np.ceil(Y.min(1) - 0.5), 0, height).astype(np.int64)
+    y1 = np.clip(np.floor(Y.max(1) - 0.5) + 1, 0, height).astype(np.int64)
+    w, h = np.maximum(x1 - x0, 0), np.maximum(y1 - y0, 0)
+    n = w * h
+    t = np.repeat(np.arange(len(tri)), n)
+    k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)
+    cx, cy = x0[t] + k % np.maximum(w[t], 1), y0[t] + k // np.maximum(w[t], 1)
+    sx, sy = cx + 0.5, cy + 0.5
+    e = [(X[t, j1] - X[t, j0]) * (sy - Y[t, j0]) - (Y[t, j1] - Y[t, j0]) * (sx - X[t, j0])
+         for j0, j1 in ((0, 1), (1, 2), (2, 0))]
+    inside = ((e[0] >= 0) & (e[1] >= 0) & (e[2] >= 0)) | ((e[0] <= 0) & (e[1] <= 0) & (e[2] <= 0))
+    out = np.zeros((height, width), bool)
+    out[cy[inside], cx[inside]] = True
+    return out
+
+
+_SIL_CACHE: dict = {}
+RAYCAST = False  # --raycast: the reference silhouettes by render.mesh_silhouette itself
+
+
+def silhouettes(name: str, mesh):
+    from taichi_splat.render import Camera, mesh_silhouette
+    if name not in _SIL_CACHE:
+        cams = [Camera.framing(*mesh.bounds, direction=d, aspect=WIDTH / HEIGHT) for d in DIRECTIONS]
+        sil = mesh_silhouette if RAYCAST else raster_silhouette
+        _SIL_CACHE[name] = [(c, sil(mesh.vertices, mesh.faces, c, WIDTH, HEIGHT)) for c in cams]
+    return _SIL_CACHE[name]
+
+
+def splat_ious(splats, sils, renderer=None) -> list[float]:
+    from taichi_splat.render import SplatRenderer, iou
+    r = splats.radii.astype(np.float32)[:, None]
+    au, av = splats.tangent_u * r, splats.tangent_v * r
+    col = np.tile(np.float32([0.85, 0.45, 0.40]), (len(splats), 1))
+    if renderer is None or renderer.capacity < len(splats):
+        renderer = SplatRenderer(WIDTH, HEIGHT, max(len(splats), 1))
+    out = []
+    for cam, sil in sils:
+        renderer.render(cam, splats.positions, au, av, splats.normals, col, n=len(splats))
+        out.append(iou(renderer.mask(), sil))
+    return out
+
+
+def measure(name: str, count: int, seed: int = 0) -> dict:
+    from taichi_splat import geometry
+    mesh = load(name)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        t0 = time.perf_counter()
+        s = geometry.sample_splats(mesh, count=count, seed=seed)
+        dt = time.perf_counter() - t0
+    radii = s.radii.astype(np.float64)
+    ious = splat_ious(s, silhouettes(name, mesh))
+    return {"object": name, "requested": count, "splats": len(s), "count_ratio": len(s) / count,
+            "max_over_median_radius": float(radii.max() / np.median(radii)),
+            "max_radius_over_spacing": float(radii.max() / s.spacing),
+            "coverage": float(s.coverage),
+            "coverage_independent": geometry.coverage_fraction(s, mesh, n_samples=200_000, seed=777),
+            "face_normal_fraction": face_normal_fraction(mesh, s),
+            "iou": ious, "iou_min": min(ious), "sample_s": dt,
+            "overhang_max": float(box_overhang(s, mesh.bounds[1]).max()) if name in ("box", "plate") else None,
+            "overhang_p99": float(np.percentile(box_overhang(s, mesh.bounds[1]), 99)) if name in ("box", "plate") else None,
+            "warnings": [str(w.message) for w in caught]}
+
+
+def main(argv=None) -> list[dict]:
+    from taichi_splat import runtime
+    ap = argparse.ArgumentParser(prog="python -m taichi_splat.bench.sampling", description=__doc__.splitlines()[0])
+    ap.add_argument("--counts", default="1200,8000")
+    ap.add_argument("--objects", default="liver,bunny,box,sphere")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--raycast", action="store_true", help="reference silhouettes by render.mesh_silhouette")
+    args = ap.parse_args(argv)
+    global RAYCAST
+    RAYCAST = args.raycast
+    runtime.ensure_init()
+    rows = []
+    print(f"{'object':8} {'req':>6} {'splats':>6} {'ratio':>6} {'max/med r':>9} {'max r/d':>7} {'cover':>7} "
+          f"{'indep':>7} {'facen':>6} {'IoU (3 views)':>22} {'time s':>7} {'over/d max,p99':>14}")
+    for name in args.objects.split(","):
+        if name in MESHES and not MESHES[name].exists():
+            print(f"{name}: {MESHES[name]} missing, skipped")
+            continue
+        for count in (int(c) for c in args.counts.split(",")):
+            row = measure(name, count, args.seed)
+            rows.append(row)
+            print(f"{name:8} {count:6d} {row['splats']:6d} {row['count_ratio']:6.3f} "
+                  f"{row['max_over_median_radius']:9.2f} {row['max_radius_over_spacing']:7.2f} "
+                  f"{row['coverage']:7.4f} {row['coverage_independent']:7.4f} {row['face_normal_fraction']:6.3f} "
+                  f"{' '.join(f'{v:.4f}' for v in row['iou']):>22} {row['sample_s']:7.2f}"
+                  + (f" {row['overhang_max']:6.2f},{row['overhang_p99']:5.2f}" if row["overhang_max"] is not None else ""),
+                  flush=True)
+            for w in row["warnings"]:
+                print(f"    warning: {w}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(rows, indent=1))
+    return rows
+
+
+if __name__ == "__main__":
+    main()
