@@ -138,6 +138,7 @@ def fit_normal_gradients(
 def normal_gradients(centers, axes_u, axes_v, normals, neighbours=None) -> tuple[np.ndarray, np.ndarray]:
     """``fit_normal_gradients`` for numpy arrays (static splat sets, tests,
     benchmarks): (du, dv) as float32 (N, 3) arrays."""
+    runtime.ensure_init()
     centers = np.ascontiguousarray(centers, np.float32)
     n = len(centers)
     if neighbours is None:
