@@ -162,13 +162,17 @@ def test_splat_prints_the_file_size_and_the_memory_apart(tmp_path):
     assert f"-> {out} ({size} bytes; {info['memory_bytes']} bytes of splat arrays in memory)" in res.stderr
 
 
-def test_splat_warns_when_the_coverage_target_is_missed(tmp_path):
-    soup = triangle_soup(tmp_path / "soup.stl")
-    res = run_cli("splat", str(soup), "--count", "150", "-o", str(tmp_path / "s.ply"))
-    assert res.returncode == 0, res.stderr
-    info = json.loads(res.stdout)
-    assert info["coverage"] < 0.999  # this case misses the default target
-    line = [ln for ln in res.stderr.splitlines() if "below the target" in ln]
+def test_splat_warns_when_the_coverage_target_is_missed(tmp_path, monkeypatch, capfd):
+    # The sampler inserts splats until the target is met, so no ordinary mesh
+    # misses it any more: make its coverage loop come up short.
+    from taichi_splat import cli, geometry
+    real = geometry._cover
+    monkeypatch.setattr(geometry, "_cover", lambda *a, **kw: min(real(*a, **kw), 0.98))
+    assert cli.main(["splat", "torus", "--count", "300", "-o", str(tmp_path / "s.ply")]) == 0
+    out, err = capfd.readouterr()
+    info = json.loads(out)
+    assert info["coverage"] < 0.999
+    line = [ln for ln in err.splitlines() if "below the target" in ln]
     assert len(line) == 1 and line[0].startswith("warning: ")
     assert f"cover {info['coverage']:.2%} of the surface, below the target 99.90%" in line[0]
     ok = run_cli("splat", "torus", "--count", "500", "-o", str(tmp_path / "t.ply"))
