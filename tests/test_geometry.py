@@ -138,20 +138,11 @@ def test_bad_arguments():
 
 
 # --------------------------------------------------------------------------- outline fidelity (issue #12)
+from taichi_splat.bench.sampling import box_overhang  # noqa: E402  (the benchmark reports the same figure)
+
+
 def thin_plate(thickness=0.05):
     return trimesh.creation.box(extents=(2.0, 2.0, thickness))
-
-
-def box_overhang(splats, half_extents):
-    """Per splat on an axis-aligned box centred at the origin: how far (in units of
-    the spacing) its disk reaches past the edges of its face."""
-    n, c, r = splats.normals.astype(float), splats.positions.astype(float), splats.radii.astype(float)
-    axis = np.argmax(np.abs(n), axis=1)
-    out = np.zeros(len(splats))
-    for a in range(3):
-        sel = axis == a
-        out[sel] = np.max([np.abs(c[sel, b]) + r[sel] - half_extents[b] for b in range(3) if b != a], axis=0)
-    return out / splats.spacing
 
 
 def face_normal_fraction(mesh, splats, tol_deg=0.01):
