@@ -10,6 +10,9 @@ from .errors import InputError
 
 MAX_OBSTACLES = 32
 MAX_PROBES = 8
+# State.contact: what held a splat last substep. Both anchor its piece's placement;
+# an attachment (pin, grabber) also shapes its piece's bending fit (match_piece).
+HELD_BY_CONTACT, HELD_BY_ATTACHMENT = 1, 2
 
 
 @dataclasses.dataclass
@@ -139,6 +142,7 @@ class Environment:
         self._grab_active = False
         self._scripted_grab = None
         self._snap_handle = False  # scripted grabbers give the handle per substep
+        self.grab_started = False
         self._upload_obstacles()
 
     def _upload_obstacles(self):
@@ -221,6 +225,7 @@ class Environment:
         self.grab_count[None] = 0
         self._attach_grab(float(radius), int(obj))
         self._grab_active = True
+        self.grab_started = True  # the solver expresses the offsets in the material's frame
         return int(self.grab_count[None])
 
     def move_grab(self, point):
@@ -287,11 +292,13 @@ class Environment:
         return rel + vel_surface
 
     @ti.func
-    def contact_splat(self, i, o, x, v):
+    def contact_splat(self, i, o, x, v, x_prev, h, turn):
         """Position and velocity of splat i (object o) after contact with obstacles
         and probes, pins, grabbing, and whether it is held (by an obstacle, a pin
         or a grabber: these anchor its piece's fit; a moving probe only pushes);
-        called by the solver's per-splat pass."""
+        called by the solver's per-splat pass. x_prev: its position before the
+        substep of length h; turn: the rotation of the material around it since
+        it was grabbed (Solver.splat_turn), used only if it is grabbed."""
         e, mu = self.model.obj_restitution[o], self.model.obj_friction[o]
         start = x
         zero = ti.Vector([0.0, 0.0, 0.0])
@@ -326,7 +333,7 @@ class Environment:
                 nrm[axis] = 1.0 if local[axis] >= 0 else -1.0
                 x += depth * nrm
                 v = self._bounce(v, nrm, zero, e, mu)
-        held = 1 if (x - start).norm_sqr() > 0 else 0
+        held = HELD_BY_CONTACT if (x - start).norm_sqr() > 0 else 0
         for k in range(n_probes):
             off = x - self.probe_pos[k]
             r = self.probe_radius[k]
@@ -338,12 +345,15 @@ class Environment:
         if self.state.pinned[i]:
             x = self.state.pin_target[i]
             v = zero
-            held = 1
+            held = HELD_BY_ATTACHMENT
         if self.grabbed[i]:
-            target = self.handle[None] + self.grab_offset[i]
+            # The handle holds the splat at its offset, turned as the material
+            # around it turns (`turn`): a grabbed patch swings and bends with the
+            # body instead of keeping its orientation (a kink at its rim).
+            target = self.handle[None] + turn @ self.grab_offset[i]
+            v = (target - x_prev) / h
             x = target
-            v = self.handle_vel[None]
-            held = 1
+            held = HELD_BY_ATTACHMENT
         if self.dropped[i]:
             v = zero
         return x, v, held

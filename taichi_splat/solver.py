@@ -17,7 +17,7 @@ import numpy as np
 import taichi as ti
 
 from . import runtime
-from .contact import Environment, cut_problem
+from .contact import HELD_BY_ATTACHMENT, Environment, cut_problem
 from .errors import InputError
 from .model import MODES, MOMENTS, Body, Model, mat3, vec6
 from .render.frames import fit_normal_gradients
@@ -116,6 +116,41 @@ def matmul_3x9_9x9(a, b):
             for j in range(9):
                 acc += a[r, j] * b[j, k]
             out[r, k] = acc
+    return out
+
+
+@ti.func
+def solve_right_spd9(b, a):
+    """b a^-1 for a symmetric positive semi-definite 9x9 `a` (b: 3x9), by Cholesky
+    with a ridge of 1e-4 of a's mean diagonal (directions a does not span, as
+    the quadratic terms of a flat piece, get a zero column)."""
+    ridge = 1.0e-4 * a.trace() / 9.0 + 1.0e-30
+    low = ti.Matrix.zero(ti.f32, 9, 9)
+    for j in range(9):
+        diag = a[j, j] + ridge
+        for k in range(j):
+            diag -= low[j, k] * low[j, k]
+        diag = ti.sqrt(ti.max(diag, ridge))
+        low[j, j] = diag
+        for i in range(j + 1, 9):
+            t = a[i, j]
+            for k in range(j):
+                t -= low[i, k] * low[j, k]
+            low[i, j] = t / diag
+    out = ti.Matrix.zero(ti.f32, 3, 9)
+    for r in range(3):
+        y = ti.Vector.zero(ti.f32, 9)
+        for i in range(9):
+            t = b[r, i]
+            for k in range(i):
+                t -= low[i, k] * y[k]
+            y[i] = t / low[i, i]
+        for ii in range(9):
+            i = 8 - ii
+            t = y[i]
+            for k in range(i + 1, 9):
+                t -= low[k, i] * out[r, k]
+            out[r, i] = t / low[i, i]
     return out
 
 
@@ -367,6 +402,23 @@ class Solver:
             ayq = mat3(0.0)
             aqq = mat3(0.0)
             ayy = mat3(0.0)
+            # Quadratic mode: sums of the lift s = quad(q / L), L the piece's rms
+            # radius (dimensionless, so the 9x9 fit is as well conditioned in any unit).
+            quadratic = self.model.obj_mode[o] == 2
+            inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
+            # The bending fit weighs splats held by a pin or a grabber (not those
+            # resting on an obstacle) as the placement does, so that the bend meets
+            # the supports instead of kinking next to them: weights f.
+            fw = 0.0
+            fy = ti.Vector([0.0, 0.0, 0.0])     # sum f y
+            fq = ti.Vector([0.0, 0.0, 0.0])     # sum f q
+            fyq = mat3(0.0)                     # sum f y q^T
+            fqq = mat3(0.0)                     # sum f q q^T
+            ys = ti.Matrix.zero(ti.f32, 3, 6)   # sum f y s^T
+            qs = ti.Matrix.zero(ti.f32, 3, 6)   # sum f (q / L) s^T
+            ss = ti.Matrix.zero(ti.f32, 6, 6)   # sum f s s^T
+            fs = ti.Vector.zero(ti.f32, 6)      # sum f s
+            sw = ti.Vector.zero(ti.f32, 6)      # sum w s (placement)
             for block in range((end - start + SUM_BLOCK - 1) // SUM_BLOCK):
                 b_msum, b_wsum = 0.0, 0.0
                 b_ym = ti.Vector([0.0, 0.0, 0.0])
@@ -381,7 +433,8 @@ class Solver:
                 for jj in range(start + block * SUM_BLOCK, ti.min(end, start + (block + 1) * SUM_BLOCK)):
                     i = self.state.piece_order[jj]
                     m = self.model.mass[i]
-                    w = m * (1.0 + CONTACT_WEIGHT * self.state.contact[i])
+                    held = self.state.contact[i]
+                    w = m * (1.0 + CONTACT_WEIGHT * ti.min(held, 1))
                     y = self.state.position[i] - ref
                     v = self.state.velocity[i] - vref
                     q = self.state.piece_rest[i]
@@ -397,6 +450,22 @@ class Solver:
                     b_ayq += my.outer_product(q)
                     b_aqq += mq.outer_product(q)
                     b_ayy += wy.outer_product(y)
+                    if quadratic:
+                        f = m
+                        if held == HELD_BY_ATTACHMENT:
+                            f = w
+                        lift = quadratic_terms(q * inv_len)
+                        fl = f * lift
+                        fw += f
+                        fy += f * y
+                        fq += f * q
+                        fyq += (f * y).outer_product(q)
+                        fqq += (f * q).outer_product(q)
+                        ys += y.outer_product(fl)
+                        qs += (q * inv_len).outer_product(fl)
+                        ss += lift.outer_product(fl)
+                        fs += fl
+                        sw += w * lift
                 msum += b_msum
                 wsum += b_wsum
                 ym += b_ym
@@ -415,6 +484,7 @@ class Solver:
             qr = extract_rotation(apq, self.state.piece_rotation[p], iterations, moment.trace())
             rot = quat_to_matrix(qr)
             goal = rot
+            goal_quad = ti.Matrix.zero(ti.f32, 3, 9)
             if self.model.obj_mode[o] != 0:
                 a_lin = (apq + rot @ moment) @ inverse_psd3(aqq - msum * qbar_m.outer_product(qbar_m) + moment)
                 det = a_lin.determinant()
@@ -422,6 +492,17 @@ class Solver:
                     a_lin *= volume_scale(det)
                 beta = self.model.obj_beta[o]
                 goal = beta * a_lin + (1 - beta) * rot
+                if quadratic:
+                    scale = 1.0
+                    if self.model.obj_volume[o] and det > 1.0e-12:
+                        scale = volume_scale(det)
+                    fd, fqbar = fy / fw, fq / fw
+                    goal, goal_quad = self.piece_quadratic_goal(
+                        fyq - fw * fd.outer_product(fqbar) + rot @ moment,
+                        fqq - fw * fqbar.outer_product(fqbar) + moment, ys, qs, ss, fs,
+                        fw, fd, fqbar, inv_len, rot, beta, scale)
+                    self.state.piece_quad_mean[p] = sw / wsum
+            self.state.piece_goal_quad[p] = goal_quad
             # Rigid motion (same weights): v_cm and omega = I^-1 L about the centre;
             # held splats dominate it, so the damping also stills bouncing on a support.
             spread = ayy - wsum * d.outer_product(d)
@@ -440,6 +521,44 @@ class Solver:
             self.state.piece_vref[p] = vref
             self.state.piece_vshift[p] = vw / wsum
             self.state.piece_omega[p] = omega
+
+    @ti.func
+    def piece_quadratic_goal(self, apq_lin, aqq_lin, ys, qs, ss, sm, msum, dm, qbar_m, inv_len, rot, beta, scale):
+        """Quadratic mode at the top level: the piece's goal bends as its clusters'
+        do (a linear fit of the whole piece only shears it, and a pinned or grabbed
+        object kinks at its supports). The fit maps the centred lift
+        [q / L, s - mean(s)] (s = quad(q / L)) by A_pq9 A_qq9^-1, the disk moments
+        in its linear block; as for the clusters the whole map is scaled by the
+        linear fit's volume factor and blended with the rotation by beta.
+        Returns the linear goal (acting on q) and the quadratic one (columns 3..8,
+        acting on s minus the stored placement mean)."""
+        mean_s = sm / msum
+        mean_q = qbar_m * inv_len
+        apq9 = ti.Matrix.zero(ti.f32, 3, 9)
+        aqq9 = ti.Matrix.zero(ti.f32, 9, 9)
+        quad_y = ys - msum * dm.outer_product(mean_s)
+        quad_q = qs - msum * mean_q.outer_product(mean_s)
+        quad_quad = ss - msum * mean_s.outer_product(mean_s)
+        for r in ti.static(range(3)):
+            for k in ti.static(range(3)):
+                apq9[r, k] = apq_lin[r, k] * inv_len
+                aqq9[r, k] = aqq_lin[r, k] * inv_len * inv_len
+            for k in ti.static(range(6)):
+                apq9[r, 3 + k] = quad_y[r, k]
+                aqq9[r, 3 + k] = quad_q[r, k]
+                aqq9[3 + k, r] = quad_q[r, k]
+        for r in ti.static(range(6)):
+            for k in ti.static(range(6)):
+                aqq9[3 + r, 3 + k] = quad_quad[r, k]
+        a9 = solve_right_spd9(apq9, aqq9)
+        goal = mat3(0.0)
+        goal_quad = ti.Matrix.zero(ti.f32, 3, 9)
+        for r in ti.static(range(3)):
+            for k in ti.static(range(3)):
+                goal[r, k] = beta * scale * a9[r, k] * inv_len + (1 - beta) * rot[r, k]
+            for k in ti.static(range(3, 9)):
+                goal_quad[r, k] = beta * scale * a9[r, k]
+        return goal, goal_quad
 
     @ti.func
     def integrate_splat(self, i, h, gravity, fracture_on, frames):
@@ -504,6 +623,16 @@ class Solver:
             piece_goal = self.state.piece_goal[p]
             rest = self.state.piece_rest[i] - self.state.piece_qbar[p]
             piece_disp = piece_goal @ rest - offset
+            if quadratic:  # the piece's goal bends too (piece_quadratic_goal)
+                goal_quad = self.state.piece_goal_quad[p]
+                inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
+                s_rest = self.state.piece_rest[i] * inv_len
+                lift = quadratic_terms(s_rest) - self.state.piece_quad_mean[p]
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(6)):
+                        piece_disp[r] += goal_quad[r, 3 + k] * lift[k]
+                if rotate:
+                    piece_goal += quadratic_part_jacobian(goal_quad, s_rest) * inv_len
             if wsum > 0:
                 disp = (1.0 - solid) * disp + solid * piece_disp
                 frame = (1.0 - solid) * frame + solid * piece_goal
@@ -522,7 +651,10 @@ class Solver:
         v += self.model.obj_pull[o] * disp / h + h * gravity
         v *= 1.0 - self.model.obj_drag[o]
         free = x + h * v
-        x, v, held = self.env.contact_splat(i, o, free, v)
+        turn = ti.Matrix.identity(ti.f32, 3)
+        if self.env.grabbed[i]:
+            turn = self.splat_turn(i, o)
+        x, v, held = self.env.contact_splat(i, o, free, v, x, h, turn)
         self.state.contact[i] = held
         self.state.velocity[i] = v
         self.state.position[i] = x
@@ -533,6 +665,38 @@ class Solver:
         if ti.static(self.model.splat_moments):
             if rotate and self.model.obj_moments[o] == SPLAT_MOMENTS:
                 self.state.splat_moment[i] = quat_to_matrix(self.state.rotation[i]) @ self.model.moment[i]
+
+    @ti.func
+    def splat_turn(self, i, o):
+        """Rotation of the material around splat i: the weighted mean of its
+        clusters' rotations (sign-aligned quaternions), or its piece's rotation
+        where the clusters are not matched (rigid objects)."""
+        q = ti.Vector([1.0, 0.0, 0.0, 0.0])
+        p = self.state.splat_piece[i]
+        if p >= 0:
+            q = self.state.piece_rotation[p]
+        start, end = self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]
+        if self.needs_local_goals(o) and end > start:
+            first = self.state.cluster_rotation[self.state.smem_cluster[start]]
+            acc = ti.Vector([0.0, 0.0, 0.0, 0.0])
+            for jj in range(start, end):
+                qc = self.state.cluster_rotation[self.state.smem_cluster[jj]]
+                w = self.state.smem_weight[jj]
+                if qc.dot(first) < 0:
+                    w = -w
+                acc += w * qc
+            if acc.norm() > 1.0e-12:
+                q = acc / acc.norm()
+        return quat_to_matrix(q)
+
+    @ti.kernel
+    def express_grab_offsets(self):
+        """A grab has begun: its offsets are stored in the frame of the material
+        around each grabbed splat, which contact then turns (splat_turn)."""
+        for i in range(self.model.n):
+            if self.env.grabbed[i]:
+                turn = self.splat_turn(i, self.model.object_id[i])
+                self.env.grab_offset[i] = turn.transpose() @ self.env.grab_offset[i]
 
     @ti.func
     def piece_plastic_flow(self, i, p, o, offset, rest, h):
@@ -801,6 +965,7 @@ class Simulation:
                 self.cut_plane(cut.point, cut.normal, cut.radius)
         self._advance_blades(h)
         self.env.update_tools(self.time, h)
+        self._express_new_grab()
         self.env.move_handle(h, remaining)
         fracture = self.fracture_enabled and self._fracturing
         self.model.set_substep(h)
@@ -922,7 +1087,14 @@ class Simulation:
             radius = 3.0 * float(np.median(self.model.host_radius[self.model.host_radius > 0])
                                  if (self.model.host_radius > 0).any() else 0.05)
         obj = self.model.host_object[splat_id]
-        return self.env.grab(centre, radius, obj)
+        count = self.env.grab(centre, radius, obj)
+        self._express_new_grab()
+        return count
+
+    def _express_new_grab(self) -> None:
+        if self.env.grab_started:
+            self.env.grab_started = False
+            self.solver.express_grab_offsets()
 
     def grab_move(self, world_point) -> None:
         self.env.move_grab(np.asarray(world_point, np.float32))

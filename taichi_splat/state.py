@@ -83,11 +83,15 @@ class State:
         self.piece_cm = ti.Vector.field(3, ti.f32, k)       # centre of the (contact-weighted) fit, match_piece
         self.piece_ref = ti.Vector.field(3, ti.f32, k)      # this substep's centre is ref + shift
         self.piece_shift = ti.Vector.field(3, ti.f32, k)
-        self.contact = ti.field(ti.i32, n)                  # held by an obstacle, pin or grabber last substep (not a probe)
+        self.contact = ti.field(ti.i32, n)                  # held last substep: 0, or contact.HELD_BY_CONTACT / HELD_BY_ATTACHMENT
         self.piece_rest_cm = ti.Vector.field(3, ti.f32, k)  # rest centre the offsets were measured from
         self.piece_qbar = ti.Vector.field(3, ti.f32, k)   # mean rest offset (non-zero after plastic flow)
         self.piece_rotation = ti.Vector.field(4, ti.f32, k)
         self.piece_goal = ti.Matrix.field(3, 3, ti.f32, k)
+        # Quadratic mode: the piece's goal also bends. Its quadratic part acts on
+        # quad(q / piece_radius) - piece_quad_mean (columns 3..8; 0..2 unused).
+        self.piece_goal_quad = ti.Matrix.field(3, 9, ti.f32, k)
+        self.piece_quad_mean = ti.Vector.field(6, ti.f32, k)
         self.piece_velocity = ti.Vector.field(3, ti.f32, k)  # rigid motion of the piece (for damping)
         self.piece_omega = ti.Vector.field(3, ti.f32, k)
         self.piece_vref = ti.Vector.field(3, ti.f32, k)     # this substep's centre velocity is vref + vshift
@@ -134,7 +138,7 @@ class State:
             self.normal[i] = normal[i]
             self.interior_color[i] = interior[i]
             self.pinned[i] = pinned[i]
-            self.contact[i] = pinned[i]
+            self.contact[i] = 2 * pinned[i]  # contact.HELD_BY_ATTACHMENT
 
     @ti.kernel
     def _reset_splat_moments(self):

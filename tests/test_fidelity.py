@@ -4,9 +4,8 @@ the issue's acceptance criteria.
 The acceptance tests build their splats through the public functions
 (geometry.sample_splats, bench.render.sphere_splats, the scene builder) and
 draw them with the package's renderers via taichi_splat.bench.fidelity, so an
-improved sampler or renderer is measured without changing them. Those that
-still fail are marked xfail (#12); each assertion message gives
-the measured figure.
+improved sampler or renderer is measured without changing them. Each
+assertion message gives the measured figure.
 """
 import functools
 from pathlib import Path
@@ -212,7 +211,6 @@ def _bad(frames, key):
     return [(f["frame"], f[key]) for f in frames if f[key] > 0]
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: 1-2 background pixels show through the grabbed cap in a few frames")
 def test_quadratic_wobble_has_no_holes():
     frames = _scene("quadratic_wobble")
     assert len(frames) >= 40
@@ -225,7 +223,6 @@ def test_stretch_tear_has_no_holes_before_the_tear():
     assert not _bad(frames, "holes"), f"(frame, hole pixels): {_bad(frames, 'holes')}"
 
 
-@pytest.mark.xfail(strict=False, raises=AssertionError, reason="#12: as the hole test: 1-2 pixels at the grabbed cap (no interior colour any more)")
 def test_quadratic_wobble_closed_surface_shows_neither_holes_nor_interior():
     """The stricter variant for a closed uncut object: interior colour is a hole too."""
     frames = _scene("quadratic_wobble")

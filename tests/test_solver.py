@@ -581,6 +581,43 @@ def test_scripted_grabber():
     assert sim.positions()[:, 0].mean() > 0.7 and sim.positions()[:, 1].max() > 1.9
 
 
+def _kabsch(rest, now):
+    a = (now - now.mean(0)).T @ (rest - rest.mean(0))
+    u, _, vt = np.linalg.svd(a)
+    r = u @ vt
+    if np.linalg.det(r) < 0:
+        u[:, -1] *= -1
+        r = u @ vt
+    return r
+
+
+def test_pinned_stalk_bends_under_a_grab_and_the_grabbed_cap_turns_with_it():
+    """quadratic_wobble as shipped, 0.8 s in (the grab has pulled the top 0.4
+    sideways): the stalk bends (its lateral displacement grows faster near the
+    top, as a cantilever's) instead of shearing (a constant slope with a kink at
+    the pin, what a linear fit of the whole piece gave: slopes 0.043 to 0.037,
+    first band 23 % of the top's), and the grabbed cap turns with the stalk's
+    top instead of keeping its orientation (which made a lip at its rim)."""
+    from taichi_splat import scene
+
+    built = scene.build(scene.load_scene_dict(scene.find_scene("quadratic_wobble")), resolution=(160, 120))
+    sim = built.sim
+    sim.step(24)
+    x, x0 = sim.positions().astype(np.float64), sim.model.host_rest_position
+    bands = np.linspace(0.3, 1.0, 8)
+    u = np.array([(x[sel, 0] - x0[sel, 0]).mean() for sel in
+                  ((x0[:, 1] >= a) & (x0[:, 1] < b) for a, b in zip(bands[:-1], bands[1:]))])
+    slopes = np.diff(u)
+    assert (slopes > 0).all(), f"lateral displacement by height band: {u.round(3)}"
+    assert slopes[-2:].mean() > 1.4 * slopes[:2].mean(), f"slopes {slopes.round(3)}: sheared, not bent"
+    assert u[0] < 0.2 * u[-1], f"lowest band moved {u[0]:.3f} of the top's {u[-1]:.3f}: a kink at the pin"
+    cap = np.linalg.norm(x0 - np.array([0.0, 1.2, 0.0]), axis=1) <= 0.2
+    top = (x0[:, 1] > 0.75) & (x0[:, 1] < 0.95)
+    tilt = lambda sel: np.degrees(np.arccos(np.clip((np.trace(_kabsch(x0[sel], x[sel])) - 1) / 2, -1, 1)))  # noqa: E731
+    assert cap.sum() > 20
+    assert tilt(cap) > 0.6 * tilt(top) > 3.0, f"cap turned {tilt(cap):.1f} deg, the stalk below it {tilt(top):.1f}"
+
+
 # ---------------------------------------------------------------------- 8. rotation extraction
 def test_rotation_extraction_degenerate_and_inverted():
     runtime.ensure_init()
