@@ -1153,3 +1153,25 @@ def _ply_comments(path) -> list[str]:
             if line.startswith("comment "):
                 out.append(line[len("comment "):])
     return out
+
+
+NORMAL_NEIGHBOURS = 8  # neighbours a splat's normal gradient is fitted to (render.frames)
+
+
+def shading_neighbours(positions: np.ndarray, groups: np.ndarray | None = None, k: int = NORMAL_NEIGHBOURS) -> np.ndarray:
+    """(N, k) int32 indices of each splat's k nearest other splats (-1: none),
+    only within its group (object and connected part) when `groups` is given.
+    Host-side, at rest, once: the normal gradients are refitted to them
+    every drawn frame."""
+    x = np.asarray(positions, np.float64)
+    n = len(x)
+    out = np.full((n, k), -1, np.int32)
+    groups = np.zeros(n, np.int64) if groups is None else np.asarray(groups)
+    for g in np.unique(groups):
+        idx = np.flatnonzero(groups == g)
+        kk = min(k, len(idx) - 1)
+        if kk < 1:
+            continue
+        _, nb = cKDTree(x[idx]).query(x[idx], k=kk + 1)
+        out[idx, :kk] = idx[nb[:, 1:]]
+    return out

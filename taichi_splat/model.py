@@ -14,8 +14,7 @@ import taichi as ti
 from . import runtime
 from .clustering import Clustering, cluster_splats
 from .errors import InputError
-from .geometry import Splats
-from .render.frames import shading_neighbours
+from .geometry import Splats, shading_neighbours
 
 # Taichi element types of the simulation's fields, shared by model, state and solver.
 vec3 = ti.types.vector(3, ti.f32)

@@ -162,7 +162,7 @@ ENVIRONMENT = {
 PROBE = {"radius": Key("float", required=True, help="probe sphere radius", lo=1e-9, hi=1e6),
          "keyframes": Key("keyframes", required=True, help="[[t, x, y, z], ...] positions over time")}
 GRABBER = {"point": Key("vec3", required=True, help="grab centre at start"),
-           "radius": Key("float", required=True, help="splats within this radius are grabbed", lo=1e-9, hi=1e6),
+           "radius": Key("float", required=True, help="splats within this radius are grabbed: they follow the handle, their offsets turning as the material around them turns (a ball joint, not a clamp)", lo=1e-9, hi=1e6),
            "start": Key("float", 0.0, "grab time", 0.0, 1e6),
            "end": Key("float", 1e9, "release time", 0.0, 1e9),
            "keyframes": Key("keyframes", required=True, help="[[t, x, y, z], ...] handle positions")}

@@ -913,6 +913,8 @@ class Simulation:
         self._blades = []  # [cut, fraction of its sweep done] of blade cuts under way
         self._converge = True  # next substep iterates the rotations to convergence
         self._cluster_spread = runtime.parallel_spread(self.model.k)
+        self._frames_formed = 0     # counts drawn frames formed (and state resets): the normal
+        self._gradients_fitted = -1  # gradients are refitted only when it has moved on
 
     # ------------------------------------------------------------------ stepping
     @property
@@ -974,6 +976,7 @@ class Simulation:
         self._converge = False
         self.env.resolve_pieces(h)
         self.time += h
+        self._frames_formed += 1
         if fracture and self.state.topology_dirty[None]:  # reading the flag syncs: only when it can be set
             self.refresh_topology()
 
@@ -984,6 +987,7 @@ class Simulation:
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
         self._blades = []
         self._converge = True
+        self._frames_formed += 1
 
     def converge_rotations(self) -> None:
         """After the state was set from outside: re-centre the clusters on the new
@@ -991,6 +995,7 @@ class Simulation:
         (last step's rotations are no warm start then)."""
         self.state.recentre()
         self._converge = True
+        self._frames_formed += 1
 
     # ------------------------------------------------------------------ topology
     def cut_plane(self, point, normal, radius: float = 0.0) -> int:
@@ -1114,9 +1119,12 @@ class Simulation:
 
     def shading_fields(self) -> dict:
         """The renderer's keyword inputs: Phong-splatting normal gradients fitted
-        to the current frame, and which splats lie on an open surface."""
-        fit_normal_gradients(self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
-                             self.model.shading_neighbours, self.state.normal_du, self.state.normal_dv, self.model.n)
+        to the current frame (refitted only once the state has moved on, so a
+        paused viewer redraws without it), and which splats lie on an open surface."""
+        if self._gradients_fitted != self._frames_formed:
+            fit_normal_gradients(self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
+                                 self.model.shading_neighbours, self.state.normal_du, self.state.normal_dv, self.model.n)
+            self._gradients_fitted = self._frames_formed
         return {"normal_gradients": (self.state.normal_du, self.state.normal_dv), "open_splats": self.state.open_surface}
 
     def momentum(self) -> np.ndarray:

@@ -55,9 +55,9 @@ class SimLike(Protocol):
       fields (numpy arrays also work, slower) of which the first n are drawn;
       axes are the splat's tangent semi-axes already scaled by its radius
       (zero axes = dropped splat, not drawn); normals point outward.
-    - optional ``shading_fields()`` -> keyword inputs of ``SplatRenderer.render``
+    - ``shading_fields()`` -> keyword inputs of ``SplatRenderer.render``
       (``normal_gradients``, ``open_splats``): smooth shading, and where back
-      faces show the interior colour (without it: constant normals, back faces culled).
+      faces show the interior colour (an empty dict: constant normals, back faces culled).
     - ``grab_begin(splat_id: int, world_point: np.ndarray)``: start dragging the
       splat (and whatever the simulation attaches to it) toward world_point.
     - ``grab_move(world_point: np.ndarray)``: new target of the drag.
@@ -76,6 +76,8 @@ class SimLike(Protocol):
     def reset(self) -> None: ...
 
     def render_fields(self) -> tuple: ...
+
+    def shading_fields(self) -> dict: ...
 
     def grab_begin(self, splat_id: int, world_point: np.ndarray) -> None: ...
 
@@ -313,7 +315,7 @@ class Viewer:
         """Render the simulation's splats and put the image on the canvas."""
         out = self.sim.render_fields()
         c, u, v, nr, col, icol, n = out
-        shading = self.sim.shading_fields() if hasattr(self.sim, "shading_fields") else {}
+        shading = self.sim.shading_fields()
         self.renderer.set_tools(simulation_tools(self.sim) if self.draw_tools else [])
         self.renderer.render(self.camera, c, u, v, nr, col, icol, n=int(n), **shading)
         self.canvas.set_image(self.renderer.image)

@@ -618,6 +618,26 @@ def test_pinned_stalk_bends_under_a_grab_and_the_grabbed_cap_turns_with_it():
     assert tilt(cap) > 0.6 * tilt(top) > 3.0, f"cap turned {tilt(cap):.1f} deg, the stalk below it {tilt(top):.1f}"
 
 
+def test_normal_gradients_are_refitted_only_when_the_state_moved_on():
+    """A paused viewer redraws without refitting; a step, a reset refit."""
+    sim = Simulation([sphere_body((0, 0.6, 0), Material(mode="linear"), count=600, clusters=12)],
+                     Environment(ground=0.0))
+    sim.step(2)
+    du = sim.shading_fields()["normal_gradients"][0]
+    fitted = du.to_numpy()
+    assert np.abs(fitted).max() > 0
+    du.fill(0.0)
+    sim.shading_fields()
+    assert np.abs(du.to_numpy()).max() == 0  # not refitted: nothing moved
+    sim.step(1)
+    sim.shading_fields()
+    assert np.abs(du.to_numpy()).max() > 0
+    du.fill(0.0)
+    sim.reset()
+    sim.shading_fields()
+    assert np.abs(du.to_numpy()).max() > 0
+
+
 # ---------------------------------------------------------------------- 8. rotation extraction
 def test_rotation_extraction_degenerate_and_inverted():
     runtime.ensure_init()

@@ -37,6 +37,9 @@ class FakeSim:
     def render_fields(self):
         return (*self.fields, self.num_splats)
 
+    def shading_fields(self):
+        return {}  # constant normals, back faces culled
+
     def grab_begin(self, splat_id, world_point):
         self.calls.append(("grab_begin", splat_id, np.array(world_point)))
 

@@ -5,6 +5,7 @@ import numpy as np
 import taichi as ti
 
 from .. import runtime
+from ..geometry import shading_neighbours
 
 __all__ = ["tangent_frame", "splat_axes_from_deformation", "shading_neighbours", "fit_normal_gradients", "normal_gradients"]
 
@@ -54,30 +55,8 @@ def splat_axes_from_deformation(
             normals[i] = normal0[i]
 
 
-NORMAL_NEIGHBOURS = 8  # neighbours a splat's normal gradient is fitted to
 _CREASE_COS = 0.77  # cos 40 deg: a neighbour whose normal differs more lies across a crease
 _REACH2 = 9.0  # (s^2 + t^2) beyond which a neighbour is not the splat's (a tear, a cut)
-
-
-def shading_neighbours(positions: np.ndarray, groups: np.ndarray | None = None, k: int = NORMAL_NEIGHBOURS) -> np.ndarray:
-    """(N, k) int32 indices of each splat's k nearest other splats (-1: none),
-    only within its group (object and connected part) when `groups` is given.
-    Host-side, at rest, once: the normal gradients are refitted to them
-    every drawn frame."""
-    from scipy.spatial import cKDTree
-
-    x = np.asarray(positions, np.float64)
-    n = len(x)
-    out = np.full((n, k), -1, np.int32)
-    groups = np.zeros(n, np.int64) if groups is None else np.asarray(groups)
-    for g in np.unique(groups):
-        idx = np.flatnonzero(groups == g)
-        kk = min(k, len(idx) - 1)
-        if kk < 1:
-            continue
-        _, nb = cKDTree(x[idx]).query(x[idx], k=kk + 1)
-        out[idx, :kk] = idx[nb[:, 1:]]
-    return out
 
 
 @ti.kernel
