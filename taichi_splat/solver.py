@@ -433,8 +433,7 @@ class Solver:
                 for jj in range(start + block * SUM_BLOCK, ti.min(end, start + (block + 1) * SUM_BLOCK)):
                     i = self.state.piece_order[jj]
                     m = self.model.mass[i]
-                    held = self.state.contact[i]
-                    w = m * (1.0 + CONTACT_WEIGHT * ti.min(held, 1))
+                    w = m * (1.0 + CONTACT_WEIGHT * ti.min(self.state.contact[i], 1))
                     y = self.state.position[i] - ref
                     v = self.state.velocity[i] - vref
                     q = self.state.piece_rest[i]
@@ -450,22 +449,6 @@ class Solver:
                     b_ayq += my.outer_product(q)
                     b_aqq += mq.outer_product(q)
                     b_ayy += wy.outer_product(y)
-                    if quadratic:
-                        f = m
-                        if held == HELD_BY_ATTACHMENT:
-                            f = w
-                        lift = quadratic_terms(q * inv_len)
-                        fl = f * lift
-                        fw += f
-                        fy += f * y
-                        fq += f * q
-                        fyq += (f * y).outer_product(q)
-                        fqq += (f * q).outer_product(q)
-                        ys += y.outer_product(fl)
-                        qs += (q * inv_len).outer_product(fl)
-                        ss += lift.outer_product(fl)
-                        fs += fl
-                        sw += w * lift
                 msum += b_msum
                 wsum += b_wsum
                 ym += b_ym
@@ -477,6 +460,29 @@ class Solver:
                 ayq += b_ayq
                 aqq += b_aqq
                 ayy += b_ayy
+            if quadratic:  # a second pass, so that the linear modes' loop stays as lean as it was
+                for jj in range(start, end):
+                    i = self.state.piece_order[jj]
+                    m = self.model.mass[i]
+                    held = self.state.contact[i]
+                    w = m * (1.0 + CONTACT_WEIGHT * ti.min(held, 1))
+                    f = m
+                    if held == HELD_BY_ATTACHMENT:
+                        f = w
+                    y = self.state.position[i] - ref
+                    q = self.state.piece_rest[i]
+                    lift = quadratic_terms(q * inv_len)
+                    fl = f * lift
+                    fw += f
+                    fy += f * y
+                    fq += f * q
+                    fyq += (f * y).outer_product(q)
+                    fqq += (f * q).outer_product(q)
+                    ys += y.outer_product(fl)
+                    qs += (q * inv_len).outer_product(fl)
+                    ss += lift.outer_product(fl)
+                    fs += fl
+                    sw += w * lift
             dm, qbar_m = ym / msum, qm / msum
             d, qbar = yw / wsum, qw / wsum
             moment = self.state.piece_moment[p]
