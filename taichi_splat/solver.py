@@ -494,14 +494,13 @@ class Solver:
             if self.model.obj_mode[o] != 0:
                 a_lin = (apq + rot @ moment) @ inverse_psd3(aqq - msum * qbar_m.outer_product(qbar_m) + moment)
                 det = a_lin.determinant()
+                scale = 1.0
                 if self.model.obj_volume[o] and det > 1.0e-12:
-                    a_lin *= volume_scale(det)
+                    scale = volume_scale(det)
+                a_lin *= scale
                 beta = self.model.obj_beta[o]
                 goal = beta * a_lin + (1 - beta) * rot
                 if quadratic:
-                    scale = 1.0
-                    if self.model.obj_volume[o] and det > 1.0e-12:
-                        scale = volume_scale(det)
                     fd, fqbar = fy / fw, fq / fw
                     goal, goal_quad = self.piece_quadratic_goal(
                         fyq - fw * fd.outer_product(fqbar) + rot @ moment,
@@ -919,8 +918,8 @@ class Simulation:
         self._blades = []  # [cut, fraction of its sweep done] of blade cuts under way
         self._converge = True  # next substep iterates the rotations to convergence
         self._cluster_spread = runtime.parallel_spread(self.model.k)
-        self._frames_formed = 0     # counts drawn frames formed (and state resets): the normal
-        self._gradients_fitted = -1  # gradients are refitted only when it has moved on
+        self._state_version = 0      # bumped by every substep, reset and outside state change: the
+        self._gradients_fitted = -1  # normal gradients are refitted only when it has moved on
 
     # ------------------------------------------------------------------ stepping
     @property
@@ -982,7 +981,7 @@ class Simulation:
         self._converge = False
         self.env.resolve_pieces(h)
         self.time += h
-        self._frames_formed += 1
+        self._state_version += 1
         if fracture and self.state.topology_dirty[None]:  # reading the flag syncs: only when it can be set
             self.refresh_topology()
 
@@ -993,7 +992,7 @@ class Simulation:
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
         self._blades = []
         self._converge = True
-        self._frames_formed += 1
+        self._state_version += 1
 
     def converge_rotations(self) -> None:
         """After the state was set from outside: re-centre the clusters on the new
@@ -1001,7 +1000,7 @@ class Simulation:
         (last step's rotations are no warm start then)."""
         self.state.recentre()
         self._converge = True
-        self._frames_formed += 1
+        self._state_version += 1
 
     # ------------------------------------------------------------------ topology
     def cut_plane(self, point, normal, radius: float = 0.0) -> int:
@@ -1127,10 +1126,10 @@ class Simulation:
         """The renderer's keyword inputs: Phong-splatting normal gradients fitted
         to the current frame (refitted only once the state has moved on, so a
         paused viewer redraws without it), and which splats lie on an open surface."""
-        if self._gradients_fitted != self._frames_formed:
+        if self._gradients_fitted != self._state_version:
             fit_normal_gradients(self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
                                  self.model.shading_neighbours, self.state.normal_du, self.state.normal_dv, self.model.n)
-            self._gradients_fitted = self._frames_formed
+            self._gradients_fitted = self._state_version
         return {"normal_gradients": (self.state.normal_du, self.state.normal_dv), "open_splats": self.state.open_surface}
 
     def momentum(self) -> np.ndarray:

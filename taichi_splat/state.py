@@ -9,6 +9,7 @@ import taichi as ti
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .contact import HELD_BY_ATTACHMENT
 from .model import Model, _field_bytes, mat3, mat9, vec3, vec6, vec9
 
 
@@ -138,7 +139,7 @@ class State:
             self.normal[i] = normal[i]
             self.interior_color[i] = interior[i]
             self.pinned[i] = pinned[i]
-            self.contact[i] = 2 * pinned[i]  # contact.HELD_BY_ATTACHMENT
+            self.contact[i] = HELD_BY_ATTACHMENT * pinned[i]
 
     @ti.kernel
     def _reset_splat_moments(self):
