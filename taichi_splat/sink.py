@@ -150,8 +150,12 @@ class PngSequenceSink(FrameSink):
         fd, tmp = tempfile.mkstemp(prefix=f".{final.stem}.", suffix=".partial.png", dir=self.dir)
         os.close(fd)
         try:
-            iio.imwrite(tmp, a, extension=".png")
-            os.replace(tmp, final)
+            # A Ctrl-C inside imageio can strike while its Pillow plugin is half
+            # built; its __del__ then prints a traceback. A frame takes
+            # milliseconds: the interrupt is raised as soon as it is written.
+            with no_interrupts():
+                iio.imwrite(tmp, a, extension=".png")
+                os.replace(tmp, final)
         except BaseException:
             if os.path.exists(tmp):
                 os.unlink(tmp)
