@@ -58,6 +58,7 @@ class HealthGuard:
     def reset_object(self, o: int) -> None:
         """Put object o back at its rest state: positions, velocities, frames, plastic state."""
         s, m = self.sim.state, self.sim.model
+        self.sim.form_frames()  # the other objects' frames, from the goals they were matched with
         lo, hi = int(m.splat_start[o]), int(m.splat_start[o + 1])
         c0, c1 = int(m.cluster_start[o]), int(m.cluster_start[o + 1])
 

@@ -141,7 +141,8 @@ def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every
 
 def export_state_ply(sim, path) -> None:
     s, m = sim.state, sim.model
-    u, v, n = s.axis_u.to_numpy(), s.axis_v.to_numpy(), s.normal.to_numpy()
+    frames = sim.frames()
+    u, v, n = frames["axis_u"], frames["axis_v"], frames["normal"]
     radius = np.linalg.norm(u, axis=1)
     splats = geometry.Splats(s.position.to_numpy(), n, u / np.maximum(radius, 1e-30)[:, None],
                              v / np.maximum(np.linalg.norm(v, axis=1), 1e-30)[:, None], radius,

@@ -123,10 +123,14 @@ CPU_BLOCK_ITERATIONS = 512
 CPU_BLOCKS_WANTED = 8
 
 
+def on_cpu() -> bool:
+    """Taichi runs on the CPU (also after a GPU request fell back to it)."""
+    return ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)
+
+
 def parallel_spread(count: int) -> int:
     """Stretch factor that gives a short CPU range-for of `count` iterations enough
     blocks to keep every core busy; 1 on a GPU and for long loops."""
-    on_cpu = ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64)  # also after a GPU request fell back
-    if not on_cpu or count <= 0:
+    if not on_cpu() or count <= 0:
         return 1
     return max(1, -(-CPU_BLOCK_ITERATIONS * CPU_BLOCKS_WANTED // count))

@@ -1,15 +1,18 @@
 """Solver stage: one step maps the state to the next (METHOD.md sections 4 to 6).
 
-Per substep, all objects at once, in one kernel (`Solver.substep`):
+Per substep, all objects at once, in three kernels (`Solver.substep`):
   1. `match_cluster`   one thread per cluster: centre of mass, A_pq (+ disk moments),
      rotation (warm-started Mueller 2016 extraction), goal matrix, plastic flow;
-  2. `integrate_splat` one thread per splat: averaged goal over its clusters,
+     `sum_piece_block` one thread per block of a piece's splats: the sums of the
+     piece's fit (the top level of the hierarchy);
+  2. `match_piece`     one thread per piece: its fit from its blocks' sums;
+  3. `integrate_splat` one thread per splat: averaged goal over its clusters,
      fracture test, velocity/position update, contact (contact.py: obstacles,
      probes, pins, grabbers), splat frame (rotation; ellipse axes and normal;
      the rotation every substep for objects with per-splat moments, moments = "splat");
 then, once an object has broken, collisions between its pieces (cluster-sphere
-proxies). On the CPU every parallel loop costs a thread-pool hand-off (about
-0.1 ms on a 2-core VM), hence two loops per substep and contact in the second.
+proxies). On the CPU every parallel loop costs a thread-pool hand-off, hence as
+few loops per substep as the syncs allow, and contact in the last.
 Topology changes (fracture, cuts) set a flag; the host then rebuilds the
 memberships and their rest data before the next substep.
 """
@@ -19,7 +22,7 @@ import taichi as ti
 from . import runtime
 from .contact import HELD_BY_ATTACHMENT, Environment, cut_problem
 from .errors import InputError
-from .model import MODES, MOMENTS, Body, Model, mat3, vec6
+from .model import MODES, MOMENTS, Body, Model, mat3, vec3, vec6
 from .render.frames import fit_normal_gradients
 from .state import State
 
@@ -30,11 +33,21 @@ ROTATION_TOLERANCE = 3.0e-7    # radians: an update below this ends the rotation
 SPLAT_ROTATION_ITERATIONS = 8  # per drawn splat frame, warm-started
 SPLAT_ROTATION_TOLERANCE = 1.0e-4  # radians: a drawn frame's rotation (only drawn, never fed back)
 MAX_VOLUME_SCALE = 1.5
-SUM_BLOCK = 64                 # splats per partial sum in match_piece
 FRAME_CREASE_COS = 0.77       # cos 40 deg: neighbours across a sharper crease do not shape a drawn frame
 FRAME_REACH2 = 25.0            # a neighbour 5x farther than at rest is torn away: it shapes no drawn frame
 CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)
 CLUSTER_MOMENTS, SPLAT_MOMENTS = MOMENTS["cluster"], MOMENTS["splat"]  # Model.obj_moments values
+
+
+mat36 = ti.types.matrix(3, 6, ti.f32)
+mat6 = ti.types.matrix(6, 6, ti.f32)
+# Sums of a piece's fit over a block of its splats (Solver.sum_piece_block): masses
+# m and contact weights w; offsets y (position), v (velocity) and rest offsets q.
+PieceSums = ti.types.struct(msum=ti.f32, wsum=ti.f32, ym=vec3, qm=vec3, yw=vec3, qw=vec3, vw=vec3, lw=vec3,
+                            ayq=mat3, aqq=mat3, ayy=mat3)
+# ... and, in quadratic mode, of its bending fit (weights f, lift s = quad(q / L)).
+PieceBendSums = ti.types.struct(fw=ti.f32, fy=vec3, fq=vec3, fyq=mat3, fqq=mat3, ys=mat36, qs=mat36, ss=mat6,
+                                fs=vec6, sw=vec6)
 
 
 # ---------------------------------------------------------------------- math helpers
@@ -206,39 +219,60 @@ class Solver:
     def __init__(self, model: Model, state: State, env: Environment):
         self.model, self.state, self.env = model, state, env
         self.mem_goal = ti.Vector.field(3, ti.f32, model.membership_capacity)
+        # Per block of a piece's splats: its partial sums (sum_piece_block).
+        self.piece_sums = PieceSums.field(shape=state.piece_block_capacity)
+        self.piece_bend_sums = PieceBendSums.field(shape=state.piece_block_capacity)
+        self.serial_small_loops = runtime.on_cpu()
 
     def substep(self, h: float, iterations: int, spread: int, gx: float, gy: float, gz: float,
-                fracture_on: int, frames: int) -> None:
-        """One substep: shape matching of every cluster and of every piece (the top
-        level of the hierarchy), then one pass over the splats. Two kernels: in one
-        kernel the two loops do not compile for SPIR-V (Vulkan) in Taichi 1.7 ("Value
-        tmp... does not yet exist", taichi-dev/taichi#8741); each alone does, and the
-        second launch costs microseconds."""
-        self.match_clusters_and_pieces(h, iterations, spread)
-        self.integrate_splats(h, gx, gy, gz, fracture_on, frames)
-        if frames:
-            self.follow_surface_frames()
+                fracture_on: int) -> None:
+        """One substep: shape matching of every cluster and the sums of every piece's
+        fit a block of splats at a time, then every piece's fit (the top level of
+        the hierarchy) from its blocks, then one pass over the splats. Separate
+        kernels, because each needs all of the one before (a sync across threads).
+        (Two loops in one kernel also did not compile for SPIR-V (Vulkan) in Taichi
+        1.7: "Value tmp... does not yet exist", taichi-dev/taichi#8741.) A launch
+        costs microseconds."""
+        self.match_clusters_and_piece_blocks(h, iterations, spread, self.state.n_piece_blocks)
+        self.match_pieces(iterations)
+        self.integrate_splats(h, gx, gy, gz, fracture_on)
+
+    def form_frames(self, iterations: int) -> None:
+        """The splats' drawn frames from the last match (two kernels: following
+        the surface needs every neighbour's frame)."""
+        self.form_splat_frames(iterations)
+        self.follow_surface_frames()
 
     @ti.kernel
-    def match_clusters_and_pieces(self, h: ti.f32, iterations: ti.i32, spread: ti.i32):
-        """Shape matching of every cluster and of every piece, one thread each
-        (`spread`: see runtime.parallel_spread). Every stored membership counts as
-        active: anything that deactivates one (tears, cuts) rebuilds the
-        memberships before the next substep (refresh_topology)."""
+    def match_clusters_and_piece_blocks(self, h: ti.f32, iterations: ti.i32, spread: ti.i32, blocks: ti.i32):
+        """Shape matching of every cluster, and the sums of every block of a
+        piece's splats, one thread each (`spread`: see runtime.parallel_spread).
+        Every stored membership counts as active: anything that deactivates one
+        (tears, cuts) rebuilds the memberships before the next substep
+        (refresh_topology)."""
         k = self.model.k
-        for t in range((k + self.state.piece_capacity) * spread):
+        for t in range((k + blocks) * spread):
             if t % spread == 0:
                 c = t // spread
                 if c < k:
                     self.match_cluster(c, h, iterations)
                 else:
-                    self.match_piece(c - k, iterations)
+                    self.sum_piece_block(c - k)
 
     @ti.kernel
-    def integrate_splats(self, h: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, fracture_on: ti.i32, frames: ti.i32):
+    def match_pieces(self, iterations: ti.i32):
+        """Every piece's fit and rigid motion from the sums of its blocks. Serial on
+        the CPU: a parallel loop costs a thread-pool hand-off (60-90 us on a 2-core
+        VM, against about 12 us for a serial kernel) and there are few pieces."""
+        ti.loop_config(serialize=self.serial_small_loops)
+        for p in range(self.state.piece_capacity):
+            self.match_piece(p, iterations)
+
+    @ti.kernel
+    def integrate_splats(self, h: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32, fracture_on: ti.i32):
         """Every splat: goal, fracture test, damping, integration, contact (integrate_splat)."""
         for i in range(self.model.n):
-            self.integrate_splat(i, h, ti.Vector([gx, gy, gz]), fracture_on, frames)
+            self.integrate_splat(i, h, ti.Vector([gx, gy, gz]), fracture_on)
 
     @ti.func
     def needs_local_goals(self, o):
@@ -369,11 +403,79 @@ class Solver:
         self.state.goal_matrix[c] = goal
 
     @ti.func
+    def sum_piece_block(self, b):
+        """The sums of piece p's fit over one block of its splats (state.PIECE_BLOCK
+        of them; match_piece adds the blocks up in order). Offsets are from ref
+        (the piece's last centre) and vref (its last centre velocity), so the
+        terms are small; a partial sum per block also keeps the float32 rounding
+        of large pieces near that of one block, which keeps their centre and
+        momentum exact. Weights: see match_piece."""
+        p = self.state.block_piece[b]
+        start, end = self.state.block_start[b], self.state.block_end[b]
+        o = self.state.piece_object[p]
+        ref = self.state.piece_cm[p]
+        vref = self.state.piece_velocity[p]
+        sums = PieceSums(msum=0.0, wsum=0.0, ym=vec3(0.0), qm=vec3(0.0), yw=vec3(0.0), qw=vec3(0.0),
+                         vw=vec3(0.0), lw=vec3(0.0), ayq=mat3(0.0), aqq=mat3(0.0), ayy=mat3(0.0))
+        for jj in range(start, end):
+            i = self.state.piece_order[jj]
+            m = self.model.mass[i]
+            w = m * (1.0 + CONTACT_WEIGHT * ti.min(self.state.contact[i], 1))
+            y = self.state.position[i] - ref
+            v = self.state.velocity[i] - vref
+            q = self.state.piece_rest[i]
+            my, mq, wy = m * y, m * q, w * y
+            sums.msum += m
+            sums.wsum += w
+            sums.ym += my
+            sums.qm += mq
+            sums.yw += wy
+            sums.qw += w * q
+            sums.vw += w * v
+            sums.lw += wy.cross(v)   # sum w y x v
+            sums.ayq += my.outer_product(q)
+            sums.aqq += mq.outer_product(q)
+            sums.ayy += wy.outer_product(y)
+        self.piece_sums[b] = sums
+        if self.model.obj_mode[o] == 2:  # a second loop, so that the linear modes' loop stays lean
+            # Sums of the lift s = quad(q / L), L the piece's rms radius (dimensionless,
+            # so that the 9x9 fit is as well conditioned in any unit). The bending fit
+            # weighs splats held by a pin or a grabber (not those resting on an
+            # obstacle) as the placement does, so that the bend meets the supports
+            # instead of kinking next to them: weights f.
+            inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
+            bend = PieceBendSums(fw=0.0, fy=vec3(0.0), fq=vec3(0.0), fyq=mat3(0.0), fqq=mat3(0.0),
+                                 ys=mat36(0.0), qs=mat36(0.0), ss=mat6(0.0), fs=vec6(0.0), sw=vec6(0.0))
+            for jj in range(start, end):
+                i = self.state.piece_order[jj]
+                m = self.model.mass[i]
+                held = self.state.contact[i]
+                w = m * (1.0 + CONTACT_WEIGHT * ti.min(held, 1))
+                f = m
+                if held == HELD_BY_ATTACHMENT:
+                    f = w
+                y = self.state.position[i] - ref
+                q = self.state.piece_rest[i]
+                lift = quadratic_terms(q * inv_len)
+                fl = f * lift
+                bend.fw += f
+                bend.fy += f * y
+                bend.fq += f * q
+                bend.fyq += (f * y).outer_product(q)
+                bend.fqq += (f * q).outer_product(q)
+                bend.ys += y.outer_product(fl)
+                bend.qs += (q * inv_len).outer_product(fl)
+                bend.ss += lift.outer_product(fl)
+                bend.fs += fl
+                bend.sw += w * lift
+            self.piece_bend_sums[b] = bend
+
+    @ti.func
     def match_piece(self, p, iterations):
         """Shape matching of piece p as one cluster of all its splats (the top of
         the hierarchy: it keeps the object a solid, whatever the number of
         clusters), and its rigid motion (centre velocity, angular velocity) for the
-        damping. Offsets are summed from ref (last centre) as in match_cluster.
+        damping, from the sums of its blocks (sum_piece_block), added in order.
 
         The goal's shape (rotation, linear map) is the mass-weighted fit; its
         placement (centre) and the rigid motion weigh a splat held by something
@@ -384,105 +486,42 @@ class Solver:
         contact splats, and the damping stills bouncing on them. Without contact
         the weights are the masses and the goals and the damping conserve linear
         and angular momentum."""
-        start, end = self.state.piece_offset[p], self.state.piece_offset[p + 1]
-        if end > start:
+        first, last = self.state.piece_block_offset[p], self.state.piece_block_offset[p + 1]
+        if last > first:
             o = self.state.piece_object[p]
             ref = self.state.piece_cm[p]
-            vref = self.state.piece_velocity[p]   # velocities summed from last centre velocity (small terms)
-            # Summed in blocks (a partial sum per block, then the blocks): the
-            # rounding of float32 sums over many splats stays near that of one
-            # block, which keeps the centre and momentum of large pieces exact.
-            msum, wsum = 0.0, 0.0
-            ym = ti.Vector([0.0, 0.0, 0.0])
-            qm = ti.Vector([0.0, 0.0, 0.0])
-            yw = ti.Vector([0.0, 0.0, 0.0])
-            qw = ti.Vector([0.0, 0.0, 0.0])
-            vw = ti.Vector([0.0, 0.0, 0.0])
-            lw = ti.Vector([0.0, 0.0, 0.0])   # sum w y x v
-            ayq = mat3(0.0)
-            aqq = mat3(0.0)
-            ayy = mat3(0.0)
-            # Quadratic mode: sums of the lift s = quad(q / L), L the piece's rms
-            # radius (dimensionless, so the 9x9 fit is as well conditioned in any unit).
+            vref = self.state.piece_velocity[p]
             quadratic = self.model.obj_mode[o] == 2
             inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
-            # The bending fit weighs splats held by a pin or a grabber (not those
-            # resting on an obstacle) as the placement does, so that the bend meets
-            # the supports instead of kinking next to them: weights f.
-            fw = 0.0
-            fy = ti.Vector([0.0, 0.0, 0.0])     # sum f y
-            fq = ti.Vector([0.0, 0.0, 0.0])     # sum f q
-            fyq = mat3(0.0)                     # sum f y q^T
-            fqq = mat3(0.0)                     # sum f q q^T
-            ys = ti.Matrix.zero(ti.f32, 3, 6)   # sum f y s^T
-            qs = ti.Matrix.zero(ti.f32, 3, 6)   # sum f (q / L) s^T
-            ss = ti.Matrix.zero(ti.f32, 6, 6)   # sum f s s^T
-            fs = ti.Vector.zero(ti.f32, 6)      # sum f s
-            sw = ti.Vector.zero(ti.f32, 6)      # sum w s (placement)
-            for block in range((end - start + SUM_BLOCK - 1) // SUM_BLOCK):
-                b_msum, b_wsum = 0.0, 0.0
-                b_ym = ti.Vector([0.0, 0.0, 0.0])
-                b_qm = ti.Vector([0.0, 0.0, 0.0])
-                b_yw = ti.Vector([0.0, 0.0, 0.0])
-                b_qw = ti.Vector([0.0, 0.0, 0.0])
-                b_vw = ti.Vector([0.0, 0.0, 0.0])
-                b_lw = ti.Vector([0.0, 0.0, 0.0])
-                b_ayq = mat3(0.0)
-                b_aqq = mat3(0.0)
-                b_ayy = mat3(0.0)
-                for jj in range(start + block * SUM_BLOCK, ti.min(end, start + (block + 1) * SUM_BLOCK)):
-                    i = self.state.piece_order[jj]
-                    m = self.model.mass[i]
-                    w = m * (1.0 + CONTACT_WEIGHT * ti.min(self.state.contact[i], 1))
-                    y = self.state.position[i] - ref
-                    v = self.state.velocity[i] - vref
-                    q = self.state.piece_rest[i]
-                    my, mq, wy = m * y, m * q, w * y
-                    b_msum += m
-                    b_wsum += w
-                    b_ym += my
-                    b_qm += mq
-                    b_yw += wy
-                    b_qw += w * q
-                    b_vw += w * v
-                    b_lw += wy.cross(v)
-                    b_ayq += my.outer_product(q)
-                    b_aqq += mq.outer_product(q)
-                    b_ayy += wy.outer_product(y)
-                msum += b_msum
-                wsum += b_wsum
-                ym += b_ym
-                qm += b_qm
-                yw += b_yw
-                qw += b_qw
-                vw += b_vw
-                lw += b_lw
-                ayq += b_ayq
-                aqq += b_aqq
-                ayy += b_ayy
-            if quadratic:  # a second pass, so that the linear modes' loop stays as lean as it was
-                for jj in range(start, end):
-                    i = self.state.piece_order[jj]
-                    m = self.model.mass[i]
-                    held = self.state.contact[i]
-                    w = m * (1.0 + CONTACT_WEIGHT * ti.min(held, 1))
-                    f = m
-                    if held == HELD_BY_ATTACHMENT:
-                        f = w
-                    y = self.state.position[i] - ref
-                    q = self.state.piece_rest[i]
-                    lift = quadratic_terms(q * inv_len)
-                    fl = f * lift
-                    fw += f
-                    fy += f * y
-                    fq += f * q
-                    fyq += (f * y).outer_product(q)
-                    fqq += (f * q).outer_product(q)
-                    ys += y.outer_product(fl)
-                    qs += (q * inv_len).outer_product(fl)
-                    ss += lift.outer_product(fl)
-                    fs += fl
-                    sw += w * lift
+            total = self.piece_sums[first]
+            bend = self.piece_bend_sums[first]
+            for b in range(first + 1, last):
+                part = self.piece_sums[b]
+                total.msum += part.msum
+                total.wsum += part.wsum
+                total.ym += part.ym
+                total.qm += part.qm
+                total.yw += part.yw
+                total.qw += part.qw
+                total.vw += part.vw
+                total.lw += part.lw
+                total.ayq += part.ayq
+                total.aqq += part.aqq
+                total.ayy += part.ayy
+                if quadratic:
+                    more = self.piece_bend_sums[b]
+                    bend.fw += more.fw
+                    bend.fy += more.fy
+                    bend.fq += more.fq
+                    bend.fyq += more.fyq
+                    bend.fqq += more.fqq
+                    bend.ys += more.ys
+                    bend.qs += more.qs
+                    bend.ss += more.ss
+                    bend.fs += more.fs
+                    bend.sw += more.sw
+            msum, wsum, ym, qm, yw, qw = total.msum, total.wsum, total.ym, total.qm, total.yw, total.qw
+            vw, lw, ayq, aqq, ayy = total.vw, total.lw, total.ayq, total.aqq, total.ayy
             dm, qbar_m = ym / msum, qm / msum
             d, qbar = yw / wsum, qw / wsum
             moment = self.state.piece_moment[p]
@@ -501,12 +540,13 @@ class Solver:
                 beta = self.model.obj_beta[o]
                 goal = beta * a_lin + (1 - beta) * rot
                 if quadratic:
-                    fd, fqbar = fy / fw, fq / fw
+                    fw = bend.fw
+                    fd, fqbar = bend.fy / fw, bend.fq / fw
                     goal, goal_quad = self.piece_quadratic_goal(
-                        fyq - fw * fd.outer_product(fqbar) + rot @ moment,
-                        fqq - fw * fqbar.outer_product(fqbar) + moment, ys, qs, ss, fs,
+                        bend.fyq - fw * fd.outer_product(fqbar) + rot @ moment,
+                        bend.fqq - fw * fqbar.outer_product(fqbar) + moment, bend.ys, bend.qs, bend.ss, bend.fs,
                         fw, fd, fqbar, inv_len, rot, beta, scale)
-                    self.state.piece_quad_mean[p] = sw / wsum
+                    self.state.piece_quad_mean[p] = bend.sw / wsum
             self.state.piece_goal_quad[p] = goal_quad
             # Rigid motion (same weights): v_cm and omega = I^-1 L about the centre;
             # held splats dominate it, so the damping also stills bouncing on a support.
@@ -566,22 +606,16 @@ class Solver:
         return goal, goal_quad
 
     @ti.func
-    def integrate_splat(self, i, h, gravity, fracture_on, frames):
+    def integrate_splat(self, i, h, gravity, fracture_on):
         """Splat i: its goal blended over the two levels (the mean of its clusters'
         goals, and its piece's), fracture test, damping, integration, contact
-        (contact.py), plastic flow of its piece rest offset, and with `frames` its
-        frame (rotation, ellipse axes and normal)."""
+        (contact.py), plastic flow of its piece rest offset. Its drawn frame is
+        formed apart, when it is read (form_splat_frames); with moments = "splat"
+        its rotation here, every substep."""
         o = self.model.object_id[i]
         x = self.state.position[i]
         gsum = ti.Vector([0.0, 0.0, 0.0])
-        fsum = mat3(0.0)
         wsum = 0.0
-        points = self.model.obj_points[o]
-        with_frame = not points and frames
-        # moments = "splat": the splat's rotation (and the moment it turns) every substep.
-        rotate = with_frame
-        if ti.static(self.model.splat_moments):
-            rotate = not points and (frames or self.model.obj_moments[o] == SPLAT_MOMENTS)
         tear = fracture_on and self.model.obj_fracture[o] > 0
         quadratic = self.model.obj_mode[o] == 2
         solid = self.model.obj_solid[o]
@@ -592,31 +626,22 @@ class Solver:
                 w = self.state.smem_weight[jj]
                 q0 = self.state.smem_rest[jj]
                 goal_m = self.state.goal_matrix[c]
-                jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
-                d = jac @ q0 + (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
+                d = (self.state.cm_ref[c] - x) + self.state.goal_offset[c]
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(3)):
+                        d[r] += goal_m[r, k] * q0[k]
                 if quadratic:
-                    if rotate:
-                        # The quadratic terms are homogeneous of degree 2, so their
-                        # value is half their Jacobian times q0 (Euler).
-                        quad_jac = quadratic_part_jacobian(goal_m, q0)
-                        d += 0.5 * (quad_jac @ q0)
-                        jac += quad_jac
-                    else:
-                        quad = quadratic_terms(q0)
-                        for r in ti.static(range(3)):
-                            for k in ti.static(range(6)):
-                                d[r] += goal_m[r, 3 + k] * quad[k]
+                    quad = quadratic_terms(q0)
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(6)):
+                            d[r] += goal_m[r, 3 + k] * quad[k]
                 if tear:
                     self.mem_goal[self.state.splat_mem[jj]] = x + d
                 gsum += w * d
                 wsum += w
-                if rotate:
-                    fsum += w * jac
         disp = ti.Vector([0.0, 0.0, 0.0])  # goal - x
-        frame = mat3(0.0)
         if wsum > 0:
             disp = gsum / wsum
-            frame = fsum / wsum
         if tear:
             self.tear_worst_membership(i, start, end, x, self.model.obj_fracture[o])
         v = self.state.velocity[i]
@@ -631,18 +656,14 @@ class Solver:
             if quadratic:  # the piece's goal bends too (piece_quadratic_goal)
                 goal_quad = self.state.piece_goal_quad[p]
                 inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
-                s_rest = self.state.piece_rest[i] * inv_len
-                lift = quadratic_terms(s_rest) - self.state.piece_quad_mean[p]
+                lift = quadratic_terms(self.state.piece_rest[i] * inv_len) - self.state.piece_quad_mean[p]
                 for r in ti.static(range(3)):
                     for k in ti.static(range(6)):
                         piece_disp[r] += goal_quad[r, 3 + k] * lift[k]
-                if rotate:
-                    piece_goal += quadratic_part_jacobian(goal_quad, s_rest) * inv_len
             if wsum > 0:
                 disp = (1.0 - solid) * disp + solid * piece_disp
-                frame = (1.0 - solid) * frame + solid * piece_goal
             else:
-                disp, frame = piece_disp, piece_goal
+                disp = piece_disp
             # Damping of the motion relative to the piece's rigid motion: conserves
             # linear and angular momentum, leaves a spinning or falling body alone.
             spin = self.state.piece_omega[p].cross(offset)
@@ -663,13 +684,58 @@ class Solver:
         self.state.contact[i] = held
         self.state.velocity[i] = v
         self.state.position[i] = x
-        if with_frame and (wsum > 0 or p >= 0):
-            self.update_splat_frame(i, frame)
-        elif rotate and (wsum > 0 or p >= 0):
-            self.update_splat_rotation(i, frame)
         if ti.static(self.model.splat_moments):
-            if rotate and self.model.obj_moments[o] == SPLAT_MOMENTS:
+            if self.model.obj_moments[o] == SPLAT_MOMENTS and not self.model.obj_points[o]:
+                frame, deformed = self.deformation_gradient(i, o)
+                if deformed:
+                    self.update_splat_rotation(i, frame, SPLAT_ROTATION_ITERATIONS)
                 self.state.splat_moment[i] = quat_to_matrix(self.state.rotation[i]) @ self.model.moment[i]
+
+    @ti.func
+    def deformation_gradient(self, i, o):
+        """F of splat i (object o) under the goals of the last match: the Jacobian
+        of its goal, blended over the two levels as its goal is (integrate_splat),
+        and whether any goal holds it (a cluster or a piece)."""
+        fsum = mat3(0.0)
+        wsum = 0.0
+        quadratic = self.model.obj_mode[o] == 2
+        if self.needs_local_goals(o):
+            for jj in range(self.state.splat_mem_offset[i], self.state.splat_mem_offset[i + 1]):
+                c = self.state.smem_cluster[jj]
+                w = self.state.smem_weight[jj]
+                goal_m = self.state.goal_matrix[c]
+                jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
+                if quadratic:
+                    jac += quadratic_part_jacobian(goal_m, self.state.smem_rest[jj])
+                fsum += w * jac
+                wsum += w
+        frame = mat3(0.0)
+        if wsum > 0:
+            frame = fsum / wsum
+        p = self.state.splat_piece[i]
+        if p >= 0:
+            piece_goal = self.state.piece_goal[p]
+            if quadratic:
+                inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
+                piece_goal += quadratic_part_jacobian(self.state.piece_goal_quad[p],
+                                                      self.state.piece_rest[i] * inv_len) * inv_len
+            if wsum > 0:
+                solid = self.model.obj_solid[o]
+                frame = (1.0 - solid) * frame + solid * piece_goal
+            else:
+                frame = piece_goal
+        return frame, wsum > 0 or p >= 0
+
+    @ti.kernel
+    def form_splat_frames(self, iterations: ti.i32):
+        """Every splat's drawn frame (rotation, ellipse axes, normal) from the goals
+        of the last match; `iterations`: of its warm-started rotation."""
+        for i in range(self.model.n):
+            o = self.model.object_id[i]
+            if not self.model.obj_points[o]:  # points have no frame
+                frame, deformed = self.deformation_gradient(i, o)
+                if deformed:
+                    self.update_splat_frame(i, frame, iterations)
 
     @ti.func
     def splat_turn(self, i, o):
@@ -806,17 +872,16 @@ class Solver:
         return ti.sqrt(grow2) * (1.0 + 0.08 * ti.tanh(20.0 * (grow2 - 1.0)))
 
     @ti.func
-    def update_splat_frame(self, i, f):
+    def update_splat_frame(self, i, f, iterations):
         """Frame of a drawn splat: rotation of F (warm-started), ellipse axes F t r
         and normal F^-T n0 (METHOD.md 5)."""
-        qr = self.update_splat_rotation(i, f)
+        qr = self.update_splat_rotation(i, f, iterations)
         self.update_splat_axes(i, f, qr)
 
     @ti.func
-    def update_splat_rotation(self, i, f):
+    def update_splat_rotation(self, i, f, iterations):
         """The rotation of F (warm-started from the last one), stored and returned."""
-        qr = extract_rotation_within(f, self.state.rotation[i], SPLAT_ROTATION_ITERATIONS, 0.0,
-                                     SPLAT_ROTATION_TOLERANCE)
+        qr = extract_rotation_within(f, self.state.rotation[i], iterations, 0.0, SPLAT_ROTATION_TOLERANCE)
         self.state.rotation[i] = qr
         return qr
 
@@ -920,6 +985,7 @@ class Simulation:
         self._cluster_spread = runtime.parallel_spread(self.model.k)
         self._state_version = 0      # bumped by every substep, reset and outside state change: the
         self._gradients_fitted = -1  # normal gradients are refitted only when it has moved on
+        self._frames_behind = 0      # substeps since the splat frames were formed (form_frames)
 
     # ------------------------------------------------------------------ stepping
     @property
@@ -954,16 +1020,35 @@ class Simulation:
         return [len(np.unique(labels[live & (obj == o)])) for o in range(self.model.n_objects)]
 
     def step(self, n: int = 1) -> None:
-        """Advance n frames of length dt, each in `substeps` substeps."""
+        """Advance n frames of length dt, each in `substeps` substeps. The splat
+        frames (what is drawn) are not formed here: reading them forms them
+        (form_frames), so frames nobody draws or exports cost nothing."""
         h = self.dt / self.substeps
         for _ in range(n):
             for s in range(self.substeps):
-                # Splat axes and normals are drawn once per frame: only its last
-                # substep computes them (splat rotations are updated every substep).
-                self._substep(h, self.substeps - s, frames=s == self.substeps - 1)
+                self._substep(h, self.substeps - s)
             self.steps += 1
 
-    def _substep(self, h: float, remaining: int = 1, frames: bool = True) -> None:
+    def form_frames(self) -> None:
+        """Form the splat frames (rotations, ellipse axes, normals: the state's
+        `rotation`, `axis_u`, `axis_v`, `normal`) from the last substep's goals, if
+        a substep has run since they were last formed. Everything that reads
+        them here calls it (render_fields, shading_fields, frames, export); code
+        that reads those fields itself calls it first."""
+        if self._frames_behind:
+            # Warm-started from the last formed frame: allow more iterations when
+            # many substeps have passed since (the extraction stops once converged).
+            behind = self._frames_behind
+            self.solver.form_frames(SPLAT_ROTATION_ITERATIONS if behind <= SPLAT_ROTATION_ITERATIONS
+                                    else CONVERGE_ITERATIONS)
+            self._frames_behind = 0
+
+    def frames(self) -> dict[str, np.ndarray]:
+        """The splat frames now: axis_u, axis_v (world semi-axes), normal (N x 3 each)."""
+        self.form_frames()
+        return self.state.frames()
+
+    def _substep(self, h: float, remaining: int = 1) -> None:
         while self._pending_cuts and self._pending_cuts[0].time <= self.time + 1e-9:
             cut = self._pending_cuts.pop(0)
             if cut.is_blade:
@@ -977,7 +1062,8 @@ class Simulation:
         fracture = self.fracture_enabled and self._fracturing
         self.model.set_substep(h)
         self.solver.substep(h, CONVERGE_ITERATIONS if self._converge else ROTATION_ITERATIONS, self._cluster_spread,
-                            *self._gravity, int(fracture), int(frames))
+                            *self._gravity, int(fracture))
+        self._frames_behind += 1
         self._converge = False
         self.env.resolve_pieces(h)
         self.time += h
@@ -993,6 +1079,7 @@ class Simulation:
         self._blades = []
         self._converge = True
         self._state_version += 1
+        self._frames_behind = 0   # the state's reset put the frames at rest
 
     def converge_rotations(self) -> None:
         """After the state was set from outside: re-centre the clusters on the new
@@ -1055,6 +1142,7 @@ class Simulation:
     def refresh_topology(self, cut=None) -> None:
         """Rebuild memberships after fracture or a cut (point, unit normal); handle
         splats left in no cluster."""
+        self.form_frames()  # from the goals matched with the memberships and pieces they were matched on
         lost = np.bincount(self.model.host_object[self.state.host_mem_splat], minlength=self.model.n_objects)
         mem_splat, mem_cluster = self.state.active_memberships()
         lost -= np.bincount(self.model.host_object[mem_splat], minlength=self.model.n_objects)
@@ -1118,7 +1206,9 @@ class Simulation:
 
     def render_fields(self):
         """The renderer's positional inputs: centres, axes, normals, colours,
-        interior colours and the splat count (``SplatRenderer.render``)."""
+        interior colours and the splat count (``SplatRenderer.render``); the frames
+        are formed first."""
+        self.form_frames()
         return (self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
                 self.model.color, self.state.interior_color, self.model.n)
 
@@ -1126,6 +1216,7 @@ class Simulation:
         """The renderer's keyword inputs: Phong-splatting normal gradients fitted
         to the current frame (refitted only once the state has moved on, so a
         paused viewer redraws without it), and which splats lie on an open surface."""
+        self.form_frames()
         if self._gradients_fitted != self._state_version:
             fit_normal_gradients(self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
                                  self.model.shading_neighbours, self.state.normal_du, self.state.normal_dv, self.model.n)

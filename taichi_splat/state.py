@@ -12,6 +12,24 @@ from scipy.sparse.csgraph import connected_components
 from .contact import HELD_BY_ATTACHMENT
 from .model import Model, _field_bytes, mat3, mat9, vec3, vec6, vec9
 
+PIECE_BLOCK = 64   # splats per partial sum of a piece's fit (Solver.sum_piece_block)
+
+
+def piece_blocks(offset: np.ndarray, capacity: int):
+    """Blocks of PIECE_BLOCK consecutive entries of every piece's run
+    offset[p]:offset[p+1] of piece_order: first and end entry and piece of every
+    block (padded to `capacity`), and each piece's first block (length pieces + 1)."""
+    offset = np.asarray(offset, np.int64)
+    counts = -(-(offset[1:] - offset[:-1]) // PIECE_BLOCK)
+    block_offset = np.concatenate([[0], np.cumsum(counts)])
+    total = int(block_offset[-1])
+    assert total <= capacity, "more piece blocks than their capacity"
+    piece = np.repeat(np.arange(len(counts)), counts)
+    start = offset[piece] + (np.arange(total) - block_offset[piece]) * PIECE_BLOCK
+    end = np.minimum(start + PIECE_BLOCK, offset[piece + 1])
+    pad = lambda a: np.concatenate([a, np.zeros(capacity - total, np.int64)])  # noqa: E731
+    return pad(start), pad(end), pad(piece), block_offset
+
 
 @ti.data_oriented
 class State:
@@ -77,6 +95,14 @@ class State:
         self.piece_rest = ti.Vector.field(3, ti.f32, n)   # offset from the piece's rest centre (plastic flow moves it)
         self.piece_order = ti.field(ti.i32, n)            # splats sorted by piece
         self.piece_offset = ti.field(ti.i32, k + 1)
+        # Each piece's run of piece_order in blocks of PIECE_BLOCK splats: the piece's
+        # sums are formed a block per thread, then added in block order (deterministic).
+        self.piece_block_capacity = n // PIECE_BLOCK + k + 1
+        self.block_start = ti.field(ti.i32, self.piece_block_capacity)
+        self.block_end = ti.field(ti.i32, self.piece_block_capacity)
+        self.block_piece = ti.field(ti.i32, self.piece_block_capacity)
+        self.piece_block_offset = ti.field(ti.i32, k + 1)
+        self.n_piece_blocks = 0
         self.piece_object = ti.field(ti.i32, k)
         self.piece_plastic = ti.field(ti.i32, k)
         self.piece_moment = ti.Matrix.field(3, 3, ti.f32, k)
@@ -305,9 +331,12 @@ class State:
         cm = self._piece_centres()
         i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
+        block_start, block_end, block_piece, block_offset = piece_blocks(offset, self.piece_block_capacity)
+        self.n_piece_blocks = int(block_offset[-1])
         self._load_pieces(i32(splat_piece), f32(rest["q"]), i32(order), i32(offset), i32(obj), i32(plastic),
                           f32(rest["moment"]), f32(rest["radius"]), f32(rot), f32(cm),
                           f32(rest["cm"]))
+        self._load_piece_blocks(i32(block_start), i32(block_end), i32(block_piece), i32(block_offset))
         self.host_splat_piece_slot = splat_piece
         self.n_piece_slots = p_count
 
@@ -333,6 +362,16 @@ class State:
                 self.piece_rotation[p] = rotation[p]
                 self.piece_cm[p] = cm[p]
                 self.piece_rest_cm[p] = rest_cm[p]
+
+    @ti.kernel
+    def _load_piece_blocks(self, start: ti.types.ndarray(dtype=ti.i32, ndim=1), end: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                           piece: ti.types.ndarray(dtype=ti.i32, ndim=1), offset: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+        for b in range(self.piece_block_capacity):
+            self.block_start[b] = start[b]
+            self.block_end[b] = end[b]
+            self.block_piece[b] = piece[b]
+        for p in range(self.piece_capacity + 1):
+            self.piece_block_offset[p] = offset[p]
 
     def field_bytes(self) -> dict[str, int]:
         return _field_bytes(self)

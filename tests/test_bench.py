@@ -57,7 +57,7 @@ def test_solver_benchmark_rows():
     assert [r["mode"] for r in rows] == ["rigid", "quadratic", "quadratic+plastic"]
     for r in rows:
         assert r["n"] > 1000 and r["k"] == r["n"] // 50 and r["memberships"] > r["n"]
-        for key in ("steps_per_s", "points_steps_per_s", "numpy_steps_per_s", "frames_per_s",
+        for key in ("steps_per_s", "drawn_steps_per_s", "points_steps_per_s", "numpy_steps_per_s", "frames_per_s",
                     "speedup", "speedup_same_step", "us_per_membership"):
             assert np.isfinite(r[key]) and r[key] > 0, key
         assert np.isclose(r["speedup"], r["steps_per_s"] / r["numpy_steps_per_s"])

@@ -177,7 +177,7 @@ def make_free_flight():
           for o in range(len(bodies))]
     history = {"p0": [p.sum(0) for p in p0], "abs0": [np.abs(p).sum() for p in p0], "frames": None}
     sim.step(1)
-    history["frames"] = {k: a.copy() for k, a in sim.state.frames().items()}
+    history["frames"] = {k: a.copy() for k, a in sim.frames().items()}
     history["x1"] = sim.positions().copy()
     history["x_rigid0"] = x[body_slice(sim, 0)].copy()
     sim.step(FREE_STEPS - 1)
@@ -246,14 +246,14 @@ def test_stretched_splats_become_ellipses_with_unit_normals(free_flight):
     for o in range(len(FREE_MATERIALS) - 1):
         n = np.linalg.norm(fr["normal"][body_slice(sim, o)], axis=1)
         assert np.abs(n - 1).max() < 1e-5
-    n_end = np.linalg.norm(sim.state.frames()["normal"][: body_slice(sim, 3).stop], axis=1)
+    n_end = np.linalg.norm(sim.frames()["normal"][: body_slice(sim, 3).stop], axis=1)
     assert np.abs(n_end - 1).max() < 1e-5
     # Normals still point outwards after the spin (frames follow the rotation).
     x = sim.positions()
     for o in range(len(FREE_MATERIALS) - 1):
         sl = body_slice(sim, o)
         out = x[sl] - x[sl].mean(0)
-        assert (np.einsum("ij,ij->i", out, sim.state.frames()["normal"][sl]) > 0).mean() > 0.98
+        assert (np.einsum("ij,ij->i", out, sim.frames()["normal"][sl]) > 0).mean() > 0.98
 
 
 # ---------------------------------------------------------------------- 3. press: elastic vs plastic
@@ -636,6 +636,33 @@ def test_normal_gradients_are_refitted_only_when_the_state_moved_on():
     sim.reset()
     sim.shading_fields()
     assert np.abs(du.to_numpy()).max() > 0
+
+
+def test_splat_frames_are_formed_only_when_read_and_match_frames_formed_every_step():
+    """Stepping forms no splat frames; reading them (frames(), render_fields(),
+    shading_fields()) forms them from the last substep's goals. Frames never feed
+    back: positions are bit-identical whether they were read every frame or not,
+    and frames read once after many frames match frames read every frame."""
+    def make():
+        body = sphere_body((0, 0.8, 0), Material(mode="quadratic", plastic=True), count=800, clusters=16)
+        probe = Probe(radius=0.25, keyframes=[(0.0, (0.0, 1.45, 0.0)), (0.4, (0.0, 1.15, 0.0))])
+        sim = Simulation([body], Environment(ground=0.0, probes=[probe]), dt=1 / 60, substeps=4)
+        state_axes = sim.state.axis_u.to_numpy().copy()
+        return sim, state_axes
+    every, _ = make()
+    lazy, rest_axes = make()
+    for _ in range(30):
+        every.step(1)
+        every.shading_fields()
+    lazy.step(30)
+    assert np.array_equal(lazy.state.axis_u.to_numpy(), rest_axes)  # not formed by stepping
+    assert np.array_equal(every.positions(), lazy.positions())
+    a, b = every.frames(), lazy.frames()
+    radius = float(np.median(lazy.model.host_radius))
+    moved = np.linalg.norm(b["axis_u"] - rest_axes, axis=1)
+    assert np.percentile(moved, 90) > 0.05 * radius  # the frames did change (the body fell and was pressed)
+    for key in ("axis_u", "axis_v", "normal"):
+        assert np.abs(a[key] - b[key]).max() < 1e-4 * max(1.0, radius), key
 
 
 # ---------------------------------------------------------------------- 8. rotation extraction

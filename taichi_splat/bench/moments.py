@@ -17,8 +17,8 @@ objects have no moments: both variants are the same there.
 
 Cost: a sphere of --n splats (K = N/50, overlap 2, on the ground; bench.solver's
 case) with each variant, in rigid, quadratic and quadratic+plastic mode:
-steps/s (one substep per step, frames formed every substep) and frames/s (frames
-of 4 substeps, frames formed on the last only: the splat variant still turns every
+steps/s (one substep per step, not drawn: no splat frames formed) and frames/s
+(frames of 4 substeps, each drawn once: the splat variant still turns every
 splat's frame every substep). Rounds alternate the variants; medians and the best
 round of each are printed.
 """
@@ -143,10 +143,15 @@ def cost(n: int = 20000, rounds: int = 4, steps: int = 100, progress=print) -> l
         sims[v] = Simulation([body], Environment(ground=-0.45), dt=H, substeps=1)
 
     def timed(sim, substeps, count):
+        """Seconds per step of `substeps` substeps; frames of more than one substep
+        are drawn (the splat frames formed, the normal gradients fitted)."""
         sim.dt, sim.substeps = substeps * H, substeps
         ti.sync()
         start = time.perf_counter()
-        sim.step(count)
+        for _ in range(count):
+            sim.step(1)
+            if substeps > 1:
+                sim.shading_fields()
         ti.sync()
         return (time.perf_counter() - start) / count
 

@@ -5,11 +5,14 @@ of the same step, in one process.
     python -m taichi_splat.bench.solver [--sizes 10000,50000,200000] [--repeats 5]
     python -m taichi_splat.bench.solver --interactive 50000   # simulate + render frames/s
 
-One step here is one substep (match clusters, integrate splats, contact) of a
-sphere on the ground under gravity; K = N / 50 clusters (overlap 2). Figures are
-medians over the repeats. "steps/s" runs substeps=1 (every step also updates the
-splat frames); "frames/s" runs frames of FRAME_SUBSTEPS substeps of the same h
-(frames updated on the last substep only), "sub/s" is FRAME_SUBSTEPS * frames/s.
+One step here is one substep (match clusters and pieces, integrate splats,
+contact) of a sphere on the ground under gravity; K = N / 50 clusters (overlap
+2). Figures are medians over the repeats. "steps/s": substeps=1, no frame drawn
+(the splat frames are formed only when read); "drawn st/s": the same with the
+frame drawn after every step (Simulation.shading_fields: the splat frames and
+the normal gradients, what the renderer is given); "frames/s": frames of
+FRAME_SUBSTEPS substeps of the same h, each drawn once, "sub/s" is
+FRAME_SUBSTEPS * frames/s.
 
 The NumPy reference is the classical point method (no disk moments, no splat
 frames), so "x numpy" compares the splat step with a smaller computation; "point
@@ -50,8 +53,16 @@ def _use_material(sim, mode, plastic):
     sim.dt, sim.substeps = H, 1
 
 
-def _step_time(sim, steps, repeats):
-    return _median_time(lambda: (sim.step(steps), sim.state.position.to_numpy()[:1]), repeats) / steps
+def _step_time(sim, steps, repeats, draw=False):
+    """Median seconds per sim.step(1); with `draw` the frame is drawn after each
+    step (shading_fields forms the splat frames and fits the normal gradients)."""
+    def run():
+        for _ in range(steps):
+            sim.step(1)
+            if draw:
+                sim.shading_fields()
+        sim.state.position.to_numpy()[:1]
+    return _median_time(run, repeats) / steps
 
 
 def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50, points=True):
@@ -73,12 +84,13 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50, 
     for mode, plastic in CASES:
         _use_material(sim, mode, plastic)
         ti_time = _step_time(sim, steps, repeats)
+        drawn_time = _step_time(sim, steps, repeats, draw=True)
         if points:
             _use_material(points_sim, mode, plastic)
             points_time = _step_time(points_sim, steps, repeats)
         sim.dt, sim.substeps = FRAME_SUBSTEPS * H, FRAME_SUBSTEPS
         frames = max(1, steps // FRAME_SUBSTEPS)
-        frame_time = _median_time(lambda: (sim.step(frames), sim.state.position.to_numpy()[:1]), repeats) / frames
+        frame_time = _step_time(sim, frames, repeats, draw=True)
         sim.dt, sim.substeps = H, 1
         x, v = sim.positions().astype(np.float64), sim.state.velocities().astype(np.float64)
         mat = body.material
@@ -88,6 +100,7 @@ def bench_size(n, repeats=5, steps=100, numpy_repeats=3, splats_per_cluster=50, 
                                numpy_repeats)
         rows.append({"n": n, "k": m.k, "memberships": m.m, "mode": mode + ("+plastic" if plastic else ""),
                      "steps_per_s": 1.0 / ti_time, "us_per_membership": 1e6 * ti_time / m.m,
+                     "drawn_steps_per_s": 1.0 / drawn_time,
                      "frames_per_s": 1.0 / frame_time, "substeps_per_s_in_frames": FRAME_SUBSTEPS / frame_time,
                      "points_steps_per_s": 1.0 / points_time if points else None,
                      "numpy_steps_per_s": 1.0 / np_time, "speedup": np_time / ti_time,
@@ -149,9 +162,10 @@ def main(argv=None) -> dict:
         for r in rows:
             print(f"{r['n']:>7} {r['mode']:<18} {r['substeps']:>8} {r['ms_per_frame']:>9.1f} {r['fps']:>6.1f}", flush=True)
         return {"arch": runtime.current_arch(), "interactive": rows}
-    print(f"arch={runtime.current_arch()}  (one step = one substep; one frame = {FRAME_SUBSTEPS} substeps; "
-          f"medians of {args.repeats} repeats)")
-    print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'frames/s':>9} {'sub/s':>8} "
+    print(f"arch={runtime.current_arch()}  (one step = one substep, not drawn; drawn st/s: each step drawn; "
+          f"one frame = {FRAME_SUBSTEPS} substeps, drawn once; medians of {args.repeats} repeats)")
+    print(f"{'N':>7} {'K':>5} {'M':>7} {'mode':<18} {'steps/s':>9} {'us/memb':>8} {'drawn st/s':>10} "
+          f"{'frames/s':>9} {'sub/s':>8} "
           f"{'numpy st/s':>10} {'x numpy':>8} {'point st/s':>10} {'x numpy same step':>17}")
 
     def fmt(value, width, digits=1):
@@ -163,7 +177,7 @@ def main(argv=None) -> dict:
         for r in bench_size(n, args.repeats, steps, points=not args.no_points):
             rows.append(r)
             print(f"{r['n']:>7} {r['k']:>5} {r['memberships']:>7} {r['mode']:<18} {r['steps_per_s']:>9.1f} "
-                  f"{r['us_per_membership']:>8.4f} {r['frames_per_s']:>9.1f} {r['substeps_per_s_in_frames']:>8.1f} "
+                  f"{r['us_per_membership']:>8.4f} {r['drawn_steps_per_s']:>10.1f} {r['frames_per_s']:>9.1f} {r['substeps_per_s_in_frames']:>8.1f} "
                   f"{r['numpy_steps_per_s']:>10.2f} {r['speedup']:>8.1f} {fmt(r['points_steps_per_s'], 10)} "
                   f"{fmt(r['speedup_same_step'], 17)}", flush=True)
     return {"arch": runtime.current_arch(), "rows": rows}
