@@ -35,6 +35,7 @@ SPLAT_ROTATION_TOLERANCE = 1.0e-4  # radians: a drawn frame's rotation (only dra
 MAX_VOLUME_SCALE = 1.5
 FRAME_CREASE_COS = 0.77       # cos 40 deg: neighbours across a sharper crease do not shape a drawn frame
 FRAME_REACH2 = 25.0            # a neighbour 5x farther than at rest is torn away: it shapes no drawn frame
+SERIAL_PIECES = 32             # on the CPU, up to this many pieces are fitted in one thread (match_pieces)
 CONTACT_WEIGHT = 200.0         # extra weight of a held splat in its piece's fit (match_piece)
 CLUSTER_MOMENTS, SPLAT_MOMENTS = MOMENTS["cluster"], MOMENTS["splat"]  # Model.obj_moments values
 
@@ -222,7 +223,7 @@ class Solver:
         # Per block of a piece's splats: its partial sums (sum_piece_block).
         self.piece_sums = PieceSums.field(shape=state.piece_block_capacity)
         self.piece_bend_sums = PieceBendSums.field(shape=state.piece_block_capacity)
-        self.serial_small_loops = runtime.on_cpu()
+        self.cpu = runtime.on_cpu()
 
     def substep(self, h: float, iterations: int, spread: int, gx: float, gy: float, gz: float,
                 fracture_on: int) -> None:
@@ -234,7 +235,7 @@ class Solver:
         1.7: "Value tmp... does not yet exist", taichi-dev/taichi#8741.) A launch
         costs microseconds."""
         self.match_clusters_and_piece_blocks(h, iterations, spread, self.state.n_piece_blocks)
-        self.match_pieces(iterations)
+        self.match_pieces(iterations, self.cpu and self.state.n_piece_slots <= SERIAL_PIECES)
         self.integrate_splats(h, gx, gy, gz, fracture_on)
 
     def form_frames(self, iterations: int) -> None:
@@ -260,11 +261,12 @@ class Solver:
                     self.sum_piece_block(c - k)
 
     @ti.kernel
-    def match_pieces(self, iterations: ti.i32):
-        """Every piece's fit and rigid motion from the sums of its blocks. Serial on
-        the CPU: a parallel loop costs a thread-pool hand-off (60-90 us on a 2-core
-        VM, against about 12 us for a serial kernel) and there are few pieces."""
-        ti.loop_config(serialize=self.serial_small_loops)
+    def match_pieces(self, iterations: ti.i32, serial: ti.template()):
+        """Every piece's fit and rigid motion from the sums of its blocks; `serial`:
+        in one thread (substep uses it on the CPU while pieces are few: a parallel
+        loop costs a thread-pool hand-off, 60-90 us on a 2-core VM, against about
+        12 us for a serial kernel)."""
+        ti.loop_config(serialize=serial)
         for p in range(self.state.piece_capacity):
             self.match_piece(p, iterations)
 
