@@ -82,24 +82,47 @@ def extract_rotation(a, q, iterations, disk_trace):
 
 @ti.func
 def extract_rotation_within(a, q, iterations, disk_trace, tolerance):
-    """extract_rotation, stopping when the update is below `tolerance` radians."""
+    """extract_rotation, stopping when the update is below `tolerance` radians.
+
+    Each iteration turns R by omega. Mueller et al.'s step, omega = g / tr(R A^T)
+    (g = sum of r_k x a_k over the columns), converges linearly, slowest about the
+    axes along which a thin cluster is thin (it halves the error per iteration:
+    7-10 iterations per substep, warm-started). Where the Hessian of tr(R^T A)
+    in omega, H = tr(R A^T) I - sym(R A^T) (the disk-moment trace added to its
+    diagonal as to Mueller's denominator), is positive definite, as it is near
+    the solution, the Newton step H^-1 g is taken instead (at most 1 rad): it
+    converges quadratically, in 2-3 iterations. Elsewhere (far from the solution,
+    inverted or degenerate `a`) Mueller's step."""
+    eye = ti.Matrix.identity(ti.f32, 3)
     for _ in range(iterations):
         r = quat_to_matrix(q)
-        omega = ti.Vector([0.0, 0.0, 0.0])
-        dots = disk_trace
+        g = ti.Vector([0.0, 0.0, 0.0])
         for k in ti.static(range(3)):
             rk = ti.Vector([r[0, k], r[1, k], r[2, k]])
             ak = ti.Vector([a[0, k], a[1, k], a[2, k]])
-            omega += rk.cross(ak)
-            dots += rk.dot(ak)
-        omega /= ti.abs(dots) + 1.0e-30
-        if omega.norm_sqr() < tolerance * tolerance:
+            g += rk.cross(ak)
+        b = r @ a.transpose()
+        dots = b.trace() + disk_trace
+        omega = g / (ti.abs(dots) + 1.0e-30)
+        hess = dots * eye - 0.5 * (b + b.transpose())
+        minor2 = hess[0, 0] * hess[1, 1] - hess[0, 1] * hess[1, 0]
+        det = hess.determinant()
+        newton = hess[0, 0] > 0 and minor2 > 0 and det > 1.0e-9 * dots * dots * dots
+        if newton:
+            omega = hess.inverse() @ g
+            length = omega.norm()
+            if length > 1.0:
+                omega /= length
+        step2 = omega.norm_sqr()
+        if step2 < tolerance * tolerance:
             break
         # Rotate by omega: (1, omega / 2) normalised turns by 2 atan(|omega| / 2), which
         # equals |omega| to second order and never overshoots; no sin/cos per iteration.
         dq = ti.Vector([1.0, 0.5 * omega[0], 0.5 * omega[1], 0.5 * omega[2]])
         q = quat_mul(dq, q)
         q /= q.norm() + 1.0e-30
+        if newton and step2 < 0.01 * tolerance:
+            break  # quadratic convergence: the error left is of order |omega|^2, far below the tolerance
     return q
 
 
