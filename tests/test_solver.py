@@ -688,3 +688,34 @@ def test_rotation_extraction_degenerate_and_inverted():
     # Warm-start use (within ~90 deg of the start): the polar rotation is found (SVD with det fix).
     for idx in (6, 7):
         assert np.abs(r[idx] - ref.polar_rotation(mats[idx])).max() < 1e-4
+
+
+def test_rotation_extraction_converges_in_few_iterations_on_thin_clusters():
+    """Warm-started from last substep's rotation, a thin (flat) cluster's rotation
+    is found in 3 iterations (Newton steps): Mueller's step alone converges
+    linearly there, halving the error per iteration (about 15 for this start)."""
+    runtime.ensure_init()
+    rng = np.random.default_rng(7)
+    mats, starts = [], []
+    for _ in range(64):
+        axis = rng.normal(size=3)
+        target = rotation(axis, rng.uniform(0, np.pi))
+        thin = np.diag([1.0, rng.uniform(0.3, 1.0), rng.uniform(0.0, 0.02)])   # a flat patch's spread
+        mats.append(target @ rotation(rng.normal(size=3), 0.02) @ thin)         # slightly deformed
+        starts.append(target @ rotation(rng.normal(size=3), 0.01))             # a substep away
+    def quat(m):
+        w = np.sqrt(max(1e-12, 1 + np.trace(m))) / 2
+        return np.array([w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w)])
+    a = ti.Matrix.field(3, 3, ti.f32, len(mats))
+    q0 = ti.Vector.field(4, ti.f32, len(mats))
+    out = ti.Matrix.field(3, 3, ti.f32, len(mats))
+    a.from_numpy(np.asarray(mats, np.float32))
+    q0.from_numpy(np.asarray([quat(m) for m in starts], np.float32))
+
+    @ti.kernel
+    def run(iterations: ti.i32):
+        for i in range(len(mats)):
+            out[i] = quat_to_matrix(extract_rotation(a[i], q0[i], iterations, 0.0))
+    run(3)
+    err = [np.abs(r - ref.polar_rotation(m)).max() for r, m in zip(out.to_numpy().astype(np.float64), mats)]
+    assert max(err) < 2e-6, max(err)
