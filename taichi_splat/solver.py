@@ -389,13 +389,15 @@ class Solver:
             for k in ti.static(range(3)):
                 apq9[r, k] += disk_term[r, k]
         rot_sp = rot @ sp
-        a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
-        det = a_lin.determinant()
-        scale = 1.0
-        if self.model.obj_volume[o] and det > 1.0e-12:
-            scale = volume_scale(det)
-        a_lin *= scale
         mode = self.model.obj_mode[o]
+        a_lin = mat3(0.0)
+        scale = 1.0
+        if mode != 0 or self.model.obj_plastic[o]:  # a rigid goal needs no linear fit
+            a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
+            det = a_lin.determinant()
+            if self.model.obj_volume[o] and det > 1.0e-12:
+                scale = volume_scale(det)
+            a_lin *= scale
         beta = self.model.obj_beta[o]
         goal = ti.Matrix.zero(ti.f32, 3, 9)
         offset = d
