@@ -49,6 +49,7 @@ PieceSums = ti.types.struct(msum=ti.f32, wsum=ti.f32, ym=vec3, qm=vec3, yw=vec3,
 # ... and, in quadratic mode, of its bending fit (weights f, lift s = quad(q / L)).
 PieceBendSums = ti.types.struct(fw=ti.f32, fy=vec3, fq=vec3, fyq=mat3, fqq=mat3, ys=mat36, qs=mat36, ss=mat6,
                                 fs=vec6, sw=vec6)
+PIECE_SUM_NAMES, PIECE_BEND_SUM_NAMES = list(PieceSums.members), list(PieceBendSums.members)
 
 
 # ---------------------------------------------------------------------- math helpers
@@ -524,29 +525,12 @@ class Solver:
             bend = self.piece_bend_sums[first]
             for b in range(first + 1, last):
                 part = self.piece_sums[b]
-                total.msum += part.msum
-                total.wsum += part.wsum
-                total.ym += part.ym
-                total.qm += part.qm
-                total.yw += part.yw
-                total.qw += part.qw
-                total.vw += part.vw
-                total.lw += part.lw
-                total.ayq += part.ayq
-                total.aqq += part.aqq
-                total.ayy += part.ayy
+                for name in ti.static(PIECE_SUM_NAMES):
+                    total[name] += part[name]
                 if quadratic:
                     more = self.piece_bend_sums[b]
-                    bend.fw += more.fw
-                    bend.fy += more.fy
-                    bend.fq += more.fq
-                    bend.fyq += more.fyq
-                    bend.fqq += more.fqq
-                    bend.ys += more.ys
-                    bend.qs += more.qs
-                    bend.ss += more.ss
-                    bend.fs += more.fs
-                    bend.sw += more.sw
+                    for name in ti.static(PIECE_BEND_SUM_NAMES):
+                        bend[name] += more[name]
             msum, wsum, ym, qm, yw, qw = total.msum, total.wsum, total.ym, total.qm, total.yw, total.qw
             vw, lw, ayq, aqq, ayy = total.vw, total.lw, total.ayq, total.aqq, total.ayy
             dm, qbar_m = ym / msum, qm / msum
