@@ -106,11 +106,20 @@ def extract_rotation_within(a, q, iterations, disk_trace, tolerance):
         dots = b.trace() + disk_trace
         omega = g / (ti.abs(dots) + 1.0e-30)
         hess = dots * eye - 0.5 * (b + b.transpose())
-        minor2 = hess[0, 0] * hess[1, 1] - hess[0, 1] * hess[1, 0]
-        det = hess.determinant()
-        newton = hess[0, 0] > 0 and minor2 > 0 and det > 1.0e-9 * dots * dots * dots
+        # Cofactors of the symmetric Hessian: its leading minors (positive definite
+        # by Sylvester's test), its determinant and the Newton solve, in one.
+        c00 = hess[1, 1] * hess[2, 2] - hess[1, 2] * hess[1, 2]
+        c01 = hess[0, 2] * hess[1, 2] - hess[0, 1] * hess[2, 2]
+        c02 = hess[0, 1] * hess[1, 2] - hess[0, 2] * hess[1, 1]
+        c11 = hess[0, 0] * hess[2, 2] - hess[0, 2] * hess[0, 2]
+        c12 = hess[0, 1] * hess[0, 2] - hess[0, 0] * hess[1, 2]
+        c22 = hess[0, 0] * hess[1, 1] - hess[0, 1] * hess[0, 1]
+        det = hess[0, 0] * c00 + hess[0, 1] * c01 + hess[0, 2] * c02
+        newton = hess[0, 0] > 0 and c22 > 0 and det > 1.0e-9 * dots * dots * dots
         if newton:
-            omega = hess.inverse() @ g
+            omega = ti.Vector([c00 * g[0] + c01 * g[1] + c02 * g[2],
+                               c01 * g[0] + c11 * g[1] + c12 * g[2],
+                               c02 * g[0] + c12 * g[1] + c22 * g[2]]) / det
             length = omega.norm()
             if length > 1.0:
                 omega /= length
@@ -371,7 +380,15 @@ class Solver:
         denominator); "splat" adds `splat_disks`, the sum of every member's rest
         moment turned by its own frame, to A_pq before the rotation is extracted
         (the variant before commit 1e917bf; zero otherwise)."""
-        apq9 -= d.outer_product(self.state.rest_lift_sum[c])
+        mode = self.model.obj_mode[o]
+        lift = self.state.rest_lift_sum[c]
+        for r in ti.static(range(3)):
+            for k in ti.static(range(3)):
+                apq9[r, k] -= d[r] * lift[k]
+        if mode == 2:  # the quadratic columns are used by the quadratic fit only
+            for r in ti.static(range(3)):
+                for k in ti.static(range(3, 9)):
+                    apq9[r, k] -= d[r] * lift[k]
         moment = mat3(0.0)
         if self.model.obj_moments[o] == CLUSTER_MOMENTS:
             moment = self.state.rest_moment[c]
@@ -379,21 +396,20 @@ class Solver:
         if ti.static(self.model.splat_moments):
             apq0 += splat_disks
         sp = self.state.plastic[c]
-        disk = moment @ sp.transpose()
-        qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations, disk.trace())
+        qr = extract_rotation(apq0 @ sp.transpose(), self.state.cluster_rotation[c], iterations,
+                              (moment * sp).sum())  # tr(M S_p^T)
         rot = quat_to_matrix(qr)
-        disk_term = rot @ moment
-        apq0 += disk_term
-        if ti.static(self.model.splat_moments):
-            disk_term += splat_disks
-        for r in ti.static(range(3)):
-            for k in ti.static(range(3)):
-                apq9[r, k] += disk_term[r, k]
         rot_sp = rot @ sp
-        mode = self.model.obj_mode[o]
         a_lin = mat3(0.0)
         scale = 1.0
         if mode != 0 or self.model.obj_plastic[o]:  # a rigid goal needs no linear fit
+            disk_term = rot @ moment
+            apq0 += disk_term
+            if ti.static(self.model.splat_moments):
+                disk_term += splat_disks
+            for r in ti.static(range(3)):
+                for k in ti.static(range(3)):
+                    apq9[r, k] += disk_term[r, k]
             a_lin = apq0 @ self.state.aqq_inv[c]          # = A S_p (A maps q, A0 maps q0)
             det = a_lin.determinant()
             if self.model.obj_volume[o] and det > 1.0e-12:
