@@ -471,9 +471,16 @@ class Model:
 def _field_bytes(obj) -> dict[str, int]:
     out = {}
     for name, value in vars(obj).items():
-        if isinstance(value, (ti.Field, ti.MatrixField)) or type(value).__name__ in ("ScalarField", "MatrixField"):
-            shape = value.shape
-            count = int(np.prod(shape)) if shape else 1
-            n_el = getattr(value, "n", 1) * getattr(value, "m", 1)
-            out[name] = count * n_el * 4  # every field here is 32-bit
+        if type(value).__name__ == "StructField":  # every member, as a field of its own
+            for key in value.keys:
+                out[f"{name}.{key}"] = _one_field_bytes(value.get_member_field(key))
+        elif isinstance(value, (ti.Field, ti.MatrixField)) or type(value).__name__ in ("ScalarField", "MatrixField"):
+            out[name] = _one_field_bytes(value)
     return out
+
+
+def _one_field_bytes(field) -> int:
+    shape = field.shape
+    count = int(np.prod(shape)) if shape else 1
+    n_el = getattr(field, "n", 1) * getattr(field, "m", 1)
+    return count * n_el * 4  # every field here is 32-bit

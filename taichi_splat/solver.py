@@ -22,7 +22,7 @@ import taichi as ti
 from . import runtime
 from .contact import HELD_BY_ATTACHMENT, Environment, cut_problem
 from .errors import InputError
-from .model import MODES, MOMENTS, Body, Model, mat3, vec3, vec6
+from .model import MODES, MOMENTS, Body, Model, _field_bytes, mat3, vec3, vec6
 from .render.frames import fit_normal_gradients
 from .state import State
 
@@ -1256,6 +1256,7 @@ class Simulation:
     def field_bytes(self) -> dict[str, int]:
         out = {f"model.{k}": v for k, v in self.model.field_bytes().items()}
         out.update({f"state.{k}": v for k, v in self.state.field_bytes().items()})
+        out.update({f"solver.{k}": v for k, v in _field_bytes(self.solver).items()})  # its per-substep scratch
         out.update({f"env.{k}": v for k, v in self.env.field_bytes().items()})
         return out
 

@@ -199,7 +199,14 @@ def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_ba
     sim.step(1)  # warm-up: compiles the kernels
     ti.sync()
     compile_s = time.perf_counter() - t
-    step_ms = _median_ms(lambda: sim.step(steps_per_batch), batches) / steps_per_batch
+    def steps():
+        # Every step is drawn: splats form their frames and normal gradients for it
+        # (what shading_fields() gives the renderer); points have neither.
+        for _ in range(steps_per_batch):
+            sim.step(1)
+            if primitive == "splats":
+                sim.shading_fields()
+    step_ms = _median_ms(steps, batches) / steps_per_batch
     fields = sim.render_fields()
     n = sim.num_splats
     if primitive == "splats":
@@ -345,7 +352,8 @@ def compare_markdown(res: dict) -> str:
                      + ("" if d["points"]["hole_free"] else " (limit reached)") + " | "
                      f"{d['points_at_splat_count']['count']}: {d['points_at_splat_count']['holes']:.4f} |")
     lines += ["", "ms/step: median over 5 timed batches after one warm-up (compile) step; one step is one frame "
-              "(1/60 s in 4 substeps). render ms: median, inputs already in Taichi fields. "
+              "(1/60 s in 4 substeps), drawn: for splats it includes forming the splat frames and normal gradients "
+              "(shading_fields). render ms: median, inputs already in Taichi fields. "
               "fps = 1000 / (ms/step + render ms). bytes: every Taichi field of the simulation plus the renderer's.",
               "", "Files: `compare.json`, `compare.png` (ms/step per mode, log scale; splats blue, points orange), "
               "`equal_quality.png` (hole-free splats | hole-free points, one row per model), "
