@@ -8,13 +8,15 @@ Per substep, all objects at once, in three kernels (`Solver.substep`):
   2. `match_piece`     one thread per piece: its fit from its blocks' sums;
   3. `integrate_splat` one thread per splat: averaged goal over its clusters,
      fracture test, velocity/position update, contact (contact.py: obstacles,
-     probes, pins, grabbers), splat frame (rotation; ellipse axes and normal;
-     the rotation every substep for objects with per-splat moments, moments = "splat");
+     probes, pins, grabbers); the splat's rotation only for objects with
+     per-splat moments (moments = "splat");
 then, once an object has broken, collisions between its pieces (cluster-sphere
 proxies). On the CPU every parallel loop costs a thread-pool hand-off, hence as
 few loops per substep as the syncs allow, and contact in the last.
 Topology changes (fracture, cuts) set a flag; the host then rebuilds the
-memberships and their rest data before the next substep.
+memberships and their rest data before the next substep. The drawn splat frames
+(rotation, ellipse axes, normal) are formed apart, only when read
+(`Simulation.form_frames`: `form_splat_frames`, then `follow_surface_frames`).
 """
 import numpy as np
 import taichi as ti
@@ -272,8 +274,9 @@ class Solver:
         self.integrate_splats(h, gx, gy, gz, fracture_on)
 
     def form_frames(self, iterations: int) -> None:
-        """The splats' drawn frames from the last match (two kernels: following
-        the surface needs every neighbour's frame)."""
+        """The splats' drawn frames from the last match. Two kernels: fused into
+        one, the surface-following pass ran slower (2.7 ms instead of 1.4-1.8 at
+        20k splats), though it reads only the splat's own frame."""
         self.form_splat_frames(iterations)
         self.follow_surface_frames()
 
@@ -1065,8 +1068,7 @@ class Simulation:
         if self._frames_behind:
             # Warm-started from the last formed frame: allow more iterations when
             # many substeps have passed since (the extraction stops once converged).
-            behind = self._frames_behind
-            self.solver.form_frames(SPLAT_ROTATION_ITERATIONS if behind <= SPLAT_ROTATION_ITERATIONS
+            self.solver.form_frames(SPLAT_ROTATION_ITERATIONS if self._frames_behind <= SPLAT_ROTATION_ITERATIONS
                                     else CONVERGE_ITERATIONS)
             self._frames_behind = 0
 

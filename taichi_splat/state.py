@@ -94,7 +94,6 @@ class State:
         self.splat_piece = ti.field(ti.i32, n)            # -1: in no cluster
         self.piece_rest = ti.Vector.field(3, ti.f32, n)   # offset from the piece's rest centre (plastic flow moves it)
         self.piece_order = ti.field(ti.i32, n)            # splats sorted by piece
-        self.piece_offset = ti.field(ti.i32, k + 1)
         # Each piece's run of piece_order in blocks of PIECE_BLOCK splats: the piece's
         # sums are formed a block per thread, then added in block order (deterministic).
         self.piece_block_capacity = n // PIECE_BLOCK + k + 1
@@ -333,7 +332,7 @@ class State:
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
         block_start, block_end, block_piece, block_offset = piece_blocks(offset, self.piece_block_capacity)
         self.n_piece_blocks = int(block_offset[-1])
-        self._load_pieces(i32(splat_piece), f32(rest["q"]), i32(order), i32(offset), i32(obj), i32(plastic),
+        self._load_pieces(i32(splat_piece), f32(rest["q"]), i32(order), i32(obj), i32(plastic),
                           f32(rest["moment"]), f32(rest["radius"]), f32(rot), f32(cm),
                           f32(rest["cm"]))
         self._load_piece_blocks(i32(block_start), i32(block_end), i32(block_piece), i32(block_offset))
@@ -342,7 +341,7 @@ class State:
 
     @ti.kernel
     def _load_pieces(self, splat_piece: ti.types.ndarray(dtype=ti.i32, ndim=1), rest: ti.types.ndarray(dtype=vec3, ndim=1),
-                     order: ti.types.ndarray(dtype=ti.i32, ndim=1), offset: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     order: ti.types.ndarray(dtype=ti.i32, ndim=1),
                      obj: ti.types.ndarray(dtype=ti.i32, ndim=1), plastic: ti.types.ndarray(dtype=ti.i32, ndim=1),
                      moment: ti.types.ndarray(dtype=mat3, ndim=1),
                      radius: ti.types.ndarray(dtype=ti.f32, ndim=1), rotation: ti.types.ndarray(dtype=ti.types.vector(4, ti.f32), ndim=1),
@@ -351,17 +350,15 @@ class State:
             self.splat_piece[i] = splat_piece[i]
             self.piece_rest[i] = rest[i]
             self.piece_order[i] = order[i]
-        for p in range(self.piece_capacity + 1):
-            self.piece_offset[p] = offset[p]
-            if p < self.piece_capacity:
-                self.piece_object[p] = obj[p]
-                self.piece_plastic[p] = plastic[p]
-                self.piece_moment[p] = moment[p]
-                self.piece_radius[p] = radius[p]
-                self.piece_qbar[p] = ti.Vector([0.0, 0.0, 0.0])
-                self.piece_rotation[p] = rotation[p]
-                self.piece_cm[p] = cm[p]
-                self.piece_rest_cm[p] = rest_cm[p]
+        for p in range(self.piece_capacity):
+            self.piece_object[p] = obj[p]
+            self.piece_plastic[p] = plastic[p]
+            self.piece_moment[p] = moment[p]
+            self.piece_radius[p] = radius[p]
+            self.piece_qbar[p] = ti.Vector([0.0, 0.0, 0.0])
+            self.piece_rotation[p] = rotation[p]
+            self.piece_cm[p] = cm[p]
+            self.piece_rest_cm[p] = rest_cm[p]
 
     @ti.kernel
     def _load_piece_blocks(self, start: ti.types.ndarray(dtype=ti.i32, ndim=1), end: ti.types.ndarray(dtype=ti.i32, ndim=1),
