@@ -94,8 +94,10 @@ def extract_rotation_within(a, q, iterations, disk_trace, tolerance):
     in omega, H = tr(R A^T) I - sym(R A^T) (the disk-moment trace added to its
     diagonal as to Mueller's denominator), is positive definite, as it is near
     the solution, the Newton step H^-1 g is taken instead (at most 1 rad): it
-    converges quadratically, in 2-3 iterations. Elsewhere (far from the solution,
-    inverted or degenerate `a`) Mueller's step."""
+    converges fast, and a step small enough that the error it leaves is below
+    `tolerance` ends the extraction (warm-started at rest or in slow motion: one
+    evaluation). Elsewhere (far from the solution, inverted or degenerate `a`)
+    Mueller's step."""
     eye = ti.Matrix.identity(ti.f32, 3)
     for _ in range(iterations):
         r = quat_to_matrix(q)
@@ -118,6 +120,7 @@ def extract_rotation_within(a, q, iterations, disk_trace, tolerance):
         c22 = hess[0, 0] * hess[1, 1] - hess[0, 1] * hess[0, 1]
         det = hess[0, 0] * c00 + hess[0, 1] * c01 + hess[0, 2] * c02
         newton = hess[0, 0] > 0 and c22 > 0 and det > 1.0e-9 * dots * dots * dots
+        converged = False
         if newton:
             omega = ti.Vector([c00 * g[0] + c01 * g[1] + c02 * g[2],
                                c01 * g[0] + c11 * g[1] + c12 * g[2],
@@ -125,6 +128,11 @@ def extract_rotation_within(a, q, iterations, disk_trace, tolerance):
             length = omega.norm()
             if length > 1.0:
                 omega /= length
+            # The error a Newton step leaves is about |omega|^3 (measured: at most
+            # 0.25 |omega|^3 kappa), kappa = tr(RA^T) tr(H)^2 / (8 det H) bounding
+            # tr(RA^T) / (2 lambda_min(H)): 1.7 for a round cluster, about 8 for a needle.
+            trace_h = 3.0 * dots - b.trace()
+            converged = length * length * length * dots * trace_h * trace_h < 8.0 * tolerance * det
         step2 = omega.norm_sqr()
         if step2 < tolerance * tolerance:
             break
@@ -133,8 +141,8 @@ def extract_rotation_within(a, q, iterations, disk_trace, tolerance):
         dq = ti.Vector([1.0, 0.5 * omega[0], 0.5 * omega[1], 0.5 * omega[2]])
         q = quat_mul(dq, q)
         q /= q.norm() + 1.0e-30
-        if newton and step2 < 0.01 * tolerance:
-            break  # quadratic convergence: the error left is of order |omega|^2, far below the tolerance
+        if converged:
+            break  # no iteration is needed to find out
     return q
 
 

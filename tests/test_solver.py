@@ -12,7 +12,7 @@ import numpy_reference as ref
 from taichi_splat import geometry, runtime
 from taichi_splat.contact import Box, Environment, Grabber, Plane, Probe, Sphere
 from taichi_splat.model import Body, Material
-from taichi_splat.solver import Simulation, extract_rotation, quat_to_matrix
+from taichi_splat.solver import ROTATION_ITERATIONS, Simulation, extract_rotation, quat_to_matrix
 
 EPS32 = float(np.finfo(np.float32).eps)
 
@@ -22,6 +22,12 @@ def rotation(axis, angle):
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(angle) * k + (1 - np.cos(angle)) * k @ k
+
+
+def matrix_quat(m):
+    """Unit quaternion (w, x, y, z) of a rotation matrix away from 180 degrees."""
+    w = np.sqrt(max(1e-12, 1 + np.trace(m))) / 2
+    return np.array([w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w)])
 
 
 def translate(d):
@@ -703,14 +709,11 @@ def test_rotation_extraction_converges_in_few_iterations_on_thin_clusters():
         thin = np.diag([1.0, rng.uniform(0.3, 1.0), rng.uniform(0.0, 0.02)])   # a flat patch's spread
         mats.append(target @ rotation(rng.normal(size=3), 0.02) @ thin)         # slightly deformed
         starts.append(target @ rotation(rng.normal(size=3), 0.01))             # a substep away
-    def quat(m):
-        w = np.sqrt(max(1e-12, 1 + np.trace(m))) / 2
-        return np.array([w, (m[2, 1] - m[1, 2]) / (4 * w), (m[0, 2] - m[2, 0]) / (4 * w), (m[1, 0] - m[0, 1]) / (4 * w)])
     a = ti.Matrix.field(3, 3, ti.f32, len(mats))
     q0 = ti.Vector.field(4, ti.f32, len(mats))
     out = ti.Matrix.field(3, 3, ti.f32, len(mats))
     a.from_numpy(np.asarray(mats, np.float32))
-    q0.from_numpy(np.asarray([quat(m) for m in starts], np.float32))
+    q0.from_numpy(np.asarray([matrix_quat(m) for m in starts], np.float32))
 
     @ti.kernel
     def run(iterations: ti.i32):
@@ -719,3 +722,33 @@ def test_rotation_extraction_converges_in_few_iterations_on_thin_clusters():
     run(3)
     err = [np.abs(r - ref.polar_rotation(m)).max() for r, m in zip(out.to_numpy().astype(np.float64), mats)]
     assert max(err) < 2e-6, max(err)
+
+
+def test_rotation_extraction_stops_early_only_when_converged():
+    """The extraction stops after a Newton step whose cube, scaled by the Hessian's
+    conditioning, is below the tolerance (one evaluation per cluster per substep
+    at rest and in slow motion). Warm-started 1e-4 to 3e-2 rad away, round, flat
+    and needle-like clusters must still end within float32 reach of the SVD polar
+    rotation (the slack would show as errors of 1e-5 to 5e-5 after one step at 3e-2)."""
+    runtime.ensure_init()
+    rng = np.random.default_rng(11)
+    mats, starts = [], []
+    for spread in ([1.0, 0.85, 0.85], [1.0, 0.6, 0.01], [1.0, 0.1, 0.01]):   # round, flat, needle
+        for dist in (1e-4, 1e-3, 3e-3, 1e-2, 3e-2):
+            for _ in range(16):
+                m = rotation(rng.normal(size=3), rng.uniform(0, np.pi)) @ rotation(rng.normal(size=3), 0.05) @ np.diag(spread)
+                mats.append(m)
+                starts.append(ref.polar_rotation(m) @ rotation(rng.normal(size=3), dist))
+    a = ti.Matrix.field(3, 3, ti.f32, len(mats))
+    q0 = ti.Vector.field(4, ti.f32, len(mats))
+    out = ti.Matrix.field(3, 3, ti.f32, len(mats))
+    a.from_numpy(np.asarray(mats, np.float32))
+    q0.from_numpy(np.asarray([matrix_quat(m) for m in starts], np.float32))
+
+    @ti.kernel
+    def run():
+        for i in range(len(mats)):
+            out[i] = quat_to_matrix(extract_rotation(a[i], q0[i], ROTATION_ITERATIONS, 0.0))
+    run()
+    err = [np.abs(r - ref.polar_rotation(m)).max() for r, m in zip(out.to_numpy().astype(np.float64), mats)]
+    assert max(err) < 1.5e-6, max(err)
