@@ -25,6 +25,30 @@ def default_arch() -> str:
     return os.environ.get("TAICHI_SPLAT_ARCH", "cpu")
 
 
+# Taichi's CPU thread pool wakes its workers for every parallel loop and the caller
+# sleeps meanwhile. With one worker per core, Linux often wakes both on the core
+# that woke them, and a loop then runs on one core for a while: on this project's
+# 2-core VM the 20k-splat substep's median ran 15-25 % slower than with twice as many
+# workers (2026-12-14, README Benchmarks). Twice the cores, unless told otherwise.
+CPU_THREADS_PER_CORE = 2
+
+
+def cpu_threads() -> int:
+    """Worker threads of Taichi's CPU backend: TAICHI_SPLAT_CPU_THREADS, else
+    CPU_THREADS_PER_CORE per core this process may use."""
+    value = os.environ.get("TAICHI_SPLAT_CPU_THREADS")
+    if value is not None:
+        try:
+            threads = int(value)
+        except ValueError:
+            threads = 0
+        if threads < 1:
+            raise InputError(f"TAICHI_SPLAT_CPU_THREADS: expected a whole number >= 1, got {value!r}")
+        return threads
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return CPU_THREADS_PER_CORE * cores
+
+
 def init(arch: str | None = None, *, debug: bool = False) -> str:
     """Initialise Taichi on `arch` once; later calls with the same arch are no-ops.
 
@@ -48,6 +72,7 @@ def init(arch: str | None = None, *, debug: bool = False) -> str:
             arch=ARCHES[arch],
             default_fp=ti.f32,
             random_seed=0,
+            cpu_max_num_threads=cpu_threads(),
             log_level=ti.WARN if debug else ti.ERROR,   # its fallback warnings: one line of ours below
             debug=debug,
             offline_cache=True,
