@@ -696,6 +696,23 @@ def test_rotation_extraction_degenerate_and_inverted():
         assert np.abs(r[idx] - ref.polar_rotation(mats[idx])).max() < 1e-4
 
 
+def extraction_errors(mats, starts, iterations):
+    """Largest entry error against the SVD polar rotation of each matrix, after
+    extract_rotation warm-started from `starts` (rotation matrices)."""
+    a = ti.Matrix.field(3, 3, ti.f32, len(mats))
+    q0 = ti.Vector.field(4, ti.f32, len(mats))
+    out = ti.Matrix.field(3, 3, ti.f32, len(mats))
+    a.from_numpy(np.asarray(mats, np.float32))
+    q0.from_numpy(np.asarray([matrix_quat(m) for m in starts], np.float32))
+
+    @ti.kernel
+    def run(iterations: ti.i32):
+        for i in range(len(mats)):
+            out[i] = quat_to_matrix(extract_rotation(a[i], q0[i], iterations, 0.0))
+    run(iterations)
+    return [np.abs(r - ref.polar_rotation(m)).max() for r, m in zip(out.to_numpy().astype(np.float64), mats)]
+
+
 def test_rotation_extraction_converges_in_few_iterations_on_thin_clusters():
     """Warm-started from last substep's rotation, a thin (flat) cluster's rotation
     is found in 3 iterations (Newton steps): Mueller's step alone converges
@@ -709,18 +726,7 @@ def test_rotation_extraction_converges_in_few_iterations_on_thin_clusters():
         thin = np.diag([1.0, rng.uniform(0.3, 1.0), rng.uniform(0.0, 0.02)])   # a flat patch's spread
         mats.append(target @ rotation(rng.normal(size=3), 0.02) @ thin)         # slightly deformed
         starts.append(target @ rotation(rng.normal(size=3), 0.01))             # a substep away
-    a = ti.Matrix.field(3, 3, ti.f32, len(mats))
-    q0 = ti.Vector.field(4, ti.f32, len(mats))
-    out = ti.Matrix.field(3, 3, ti.f32, len(mats))
-    a.from_numpy(np.asarray(mats, np.float32))
-    q0.from_numpy(np.asarray([matrix_quat(m) for m in starts], np.float32))
-
-    @ti.kernel
-    def run(iterations: ti.i32):
-        for i in range(len(mats)):
-            out[i] = quat_to_matrix(extract_rotation(a[i], q0[i], iterations, 0.0))
-    run(3)
-    err = [np.abs(r - ref.polar_rotation(m)).max() for r, m in zip(out.to_numpy().astype(np.float64), mats)]
+    err = extraction_errors(mats, starts, 3)
     assert max(err) < 2e-6, max(err)
 
 
@@ -739,16 +745,5 @@ def test_rotation_extraction_stops_early_only_when_converged():
                 m = rotation(rng.normal(size=3), rng.uniform(0, np.pi)) @ rotation(rng.normal(size=3), 0.05) @ np.diag(spread)
                 mats.append(m)
                 starts.append(ref.polar_rotation(m) @ rotation(rng.normal(size=3), dist))
-    a = ti.Matrix.field(3, 3, ti.f32, len(mats))
-    q0 = ti.Vector.field(4, ti.f32, len(mats))
-    out = ti.Matrix.field(3, 3, ti.f32, len(mats))
-    a.from_numpy(np.asarray(mats, np.float32))
-    q0.from_numpy(np.asarray([matrix_quat(m) for m in starts], np.float32))
-
-    @ti.kernel
-    def run():
-        for i in range(len(mats)):
-            out[i] = quat_to_matrix(extract_rotation(a[i], q0[i], ROTATION_ITERATIONS, 0.0))
-    run()
-    err = [np.abs(r - ref.polar_rotation(m)).max() for r, m in zip(out.to_numpy().astype(np.float64), mats)]
+    err = extraction_errors(mats, starts, ROTATION_ITERATIONS)
     assert max(err) < 1.5e-6, max(err)
