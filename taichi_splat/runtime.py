@@ -26,10 +26,10 @@ def default_arch() -> str:
 
 
 # Taichi's CPU thread pool wakes its workers for every parallel loop and the caller
-# sleeps meanwhile. With one worker per core, Linux often wakes both on the core
-# that woke them, and a loop then runs on one core for a while: on this project's
-# 2-core VM the 20k-splat substep's median ran 15-25 % slower than with twice as many
-# workers (2026-12-14, README Benchmarks). Twice the cores, unless told otherwise.
+# sleeps meanwhile. With one worker per core a loop seems often to start on one core
+# (Linux waking both workers where the caller runs, is our reading): on this project's
+# 2-core VM the 20k-splat substep's median took 1.2x as long as with twice as many
+# workers (2026-12-14, README "CPU threads"). Twice the cores, unless told otherwise.
 CPU_THREADS_PER_CORE = 2
 
 
