@@ -333,16 +333,26 @@ class Mp4Sink(FrameSink):
 def no_interrupts():
     """Hold off SIGINT (Ctrl-C) in the main thread for a few lines that must not be
     cut in half (start a child and keep its handle; kill it and delete its file);
-    a Ctrl-C that arrives meanwhile is raised as soon as the block ends."""
-    blockable = (hasattr(signal, "pthread_sigmask") and threading.current_thread() is threading.main_thread())
-    if not blockable:
+    a Ctrl-C that arrives meanwhile is raised as soon as the block ends.
+
+    The handler defers it; a signal mask would not do: with SIGINT masked in the
+    main thread the kernel hands it to another thread (Taichi's workers), whose C
+    handler does not wake the main thread's interpreter, so the Ctrl-C was raised
+    inside the block at the next sleep or read, or lost (renders ran to the end)."""
+    if threading.current_thread() is not threading.main_thread():
         yield
         return
-    old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    caught = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    if previous is None:  # a handler not installed from Python: it cannot be put back
+        signal.signal(signal.SIGINT, signal.SIG_DFL)
+        previous = signal.SIG_DFL
     try:
         yield
     finally:
-        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+        signal.signal(signal.SIGINT, previous)
+        if caught:
+            signal.raise_signal(signal.SIGINT)  # to the handler in place before (KeyboardInterrupt)
 
 
 class MultiSink(FrameSink):

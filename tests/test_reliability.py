@@ -194,6 +194,40 @@ def test_interrupt_leaves_complete_files_only(tmp_path, command):
             assert len(splats) > 200
 
 
+HOLD_OFF = """
+import os, signal, time
+from taichi_splat import runtime
+from taichi_splat.sink import no_interrupts
+runtime.init("cpu")
+import taichi as ti
+f = ti.field(ti.f32, 64)
+@ti.kernel
+def touch():
+    for i in f:
+        f[i] += 1.0
+touch()   # Taichi's worker threads exist, waiting for the next loop
+try:
+    with no_interrupts():
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.2)      # a sleep checks for signals: the Ctrl-C must not strike here
+        print("block done", flush=True)
+    print("after the block", flush=True)
+except KeyboardInterrupt:
+    print("interrupted", flush=True)
+"""
+
+
+def test_ctrl_c_is_held_off_in_the_block_and_raised_at_its_end(tmp_path):
+    """A Ctrl-C inside no_interrupts, with Taichi's worker threads running, is raised
+    when the block ends: not inside it, and not lost. (Masking SIGINT in the main
+    thread handed it to a worker thread: it struck at the sleep, or was lost.)"""
+    script = tmp_path / "hold_off.py"   # a file: Taichi reads its kernels' source
+    script.write_text(HOLD_OFF)
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=ROOT, timeout=300)
+    lines = [line for line in res.stdout.splitlines() if not line.startswith("[Taichi]")]
+    assert lines == ["block done", "interrupted"], res.stdout + res.stderr[-2000:]
+
+
 # ------------------------------------------------------------------ determinism
 def test_simulate_exports_are_bit_identical(tmp_path):
     path = tmp_path / "tiny.toml"
