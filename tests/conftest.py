@@ -27,6 +27,14 @@ clusters = 4
 {extra}"""
 
 
+# `taichi-splat` as a user at a terminal starts it: with Ctrl-C delivered. A test
+# suite started in the background (`cmd &` without job control) hands its children
+# SIGINT ignored, and Python keeps an ignored SIGINT, so the interrupt tests restore it.
+CLI_WITH_CTRL_C = [sys.executable, "-c",
+                   "import runpy, signal; signal.signal(signal.SIGINT, signal.default_int_handler); "
+                   "runpy.run_module('taichi_splat.cli', run_name='__main__', alter_sys=True)"]
+
+
 def run_cli(*args, cwd=None, timeout=600, **kw):
     """`taichi-splat ARGS` in a subprocess, from the repository root."""
     return subprocess.run([sys.executable, "-m", "taichi_splat.cli", *args], capture_output=True, text=True,

@@ -111,11 +111,11 @@ def _interrupt_render(tmp_path, trigger, delay):
     import sys
     import time
 
-    from conftest import ROOT
+    from conftest import CLI_WITH_CTRL_C, ROOT
     scene_file = tmp_path / "long.toml"
     scene_file.write_text(tiny_scene(fps=30, duration=30.0))
     out_dir = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "taichi_splat.cli", "render", str(scene_file), "-o",
+    proc = subprocess.Popen([*CLI_WITH_CTRL_C, "render", str(scene_file), "-o",
                              str(out_dir / "long.mp4")], cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True, start_new_session=True)
     try:

@@ -18,7 +18,7 @@ from taichi_splat.health import HealthGuard, SimulationDiverged
 from taichi_splat.model import Body, Material
 from taichi_splat.solver import Simulation
 
-from conftest import ROOT, run_cli, tiny_scene
+from conftest import CLI_WITH_CTRL_C, ROOT, run_cli, tiny_scene
 
 
 # ------------------------------------------------------------------ fuzzed scene files
@@ -169,7 +169,7 @@ def test_interrupt_leaves_complete_files_only(tmp_path, command):
     frames = tmp_path / ("frames" if command == "render" else "ply")
     args = (["render", str(path), "-o", str(out), "--frames-dir", str(frames)] if command == "render"
             else ["simulate", str(path), "--steps", "100000", "--export", str(frames)])
-    proc = subprocess.Popen([sys.executable, "-m", "taichi_splat.cli", *args, "--quiet"], cwd=ROOT,
+    proc = subprocess.Popen([*CLI_WITH_CTRL_C, *args, "--quiet"], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     pattern = "frame_*.png" if command == "render" else "step_*.ply"  # final names, not temporaries
     deadline = time.time() + 240
@@ -198,6 +198,7 @@ HOLD_OFF = """
 import os, signal, time
 from taichi_splat import runtime
 from taichi_splat.sink import no_interrupts
+signal.signal(signal.SIGINT, signal.default_int_handler)   # as at a terminal (see conftest.CLI_WITH_CTRL_C)
 runtime.init("cpu")
 import taichi as ti
 f = ti.field(ti.f32, 64)
