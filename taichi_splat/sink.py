@@ -338,7 +338,7 @@ def no_interrupts():
     The handler defers it; a signal mask would not do: with SIGINT masked in the
     main thread the kernel hands it to another thread (Taichi's workers), whose C
     handler does not wake the main thread's interpreter, so the Ctrl-C was raised
-    inside the block at the next sleep or read, or lost (renders ran to the end)."""
+    inside the block at the next sleep or read, or noticed late."""
     if threading.current_thread() is not threading.main_thread():
         yield
         return
