@@ -281,6 +281,10 @@ class Solver:
         self.match_pieces(iterations, self.cpu and self.state.n_piece_slots <= SERIAL_PIECES)
         self.integrate_splats(h, gx, gy, gz, fracture_on)
 
+    def field_bytes(self) -> dict[str, int]:
+        """Bytes of every Taichi field the solver owns (its per-substep scratch)."""
+        return _field_bytes(self)
+
     def form_frames(self, iterations: int) -> None:
         """The splats' drawn frames from the last match. Two kernels: fused into
         one, the surface-following pass ran slower (2.7 ms instead of 1.4-1.8 at
@@ -1266,7 +1270,7 @@ class Simulation:
     def field_bytes(self) -> dict[str, int]:
         out = {f"model.{k}": v for k, v in self.model.field_bytes().items()}
         out.update({f"state.{k}": v for k, v in self.state.field_bytes().items()})
-        out.update({f"solver.{k}": v for k, v in _field_bytes(self.solver).items()})  # its per-substep scratch
+        out.update({f"solver.{k}": v for k, v in self.solver.field_bytes().items()})  # its per-substep scratch
         out.update({f"env.{k}": v for k, v in self.env.field_bytes().items()})
         return out
 
