@@ -118,6 +118,7 @@ class Environment:
         if len(probes) > MAX_PROBES:
             raise InputError(f"tools.probes: at most {MAX_PROBES}, got {len(probes)}")
         runtime.ensure_init()
+        self.grab_version = 0  # bumped when a grab begins or ends
         self.ground = ground
         self.planes, self.spheres, self.boxes = list(planes), list(spheres), list(boxes)
         if ground is not None:
@@ -217,6 +218,7 @@ class Environment:
 
     def grab(self, centre, radius: float, obj: int) -> int:
         """Attach splats within radius of centre (of object obj, or any if obj < 0)."""
+        self.grab_version += 1  # what is held changed (elastic.py refactors its matrix)
         self.handle[None] = ti.Vector(np.asarray(centre, np.float32))
         self.handle_vel[None] = ti.Vector([0.0, 0.0, 0.0])
         self._handle_target = np.asarray(centre, np.float32)
@@ -241,6 +243,7 @@ class Environment:
         return np.asarray(self._handle_np, np.float64), self._grab_radius
 
     def release_grab(self):
+        self.grab_version += 1
         self.grabbed.fill(0)
         self._grab_active = False
 

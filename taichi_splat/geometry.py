@@ -181,6 +181,10 @@ class Splats:
     spacing: float = 0.0             # target spacing d they were sampled at
     coverage: float = float("nan")   # covered fraction measured when sized
     components: np.ndarray | None = None  # (N,) int32, connected part of the mesh (0..C-1); None: one part
+    # Interior samples of a closed surface (elastic.py: they give the solid its body; never drawn).
+    interior: np.ndarray | None = None    # (M, 3) float32 positions, or None: a shell
+    volume: float = 0.0                   # enclosed volume (0: open surface or unknown)
+    interior_spacing: float = 0.0         # grid step of the interior samples
 
     def __post_init__(self):
         n = len(self.positions)
@@ -196,6 +200,8 @@ class Splats:
             self.cluster_ids = np.ascontiguousarray(self.cluster_ids, dtype=np.int32).reshape(n)
         if self.components is not None:
             self.components = np.ascontiguousarray(self.components, dtype=np.int32).reshape(n)
+        if self.interior is not None:
+            self.interior = np.ascontiguousarray(self.interior, dtype=np.float32).reshape(-1, 3)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -229,7 +235,9 @@ class Splats:
             self,
             positions=self.positions @ lin.T + m[:3, 3],
             normals=self.normals @ rot.T, tangent_u=self.tangent_u @ rot.T, tangent_v=self.tangent_v @ rot.T,
-            radii=self.radii * scale, spacing=self.spacing * scale)
+            radii=self.radii * scale, spacing=self.spacing * scale, volume=self.volume * scale ** 3,
+            interior_spacing=self.interior_spacing * scale,
+            interior=None if self.interior is None else self.interior @ lin.T + m[:3, 3])
 
 
 class SplatFields:
@@ -1069,6 +1077,39 @@ _PLY_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "
                ("vx", "<f4"), ("vy", "<f4"), ("vz", "<f4"),
                ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("cluster", "<i4")]
 _PLY_TYPES = {"<f4": "float", "u1": "uchar", "<i4": "int"}
+
+
+def with_interior(splats: Splats, mesh: trimesh.Trimesh, per_splat: float, seed: int = 0) -> Splats:
+    """`splats` with interior samples, about `per_splat` per splat, and the enclosed
+    volume (a closed mesh; an open one is returned as a shell)."""
+    if per_splat <= 0 or not mesh.is_watertight or not mesh.volume > 0:
+        return splats
+    count = int(round(per_splat * len(splats)))
+    inner = interior_samples(mesh, splats.positions, count, seed)
+    return dataclasses.replace(splats, interior=inner, volume=float(mesh.volume),
+                               interior_spacing=float((mesh.volume / max(count, 1)) ** (1.0 / 3.0)))
+
+
+def interior_samples(mesh: trimesh.Trimesh, surface: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """About `count` points filling the volume a closed mesh encloses (a jittered
+    grid, seeded), none nearer the surface samples than half the grid step: they
+    give a solid its body (elastic.py), the surface splats its skin. Empty for an
+    open mesh or count 0."""
+    volume = float(mesh.volume) if mesh.is_watertight else 0.0
+    if count <= 0 or not volume > 0:
+        return np.zeros((0, 3), np.float32)
+    step = (volume / count) ** (1.0 / 3.0)
+    lo, hi = mesh.bounds
+    axes = [np.arange(a + 0.5 * step, b, step) for a, b in zip(lo, hi)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    rng = np.random.default_rng(seed + 1013)
+    grid = grid + rng.uniform(-0.25, 0.25, grid.shape) * step  # breaks the grid's planes of symmetry
+    near, _ = cKDTree(surface).query(grid, k=1, workers=-1)
+    grid = grid[near > 0.5 * step]
+    if len(grid) == 0:
+        return np.zeros((0, 3), np.float32)
+    inside = mesh.contains(grid)
+    return grid[inside].astype(np.float32)
 
 
 def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, np.ndarray] | None = None) -> None:

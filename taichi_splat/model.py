@@ -51,7 +51,12 @@ class Material:
     solid: float | None = None      # share of the goal from the whole piece (top of the hierarchy); None: 1 if rigid, else 0.5
     damping: float = 20.0           # decay rate of deformation velocity (relative to the piece's rigid motion), 1/s
     drag: float = 0.0               # decay rate of all velocity (air drag), 1/s
-    density: float = 1.0            # mass per unit surface area
+    density: float = 1.0            # with youngs_modulus: kg/m3 (mass per unit volume); else mass per unit surface area
+    youngs_modulus: float = 0.0     # Pa; > 0: a physical solid (elastic.py: projective dynamics, alpha/beta/solid unused)
+    poisson_ratio: float = 0.3      # with youngs_modulus; [0, 0.49]
+    interior: float = 0.5           # with youngs_modulus: interior samples per surface splat (closed surfaces)
+    shell_thickness: float = 0.0    # with youngs_modulus, open surfaces: mass = density x area x this; 0: 2 splat spacings
+    yield_stress: float = 0.0       # with youngs_modulus and plastic: Pa (sets c_yield = yield_stress / E); 0: use yield
     plastic: bool = False
     yield_: float = 0.05            # c_yield
     creep: float = 5.0              # c_creep, 1/s
@@ -77,7 +82,9 @@ class Material:
                   "damping": (0.0, 1e4, True), "drag": (0.0, 1e4, True),
                   "density": (0.0, 1e12, False), "yield_": (0.0, 1e3, True), "creep": (0.0, 1e6, True),
                   "max_plastic": (0.0, 1e3, True), "fracture": (0.0, 1e6, True), "thickness": (0.0, 1e6, True),
-                  "friction": (0.0, 10.0, True), "restitution": (0.0, 1.0, True)}
+                  "friction": (0.0, 10.0, True), "restitution": (0.0, 1.0, True),
+                  "youngs_modulus": (0.0, 1e13, True), "poisson_ratio": (0.0, 0.49, True),
+                  "interior": (0.0, 8.0, True), "shell_thickness": (0.0, 1e6, True), "yield_stress": (0.0, 1e13, True)}
         for name, (lo, hi, lo_ok) in checks.items():
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) \
@@ -85,6 +92,16 @@ class Material:
                 bound = "[" if lo_ok else "("
                 raise InputError(f"{where}.{name.rstrip('_')}: {value!r} is out of range; "
                                  f"allowed: {bound}{lo:g}, {hi:g}]")
+
+    def physical(self) -> bool:
+        """A solid in physical units (youngs_modulus set, not rigid): elastic.py moves it."""
+        return self.youngs_modulus > 0 and self.mode != "rigid"
+
+    def yield_strain(self) -> float:
+        """c_yield: the given strain, or yield_stress / E when both are set."""
+        if self.physical() and self.yield_stress > 0:
+            return self.yield_stress / self.youngs_modulus
+        return self.yield_
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "Material":
@@ -108,6 +125,8 @@ class Material:
         if self.mode == "rigid" and self.solid_share() == 1.0:
             # A rigid body: positions and velocities projected on the piece's rigid motion.
             return 1.0, 1.0, float(-np.expm1(-self.drag * h))
+        if self.physical():
+            return 0.0, float(-np.expm1(-self.damping * h)), float(-np.expm1(-self.drag * h))
         return self.pull(h), float(-np.expm1(-self.damping * h)), float(-np.expm1(-self.drag * h))
 
     def frequency(self) -> float:
@@ -129,6 +148,8 @@ class Material:
 
     def solid_share(self) -> float:
         """Share of the whole-piece goal; by default all of it in rigid mode (a rigid body)."""
+        if self.physical():
+            return 0.0  # the elastic solve holds the solid together (drawn frames from the clusters)
         if self.solid is None:
             return 1.0 if self.mode == "rigid" else DEFAULT_SOLID
         return float(self.solid)
@@ -160,6 +181,9 @@ class Body:
     velocity: tuple = (0.0, 0.0, 0.0)      # initial velocity
     area: float = 0.0                      # surface area, for masses
     open_surface: bool = False             # an open mesh: its back faces show the interior colour
+    overlap: float = 2.0                   # cluster overlap (the elastic clusters use it too)
+    interior_pinned: np.ndarray | None = None  # (M,) bool: interior samples held with the pins (physical materials)
+    interior_mass: float = 0.0             # mass of one interior sample (solid_masses)
 
     @classmethod
     def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 2.0, seed: int = 0,
@@ -170,7 +194,7 @@ class Body:
         splats.cluster_ids = clustering.assignment
         if area is None:
             area = float(np.pi * np.sum(splats.radii.astype(np.float64) ** 2) / 2.0)
-        return cls(splats, clustering, area=area, **kw)
+        return cls(splats, clustering, area=area, overlap=overlap, **kw)
 
     @classmethod
     def from_arrays(cls, positions, normals=None, radii=None, offsets=None, members=None, *,
@@ -199,6 +223,25 @@ class Body:
         clustering = Clustering(centres, own, offsets, members, float("nan"), 0)
         area = kw.pop("area", float(n))
         return cls(splats, clustering, area=area, **kw)
+
+
+def solid_masses(body: "Body") -> np.ndarray:
+    """Masses of a physical body's splats (returned) and of each interior sample
+    (set on the body): a closed surface weighs density x enclosed volume, the
+    interior samples a grid cell each (at most 90 %), the splats the rest by disk
+    area; an open one density x area x shell thickness (default 2 splat spacings)."""
+    mat, splats = body.material, body.splats
+    share = splats.radii.astype(np.float64) ** 2
+    share = share / share.sum() if share.sum() > 0 else np.full(len(splats), 1.0 / len(splats))
+    n_in = 0 if splats.interior is None else len(splats.interior)
+    if splats.volume > 0:
+        total = mat.density * splats.volume
+        inner = min(n_in * mat.density * splats.interior_spacing ** 3, 0.9 * total) if n_in else 0.0
+        body.interior_mass = inner / n_in if n_in else 0.0
+        return (total - inner) * share
+    thickness = mat.shell_thickness or 2.0 * (splats.spacing or np.sqrt(max(body.area, 1e-12) / len(splats)))
+    body.interior_mass = 0.0
+    return mat.density * max(body.area, 1e-12) * thickness * share
 
 
 def stable_inverse(m: np.ndarray, rel_tol: float = 1e-7) -> np.ndarray:
@@ -311,7 +354,8 @@ class Model:
         self.host_radius = cat(lambda b: b.splats.radii)
         self.host_object = np.repeat(np.arange(self.n_objects), sizes).astype(np.int32)
         self.host_cluster_object = np.repeat(np.arange(self.n_objects), ks).astype(np.int32)
-        self.host_mass = cat(lambda b: np.full(len(b.splats), b.material.density * max(b.area, 1e-12) / len(b.splats)))
+        self.host_mass = cat(lambda b: solid_masses(b) if b.material.physical()
+                             else np.full(len(b.splats), b.material.density * max(b.area, 1e-12) / len(b.splats)))
         self.host_velocity = cat(lambda b: np.tile(np.asarray(b.velocity, np.float64), (len(b.splats), 1)))
         self.host_pinned = np.concatenate([np.zeros(len(b.splats), bool) if b.pinned is None
                                            else np.asarray(b.pinned, bool).reshape(len(b.splats))
@@ -376,6 +420,7 @@ class Model:
         self.obj_restitution = ti.field(ti.f32, no)
         self.obj_interior = ti.Vector.field(3, ti.f32, no)
         self.obj_solid = ti.field(ti.f32, no)        # share of the whole-piece goal
+        self.obj_physical = ti.field(ti.i32, no)     # 1: moved by the elastic solve (elastic.py)
         # Per-substep factors of the current substep length (set_substep): pull to
         # the goal, deformation damping, drag.
         self.obj_pull = ti.field(ti.f32, no)
@@ -405,8 +450,8 @@ class Model:
         ints = [[MODES[m.mode] for m in mats], [PRIMITIVES[b.primitive] for b in self.bodies],
                 [int(m.plastic and m.mode != "rigid") for m in mats],
                 self.object_moments,
-                [int(m.volume_preserve) for m in mats]]
-        floats = [[m.alpha for m in mats], [m.beta for m in mats], [m.damping for m in mats], [m.yield_ for m in mats],
+                [int(m.volume_preserve) for m in mats], [int(m.physical()) for m in mats]]
+        floats = [[m.alpha for m in mats], [m.beta for m in mats], [m.damping for m in mats], [m.yield_strain() for m in mats],
                   [m.creep for m in mats], [m.max_plastic for m in mats], [m.fracture for m in mats],
                   [m.friction for m in mats], [m.restitution for m in mats], [m.solid_share() for m in mats]]
         self._load_materials(i32(np.array(ints).T), f32(np.array(floats).T), f32([b.interior_color for b in self.bodies]))
@@ -437,7 +482,7 @@ class Model:
         """Columns in the order of _upload's lists."""
         for o in range(self.n_objects):
             self.obj_mode[o], self.obj_points[o], self.obj_plastic[o] = ints[o, 0], ints[o, 1], ints[o, 2]
-            self.obj_moments[o], self.obj_volume[o] = ints[o, 3], ints[o, 4]
+            self.obj_moments[o], self.obj_volume[o], self.obj_physical[o] = ints[o, 3], ints[o, 4], ints[o, 5]
             self.obj_alpha[o], self.obj_beta[o], self.obj_damping[o] = floats[o, 0], floats[o, 1], floats[o, 2]
             self.obj_yield[o], self.obj_creep[o], self.obj_max_plastic[o] = floats[o, 3], floats[o, 4], floats[o, 5]
             self.obj_fracture[o], self.obj_friction[o], self.obj_restitution[o] = floats[o, 6], floats[o, 7], floats[o, 8]

@@ -45,7 +45,17 @@ def _material_schema() -> dict:
                   "(keeps the object a solid; rigid mode: 1)", dict(lo=0.0, hi=1.0)),
         "damping": ("float", "decay rate of motion relative to the piece's rigid motion, 1/s", dict(lo=0.0, hi=1e4)),
         "drag": ("float", "decay rate of all motion (air drag), 1/s", dict(lo=0.0, hi=1e4)),
-        "density": ("float", "mass per unit area", dict(lo=1e-9, hi=1e9)),
+        "density": ("float", "with youngs_modulus: kg/m3, mass per unit volume (scene lengths are metres); "
+                    "otherwise mass per unit area", dict(lo=1e-9, hi=1e9)),
+        "youngs_modulus": ("float", "Young's modulus E in Pa: a solid in physical units (projective dynamics over "
+                           "surface and interior samples); 0 = the alpha/beta/solid goal blending", dict(lo=0.0, hi=1e13)),
+        "poisson_ratio": ("float", "Poisson's ratio nu (with youngs_modulus)", dict(lo=0.0, hi=0.49)),
+        "interior": ("float", "interior samples per surface splat (with youngs_modulus; closed meshes; 0 = a shell)",
+                     dict(lo=0.0, hi=8.0)),
+        "shell_thickness": ("float", "open surfaces with youngs_modulus: mass = density x area x this, metres; "
+                            "0 = 2 splat spacings", dict(lo=0.0, hi=1e6)),
+        "yield_stress": ("float", "plastic with youngs_modulus: yield stress in Pa (c_yield = yield_stress / E); "
+                         "0 = use yield", dict(lo=0.0, hi=1e13)),
         "plastic": ("bool", "plastic flow (Mueller 2005 sec. 4.4, and of the piece's rest shape)", {}),
         "yield": ("float", "c_yield: strain (clusters) or offset / piece radius (pieces) where flow starts",
                   dict(lo=0.0, hi=1e3)),
@@ -363,7 +373,7 @@ def euler_matrix(degrees) -> np.ndarray:
 
 @functools.lru_cache(maxsize=32)
 def _sampled(source: str, size: float | None, scale: float, count: int | None, spacing: float | None,
-             coverage: float, seed: int, recentre: bool = True):
+             coverage: float, seed: int, recentre: bool = True, interior: float = 0.0):
     """Splats of a shape or mesh, in its own frame (cached: copies share samples)."""
     from . import geometry
     is_shape = source in geometry.SHAPES
@@ -379,6 +389,7 @@ def _sampled(source: str, size: float | None, scale: float, count: int | None, s
         mesh.apply_scale(scale)
     splats = geometry.sample_splats(mesh, count=None if spacing else count, spacing=spacing,
                                     coverage=coverage, seed=seed, label=label)
+    splats = geometry.with_interior(splats, mesh, interior, seed)
     return splats, float(mesh.area), not mesh.is_watertight
 
 
@@ -389,17 +400,18 @@ def build_bodies(config: dict):
     for i, obj in enumerate(config["objects"]):
         seed = seed0 if obj["seed"] is None else obj["seed"]
         source = obj["shape"] or obj["mesh"]
+        mat = dict(obj["material"])
+        preset = mat.pop("preset")
+        material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
         try:
             splats, area, open_surface = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
-                                    obj["coverage"], seed, obj["recentre"])
+                                    obj["coverage"], seed, obj["recentre"],
+                                    material.interior if material.physical() else 0.0)
         except InputError as exc:  # name the scene file and the object too
             raise InputError(f"{config['source']}: objects[{i}]: {exc}") from None
         k = obj["clusters"] or int(np.clip(round(len(splats) / obj["splats_per_cluster"]), 1, max(1, len(splats) // 4)))
         if k > len(splats):
             raise InputError(f"{config['source']}: objects[{i}].clusters = {k} exceeds the splat count {len(splats)}")
-        mat = dict(obj["material"])
-        preset = mat.pop("preset")
-        material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
         rng = np.random.default_rng(seed + 7919 * i)
         clustering_cache = None
         for copy in range(obj["repeat"]):
@@ -421,7 +433,7 @@ def build_bodies(config: dict):
                 body = Body.from_splats(placed, k, overlap=obj["overlap"], seed=seed, area=area)
                 clustering_cache = body.clustering
             else:  # copies are congruent: reuse the clustering
-                body = Body(placed, clustering_cache, area=area)
+                body = Body(placed, clustering_cache, area=area, overlap=obj["overlap"])
                 placed.cluster_ids = clustering_cache.assignment
             body.material = material
             body.primitive = obj["primitive"]
@@ -430,6 +442,9 @@ def build_bodies(config: dict):
             body.velocity = obj["velocity"]
             body.open_surface = open_surface
             body.pinned = _pinned(obj["pin"], placed.positions, config["source"], f"objects[{i}].pin")
+            if placed.interior is not None and len(placed.interior):  # a region pin holds the inside too
+                body.interior_pinned = _pinned(dict(obj["pin"], indices=None), placed.interior, config["source"],
+                                               f"objects[{i}].pin")
             bodies.append(body)
     return bodies
 
@@ -487,7 +502,7 @@ def build(config: dict, *, arch: str | None = None, resolution=None, frames: int
     env = build_environment(config)
     sc = config["scene"]
     sim = Simulation(bodies, env, dt=1.0 / render["fps"], substeps=sc["substeps"], gravity=sc["gravity"],
-                     orphans=sc["orphans"])
+                     orphans=sc["orphans"], seed=sc["seed"])
     x = sim.model.host_rest_position
     lo, hi = x.min(0), x.max(0)
     res = tuple(resolution or render["resolution"])

@@ -260,8 +260,14 @@ def safe_inverse3(a):
 class Solver:
     """Kernels of one substep over a model/state pair."""
 
-    def __init__(self, model: Model, state: State, env: Environment):
-        self.model, self.state, self.env = model, state, env
+    def __init__(self, model: Model, state: State, env: Environment, elastic):
+        self.model, self.state, self.env, self.elastic = model, state, env, elastic
+        elastic.solver = self
+        # Splat -> its elastic sample (-1: the object is not physical).
+        self.splat_sample = ti.field(ti.i32, model.n)
+        sample = np.full(model.n, -1, np.int32)
+        sample[elastic.host_sample_splat[:elastic.n_surface]] = np.arange(elastic.n_surface, dtype=np.int32)
+        self.splat_sample.from_numpy(sample)
         self.mem_goal = ti.Vector.field(3, ti.f32, model.membership_capacity)
         # Per block of a piece's splats: its partial sums (sum_piece_block).
         self.piece_sums = PieceSums.field(shape=state.piece_block_capacity)
@@ -279,6 +285,8 @@ class Solver:
         costs microseconds."""
         self.match_clusters_and_piece_blocks(h, iterations, spread, self.state.n_piece_blocks)
         self.match_pieces(iterations, self.cpu and self.state.n_piece_slots <= SERIAL_PIECES)
+        if self.elastic.active:  # physical objects: projective dynamics (elastic.py)
+            self.elastic.substep(h, gx, gy, gz, iterations)
         self.integrate_splats(h, gx, gy, gz, fracture_on)
 
     def field_bytes(self) -> dict[str, int]:
@@ -655,6 +663,29 @@ class Solver:
         formed apart, when it is read (form_splat_frames); with moments = "splat"
         its rotation here, every substep."""
         o = self.model.object_id[i]
+        if self.splat_sample[i] >= 0:
+            self.integrate_elastic_splat(i, o, h)
+        else:
+            self.integrate_goal_splat(i, o, h, gravity, fracture_on)
+
+    @ti.func
+    def integrate_elastic_splat(self, i, o, h):
+        """A splat of a physical object: the elastic solve's position (its damping,
+        drag and gravity included), then contact."""
+        x = self.state.position[i]
+        free = self.elastic.iterate[self.splat_sample[i]]
+        v = (free - x) / h
+        turn = ti.Matrix.identity(ti.f32, 3)
+        if self.env.grabbed[i]:
+            turn = self.splat_turn(i, o)
+        x_new, v_new, held = self.env.contact_splat(i, o, free, v, x, h, turn)
+        self.state.contact[i] = held
+        self.state.velocity[i] = v_new
+        self.state.position[i] = x_new
+
+    @ti.func
+    def integrate_goal_splat(self, i, o, h, gravity, fracture_on):
+        """A splat moved towards its goals (the alpha/beta/solid materials)."""
         x = self.state.position[i]
         gsum = ti.Vector([0.0, 0.0, 0.0])
         wsum = 0.0
@@ -997,11 +1028,27 @@ class Solver:
         return removed
 
 
+def plane_separates(x, c, point, normal, radius, blade=None) -> np.ndarray:
+    """Per pair: x and c lie on opposite sides of the plane through `point`, the
+    crossing within `radius` of it (if > 0), or inside a blade's swept
+    parallelogram (dual vectors of its edge and sweep), as cut_memberships tests."""
+    dx, dc = (x - point) @ normal, (c - point) @ normal
+    cross = dx * dc < 0
+    t = np.where(cross, dx / np.where(cross, dx - dc, 1.0), 0.0)
+    crossing = x + t[:, None] * (c - x) - point
+    if radius > 0:
+        cross &= np.linalg.norm(crossing, axis=1) <= radius
+    if blade is not None:
+        s_, u_ = crossing @ blade[0], crossing @ blade[1]
+        cross &= (s_ >= 0) & (s_ <= 1) & (u_ >= 0) & (u_ <= 1)
+    return cross
+
+
 class Simulation:
     """Bodies + environment + solver: the public simulation object."""
 
     def __init__(self, bodies: list[Body], env: Environment | None = None, *, dt: float = 1 / 60,
-                 substeps: int = 4, gravity=(0.0, -9.81, 0.0), orphans: str = "reattach"):
+                 substeps: int = 4, gravity=(0.0, -9.81, 0.0), orphans: str = "reattach", seed: int = 0):
         runtime.ensure_init()
         if not (np.isfinite(dt) and 0 < dt <= 1.0):
             raise InputError(f"dt: {dt!r} is out of range; allowed: (0, 1]")
@@ -1013,7 +1060,9 @@ class Simulation:
         self.state = State(self.model)
         self.env = env or Environment()
         self.env.attach(self.model, self.state)
-        self.solver = Solver(self.model, self.state, self.env)
+        from .elastic import Elastic  # elastic.py builds on this module's kernels
+        self.elastic = Elastic(self.model, self.state, self.env, bodies, seed=seed)
+        self.solver = Solver(self.model, self.state, self.env, self.elastic)
         self.dt, self.substeps = float(dt), int(substeps)
         self.gravity = gravity
         self._fracturing = any(b.material.fracture > 0 for b in bodies)
@@ -1115,6 +1164,7 @@ class Simulation:
     def reset(self) -> None:
         self.state.reset()
         self.env.reset()
+        self.elastic.reset()
         self.time, self.steps = 0.0, 0
         self._pending_cuts = sorted(self.env.cuts, key=lambda cut: cut.time)
         self._blades = []
@@ -1140,6 +1190,7 @@ class Simulation:
         zero = ti.Vector([0.0, 0.0, 0.0])
         removed = self.solver.cut_memberships(ti.Vector(np.asarray(point, np.float32)),
                                               ti.Vector(normal / norm), float(radius), zero, zero, 0)
+        removed += self.elastic.cut(lambda x, c: plane_separates(x, c, point, normal / norm, radius))
         if removed:
             self.refresh_topology(cut=(np.asarray(point, np.float64), normal / norm))
         return int(removed)
@@ -1159,8 +1210,9 @@ class Simulation:
         ee, es, ss = edge @ edge, edge @ sweep, sweep @ sweep
         gram = ee * ss - es * es  # float64 here: the kernel only takes dot products
         f32 = lambda a: ti.Vector(np.asarray(a, np.float32))  # noqa: E731
-        removed = self.solver.cut_memberships(f32(start), f32(normal), 0.0, f32((ss * edge - es * sweep) / gram),
-                                              f32((ee * sweep - es * edge) / gram), 1)
+        dual_edge, dual_sweep = (ss * edge - es * sweep) / gram, (ee * sweep - es * edge) / gram
+        removed = self.solver.cut_memberships(f32(start), f32(normal), 0.0, f32(dual_edge), f32(dual_sweep), 1)
+        removed += self.elastic.cut(lambda x, c: plane_separates(x, c, start, normal, 0.0, (dual_edge, dual_sweep)))
         if removed:
             self.refresh_topology(cut=(start, normal))
         return int(removed)
@@ -1265,13 +1317,16 @@ class Simulation:
         return {"normal_gradients": (self.state.normal_du, self.state.normal_dv), "open_splats": self.state.open_surface}
 
     def momentum(self) -> np.ndarray:
-        return (self.model.host_mass[:, None] * self.state.velocities().astype(np.float64)).sum(0)
+        """Linear momentum of everything that moves: splats and the interior samples."""
+        return (self.model.host_mass[:, None] * self.state.velocities().astype(np.float64)).sum(0) \
+            + self.elastic.interior_momentum()
 
     def field_bytes(self) -> dict[str, int]:
         out = {f"model.{k}": v for k, v in self.model.field_bytes().items()}
         out.update({f"state.{k}": v for k, v in self.state.field_bytes().items()})
         out.update({f"solver.{k}": v for k, v in self.solver.field_bytes().items()})  # its per-substep scratch
         out.update({f"env.{k}": v for k, v in self.env.field_bytes().items()})
+        out.update({f"elastic.{k}": v for k, v in self.elastic.field_bytes().items()})
         return out
 
     def memory_bytes(self) -> int:

@@ -1,0 +1,535 @@
+"""Elasticity of physical materials: projective dynamics over clusters of surface
+and interior samples (METHOD.md section 4, "Held and long objects; physical units").
+
+An object with a physical material (Material.youngs_modulus > 0) is a solid: its
+surface splats and its interior samples (geometry.interior_samples, never drawn)
+form K-means clusters of their own (3-D blobs through the volume, overlapping).
+Cluster c stores the co-rotational energy
+
+    E_c = k_c / 2 sum_i a_ic |x_i - t_c - G_c q_ic|^2,   a_ic = m_i / (clusters of i),
+
+G_c = (1 - b) R_c + b T_c its goal map (R_c the rotation of its fit F_c, T_c =
+F_c / cbrt(det F_c) the volume-keeping stretch), k_c = k' V_c / (sum a |q|^2 / 6),
+V_c the cluster's volume share. For an isotropic cluster under an affine F this
+is k' ((1 - b)^2 |dev eps|^2 + tr(eps)^2 / 3) per unit volume in small strain:
+with k' = 3 K / 2 and (1 - b)^2 = 2 mu / (3 K) (shear modulus mu, bulk modulus K
+from E and nu) linear elasticity, in physical units at any resolution.
+
+Per substep, implicit Euler: minimise sum_i m_i / (2 h^2) |x_i - y_i|^2 + sum_c E_c
+(y the inertial prediction) by local steps (every G_c from the current iterate)
+and global steps, solved exactly: with the cluster centres t_c as unknowns too, the
+samples' equations are diagonal; eliminating them leaves one K x K system per
+object, S tau = r, S constant (masses, weights, h and which samples are held),
+inverted once on the host (float64) and applied as a dense product. Unknowns are
+offsets from the prediction (x = y + e, t = mean y + tau), small numbers, so the
+float32 product keeps its precision. Held samples (pins, grabbers) are known.
+"""
+import numpy as np
+import taichi as ti
+from scipy.sparse import csr_matrix
+from scipy.spatial import cKDTree
+
+from .clustering import cluster_splats
+from .errors import InputError
+from .model import _field_bytes, stable_inverse
+from .solver import extract_rotation, plastic_flow, quat_to_matrix, volume_scale
+
+vec3 = ti.types.vector(3, ti.f32)
+mat3 = ti.types.matrix(3, 3, ti.f32)
+
+ELASTIC_ITERATIONS = 2  # local/global iterations per substep (README: measured)
+OVERLAP = 0.5           # of the elastic clusters (clustering.overlapping_memberships)
+CLUSTER_DEPTHS = 1.2    # an elastic cluster's size, in deep depths (90th percentile) of the interior samples
+MIN_SAMPLES_PER_CLUSTER = 8  # local/global iterations per substep (README: measured)
+MAX_CLUSTERS_PER_OBJECT = 4000  # the dense inverse is K^2 floats per object
+
+
+def lame_moduli(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
+    """(shear modulus mu, bulk modulus K)."""
+    mu = youngs_modulus / (2.0 * (1.0 + poisson_ratio))
+    bulk = youngs_modulus / (3.0 * (1.0 - 2.0 * poisson_ratio))
+    return mu, bulk
+
+
+def cluster_energy_weights(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
+    """(k', b): the energy's stiffness per unit volume and the volume share of the goal.
+    k' = E / 2 and b = 0: the co-rotational energy (E / 2) |F - R|^2, whose uniaxial and
+    bending stiffness is E with no lateral contraction (nu_eff = 0; the shear modulus is
+    E / 2, 1 + nu times the real one). The volume share b with k' = 3 K / 2 would give
+    both moduli under affine strain, but the same weight then acts on every cluster's
+    non-affine part: a beam with nu = 0.3 came out twice as stiff (README)."""
+    return 0.5 * float(youngs_modulus), 0.0
+
+
+def elastic_cluster_count(surface: np.ndarray, interior: np.ndarray, volume: float, fallback: int) -> int:
+    """K of a solid's elastic clusters: blobs about CLUSTER_DEPTHS deep depths across (the
+    depth of an interior sample: its distance to the nearest surface splat; the 90th
+    percentile, which the grid's offset from the surface barely moves), so that a
+    cluster spans a fixed part of the object's thickness at any splat count and
+    cluster setting (about half a slab's thickness). A shell (no interior samples) keeps the surface clusters' count."""
+    n = len(surface) + len(interior)
+    if len(interior) < 8 or not volume > 0:
+        k = fallback
+    else:
+        depth = float(np.quantile(cKDTree(surface).query(interior, k=1)[0], 0.9))
+        k = int(round(volume / (CLUSTER_DEPTHS * depth) ** 3))
+    return int(np.clip(k, 1, max(1, n // MIN_SAMPLES_PER_CLUSTER)))
+
+
+@ti.data_oriented
+class Elastic:
+    """The samples, clusters and kernels of every physical object of a model.
+
+    Samples 0..n_surface-1 are surface splats (`sample_splat`: their splat in the
+    model), the rest interior samples, whose positions and velocities live here."""
+
+    def __init__(self, model, state, env, bodies, *, seed: int = 0):
+        self.model, self.state, self.env = model, state, env
+        self.solver = None  # set by the Solver: its splat_turn turns grabbed offsets
+        self.objects = [o for o, b in enumerate(bodies) if b.material.physical()]
+        self.active = bool(self.objects)
+        self._build_host(bodies, seed)
+        self._allocate()
+        self._upload()
+        self._factored_for = None
+
+    # ------------------------------------------------------------------ host set-up (float64)
+    def _build_host(self, bodies, seed):
+        """Samples, clusters and memberships of every physical object (float64)."""
+        model = self.model
+        surface_ids, inner, inner_mass, inner_pinned, inner_object = [], [], [], [], []
+        clusters = []  # per object: (members in object sample numbering, cluster of each, n surface)
+        cluster_object, stiffness, share, density = [], [], [], []
+        for o in self.objects:
+            b = bodies[o]
+            mat = b.material
+            s0, ns = int(model.splat_start[o]), len(b.splats)
+            x_in = b.splats.interior if b.splats.interior is not None else np.zeros((0, 3), np.float32)
+            x_surface = b.splats.positions.astype(np.float64)
+            x = np.concatenate([x_surface, x_in.astype(np.float64)])
+            parts = None
+            if b.splats.components is not None:  # an interior sample belongs to its nearest splat's part
+                near = cKDTree(x_surface).query(x_in, k=1)[1] if len(x_in) else np.zeros(0, np.int64)
+                parts = np.concatenate([b.splats.components, b.splats.components[near]])
+            k = elastic_cluster_count(x_surface, x_in, b.splats.volume, b.clustering.k)
+            if k > MAX_CLUSTERS_PER_OBJECT:
+                raise InputError(f"objects[{o}]: {k} elastic clusters, above {MAX_CLUSTERS_PER_OBJECT} "
+                                 "(the dense inverse holds K^2 numbers): raise splats_per_cluster")
+            cl = cluster_splats(x.astype(np.float32), k, overlap=OVERLAP, seed=seed, components=parts)
+            clusters.append((cl.members.astype(np.int64), np.repeat(np.arange(cl.k), np.diff(cl.offsets)), ns))
+            surface_ids.append(np.arange(s0, s0 + ns))
+            inner.append(x_in.astype(np.float64))
+            inner_mass.append(np.full(len(x_in), b.interior_mass))
+            inner_pinned.append(np.zeros(len(x_in), bool) if b.interior_pinned is None
+                                else np.asarray(b.interior_pinned, bool))
+            inner_object.append(np.full(len(x_in), o))
+            kp, bv = cluster_energy_weights(mat.youngs_modulus, mat.poisson_ratio)
+            cluster_object += [o] * cl.k
+            stiffness += [kp] * cl.k
+            share += [bv] * cl.k
+            density += [mat.density] * cl.k
+        cat = lambda parts, empty: np.concatenate(parts) if parts else empty  # noqa: E731
+        splats = cat(surface_ids, np.zeros(0, np.int64))
+        self.n_surface = len(splats)
+        self.host_interior_rest = cat(inner, np.zeros((0, 3)))
+        self.n_interior = len(self.host_interior_rest)
+        self.n_samples = self.n_surface + self.n_interior
+        # Sample numbering: the surface samples of all objects, then their interior samples.
+        mem_sample, mem_cluster = [], []
+        surface_before, inner_before, k_before = 0, self.n_surface, 0
+        for (members, cluster, ns), x_in in zip(clusters, inner):
+            mem_sample.append(np.where(members < ns, surface_before + members, inner_before + members - ns))
+            mem_cluster.append(cluster + k_before)
+            surface_before += ns
+            inner_before += len(x_in)
+            k_before += int(cluster.max()) + 1 if len(cluster) else 0
+        self.k = k_before
+        self.host_sample_splat = np.concatenate([splats, np.full(self.n_interior, -1)]).astype(np.int64)
+        self.host_sample_object = np.concatenate([model.host_object[splats], cat(inner_object, np.zeros(0))]
+                                                 ).astype(np.int64)
+        self.host_sample_mass = np.concatenate([model.host_mass[splats], cat(inner_mass, np.zeros(0))])
+        self.host_interior_pinned = cat(inner_pinned, np.zeros(0, bool))
+        self.host_sample_rest = np.concatenate([model.host_rest_position[splats], self.host_interior_rest])
+        self.host_mem_sample = cat(mem_sample, np.zeros(0, np.int64))
+        self.host_mem_cluster = cat(mem_cluster, np.zeros(0, np.int64))
+        self.host_cluster_object = np.asarray(cluster_object, np.int64)
+        self.host_stiffness_per_volume = np.asarray(stiffness)
+        self.host_share = np.asarray(share)
+        self.host_density = np.asarray(density)
+        self._rest_data()
+
+    def _rest_data(self):
+        """Cluster rest data of the current memberships (they change with cuts)."""
+        n, k = self.n_samples, self.k
+        ms, mc = self.host_mem_sample, self.host_mem_cluster
+        count = np.bincount(ms, minlength=n).astype(np.float64)
+        a = self.host_sample_mass[ms] / np.maximum(count[ms], 1.0)
+        amass = np.bincount(mc, a, minlength=k)
+        safe = np.maximum(amass, 1e-300)
+        x0 = self.host_sample_rest
+        cm = np.stack([np.bincount(mc, a * x0[ms, d], k) for d in range(3)], 1) / safe[:, None]
+        q = x0[ms] - cm[mc]
+        spread = np.bincount(mc, a * np.einsum("md,md->m", q, q), k)
+        aqq = np.zeros((k, 3, 3))
+        np.add.at(aqq, mc, a[:, None, None] * q[:, :, None] * q[:, None, :])
+        volume = amass / self.host_density
+        self.host_k = np.where(spread > 0, self.host_stiffness_per_volume * volume / np.maximum(spread / 6.0, 1e-300), 0.0)
+        self.host_a, self.host_amass, self.host_q, self.host_cm = a, amass, q, cm
+        self.host_aqq_inv = stable_inverse(aqq)
+        # Memberships in sample order too (the per-sample passes read them contiguously).
+        self.host_sample_order = np.lexsort((mc, ms))
+        self.host_sample_offset = np.concatenate([[0], np.cumsum(np.bincount(ms, minlength=n))])
+        self.host_cluster_offset = np.concatenate([[0], np.cumsum(np.bincount(mc, minlength=k))])
+        # Dense blocks: each object's clusters are consecutive.
+        starts = np.searchsorted(self.host_cluster_object, self.objects)
+        ends = np.searchsorted(self.host_cluster_object, self.objects, side="right")
+        self.host_block = np.zeros((k, 2), np.int64)
+        self.host_row_offset = np.zeros(k, np.int64)
+        total = 0
+        for s, e in zip(starts, ends):
+            self.host_block[s:e] = (s, e)
+            self.host_row_offset[s:e] = total + (np.arange(s, e) - s) * (e - s)
+            total += (e - s) ** 2
+        self.inverse_size = max(total, 1)
+
+    # ------------------------------------------------------------------ fields
+    def _allocate(self):
+        n, k = max(self.n_samples, 1), max(self.k, 1)
+        cap = max(len(self.host_mem_sample), 1)
+        self.capacity = cap
+        self.sample_splat = ti.field(ti.i32, n)
+        self.sample_object = ti.field(ti.i32, n)
+        self.sample_mass = ti.field(ti.f32, n)
+        self.sample_anchor = ti.field(ti.i32, n)          # a surface splat near it (its piece damps it)
+        self.interior_position = ti.Vector.field(3, ti.f32, n)
+        self.interior_velocity = ti.Vector.field(3, ti.f32, n)
+        self.interior_rest = ti.Vector.field(3, ti.f32, n)
+        self.interior_pinned = ti.field(ti.i32, n)
+        self.previous = ti.Vector.field(3, ti.f32, n)     # position before the substep
+        self.predicted = ti.Vector.field(3, ti.f32, n)    # y = x + h v + h^2 g
+        self.iterate = ti.Vector.field(3, ti.f32, n)
+        self.target = ti.Vector.field(3, ti.f32, n)       # held samples: where they are held
+        self.held = ti.field(ti.i32, n)
+        self.inv_diagonal = ti.field(ti.f32, n)           # 1 / (m / h^2 + sum k a); 0 for held samples
+        self.beta = ti.Vector.field(3, ti.f32, n)
+        # Memberships by cluster, and by sample (sample_mem: their cluster-order index).
+        self.mem_sample = ti.field(ti.i32, cap)
+        self.mem_weight = ti.field(ti.f32, cap)           # a_ic
+        self.mem_rest = ti.Vector.field(3, ti.f32, cap)   # q0
+        self.cluster_offset = ti.field(ti.i32, k + 1)
+        self.sample_offset = ti.field(ti.i32, n + 1)
+        self.smem_cluster = ti.field(ti.i32, cap)
+        self.smem_weight = ti.field(ti.f32, cap)
+        self.smem_rest = ti.Vector.field(3, ti.f32, cap)
+        # Clusters.
+        self.cluster_object = ti.field(ti.i32, k)
+        self.cluster_k = ti.field(ti.f32, k)
+        self.cluster_mass = ti.field(ti.f32, k)
+        self.cluster_share = ti.field(ti.f32, k)
+        self.aqq_inv = ti.Matrix.field(3, 3, ti.f32, k)
+        self.rotation = ti.Vector.field(4, ti.f32, k)
+        self.plastic = ti.Matrix.field(3, 3, ti.f32, k)
+        self.goal = ti.Matrix.field(3, 3, ti.f32, k)      # G_c S_p: acts on q0
+        self.mean_predicted = ti.Vector.field(3, ti.f32, k)
+        self.centre = ti.Vector.field(3, ti.f32, k)
+        self.rhs = ti.Vector.field(3, ti.f32, k)
+        self.tau = ti.Vector.field(3, ti.f32, k)
+        self.block = ti.Vector.field(2, ti.i32, k)
+        self.row_offset = ti.field(ti.i32, k)
+        self.inverse = ti.field(ti.f32, self.inverse_size)
+
+    def _upload(self):
+        if not self.active:
+            return
+        n = self.n_samples
+        self.sample_splat.from_numpy(self.host_sample_splat.astype(np.int32))
+        self.sample_object.from_numpy(self.host_sample_object.astype(np.int32))
+        self.sample_mass.from_numpy(self.host_sample_mass.astype(np.float32))
+        rest = np.zeros((n, 3), np.float32)
+        rest[self.n_surface:] = self.host_interior_rest
+        self.interior_rest.from_numpy(rest)
+        pinned = np.zeros(n, np.int32)
+        pinned[self.n_surface:] = self.host_interior_pinned
+        self.interior_pinned.from_numpy(pinned)
+        anchor = self.host_sample_splat.copy()
+        if self.n_interior:
+            surface = self.model.host_rest_position[self.host_sample_splat[:self.n_surface]]
+            near = cKDTree(surface).query(self.host_interior_rest, k=1)[1]
+            anchor[self.n_surface:] = self.host_sample_splat[near]
+        self.sample_anchor.from_numpy(anchor.astype(np.int32))
+        self.cluster_object.from_numpy(self.host_cluster_object.astype(np.int32))
+        self.cluster_share.from_numpy(self.host_share.astype(np.float32))
+        self.block.from_numpy(self.host_block.astype(np.int32))
+        self.row_offset.from_numpy(self.host_row_offset.astype(np.int32))
+        self.upload_memberships()
+        self.reset()
+
+    def upload_memberships(self):
+        """Memberships and the cluster rest data of them (at start, and after cuts)."""
+        cap, m = self.capacity, len(self.host_mem_sample)
+        pad = lambda a, dt, shape=(): np.concatenate([np.asarray(a, dt).reshape((m,) + shape),  # noqa: E731
+                                                      np.zeros((cap - m,) + shape, dt)])
+        self.mem_sample.from_numpy(pad(self.host_mem_sample, np.int32))
+        self.mem_weight.from_numpy(pad(self.host_a, np.float32))
+        self.mem_rest.from_numpy(pad(self.host_q, np.float32, (3,)))
+        order = self.host_sample_order
+        self.smem_cluster.from_numpy(pad(self.host_mem_cluster[order], np.int32))
+        self.smem_weight.from_numpy(pad(self.host_a[order], np.float32))
+        self.smem_rest.from_numpy(pad(self.host_q[order], np.float32, (3,)))
+        self.cluster_offset.from_numpy(self.host_cluster_offset.astype(np.int32))
+        self.sample_offset.from_numpy(self.host_sample_offset.astype(np.int32))
+        self.cluster_k.from_numpy(self.host_k.astype(np.float32))
+        self.cluster_mass.from_numpy(self.host_amass.astype(np.float32))
+        self.aqq_inv.from_numpy(self.host_aqq_inv.astype(np.float32))
+        self._factored_for = None
+
+    def reset(self):
+        if not self.active:
+            return
+        self._reset_fields()
+        self._factored_for = None
+
+    @ti.kernel
+    def _reset_fields(self):
+        for s in range(self.n_samples):
+            if s >= self.n_surface:
+                self.interior_position[s] = self.interior_rest[s]
+                self.interior_velocity[s] = vec3(0.0)
+        for c in range(self.k):
+            self.rotation[c] = ti.Vector([1.0, 0.0, 0.0, 0.0])
+            self.plastic[c] = ti.Matrix.identity(ti.f32, 3)
+
+    def field_bytes(self) -> dict[str, int]:
+        return _field_bytes(self) if self.active else {}
+
+    # ------------------------------------------------------------------ the global matrix
+    def factor(self, h: float) -> None:
+        """S^-1 of every object for substeps of length h and the samples held now
+        (pins, grabbers): rebuilt when either changes (a few ms for hundreds of clusters)."""
+        key = (h, self.env.grab_version)
+        if key == self._factored_for:
+            return
+        held = self._held_now()
+        n, k = self.n_samples, self.k
+        ms, mc, a = self.host_mem_sample, self.host_mem_cluster, self.host_a
+        ka = self.host_k[mc] * a
+        diag = self.host_sample_mass / h ** 2 + np.bincount(ms, ka, minlength=n)
+        inv_d = np.where(held, 0.0, 1.0 / diag)
+        inverse = np.zeros(self.inverse_size)
+        b = csr_matrix((ka, (ms, mc)), shape=(n, k))
+        schur = (b.T @ csr_matrix((inv_d, (np.arange(n), np.arange(n))), shape=(n, n)) @ b).toarray()
+        for s, e in {tuple(v) for v in self.host_block}:
+            block = np.diag(self.host_k[s:e] * self.host_amass[s:e]) - schur[s:e, s:e]
+            # Clusters left without members (after cuts) get an identity row.
+            empty = self.host_amass[s:e] <= 0
+            block[empty, :] = 0.0
+            block[:, empty] = 0.0
+            block[empty, empty] = 1.0
+            inv = np.linalg.inv(block)
+            r0 = self.host_row_offset[s]
+            inverse[r0:r0 + (e - s) ** 2] = inv.reshape(-1)
+        self.inverse.from_numpy(inverse.astype(np.float32))
+        self.inv_diagonal.from_numpy(inv_d.astype(np.float32))
+        self._factored_for = key
+
+    def _held_now(self) -> np.ndarray:
+        held = np.zeros(self.n_samples, bool)
+        splats = self.host_sample_splat[:self.n_surface]
+        pinned = self.state.pinned.to_numpy().astype(bool)
+        grabbed = self.env.grabbed.to_numpy().astype(bool)
+        held[:self.n_surface] = pinned[splats] | grabbed[splats]
+        held[self.n_surface:] = self.host_interior_pinned
+        return held
+
+    # ------------------------------------------------------------------ per substep
+    def substep(self, h: float, gx: float, gy: float, gz: float, iterations: int) -> None:
+        """Move every sample of the physical objects to the minimiser of the substep's
+        energy (ELASTIC_ITERATIONS local/global iterations); the surface samples'
+        results wait in `iterate` for the solver's per-splat pass (contact)."""
+        self.factor(h)
+        self.predict(h, gx, gy, gz)
+        for it in range(ELASTIC_ITERATIONS):
+            self.local_step(h, iterations, int(it == 0))
+            self.sample_rhs()
+            self.cluster_rhs()
+            self.solve_centres()
+            self.move_samples(int(it == ELASTIC_ITERATIONS - 1), h)
+
+    @ti.func
+    def sample_position(self, s):
+        x = self.interior_position[s]
+        i = self.sample_splat[s]
+        if i >= 0:
+            x = self.state.position[i]
+        return x
+
+    @ti.kernel
+    def predict(self, h: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32):
+        """y = x + h v + h^2 g, the velocity damped relative to the rigid motion of the
+        piece around the sample first; held samples get their target."""
+        for s in range(self.n_samples):
+            o = self.sample_object[s]
+            i = self.sample_splat[s]
+            x = self.interior_position[s]
+            v = self.interior_velocity[s]
+            if i >= 0:
+                x = self.state.position[i]
+                v = self.state.velocity[i]
+            p = self.state.splat_piece[self.sample_anchor[s]]
+            if p >= 0:
+                offset = (x - self.state.piece_ref[p]) - self.state.piece_shift[p]
+                spin = self.state.piece_omega[p].cross(offset)
+                v += self.model.obj_damp[o] * ((self.state.piece_vref[p] - v) + self.state.piece_vshift[p] + spin)
+            v *= 1.0 - self.model.obj_drag[o]
+            y = x + h * v + h * h * ti.Vector([gx, gy, gz])
+            self.previous[s] = x
+            self.predicted[s] = y
+            self.iterate[s] = y
+            held = 0
+            if i >= 0:
+                if self.state.pinned[i]:
+                    self.target[s] = self.state.pin_target[i]
+                    held = 1
+                if self.env.grabbed[i]:
+                    turn = self.solver.splat_turn(i, o)
+                    self.target[s] = self.env.handle[None] + turn @ self.env.grab_offset[i]
+                    held = 1
+            elif self.interior_pinned[s]:
+                self.target[s] = self.interior_rest[s]
+                held = 1
+            self.held[s] = held
+
+    @ti.kernel
+    def local_step(self, h: ti.f32, iterations: ti.i32, flow: ti.i32):
+        """Every cluster's goal map from the current iterate (rotation warm-started),
+        the mean prediction over it, and (first iteration) its plastic flow."""
+        for c in range(self.k):
+            start, end = self.cluster_offset[c], self.cluster_offset[c + 1]
+            if end > start:
+                ref = self.iterate[self.mem_sample[start]]
+                msum = 0.0
+                ysum = vec3(0.0)
+                psum = vec3(0.0)
+                apq = mat3(0.0)
+                qsum = vec3(0.0)
+                for j in range(start, end):
+                    s = self.mem_sample[j]
+                    a = self.mem_weight[j]
+                    d = self.iterate[s] - ref
+                    msum += a
+                    ysum += a * d
+                    psum += a * (self.predicted[s] - ref)
+                    apq += (a * d).outer_product(self.mem_rest[j])
+                    qsum += a * self.mem_rest[j]
+                centre = ysum / msum
+                apq -= centre.outer_product(qsum)   # sum a (x - cm) q0^T (qsum ~ 0)
+                self.centre[c] = ref + centre
+                self.mean_predicted[c] = ref + psum / msum
+                sp = self.plastic[c]
+                qr = extract_rotation(apq @ sp.transpose(), self.rotation[c], iterations, 0.0)
+                rot = quat_to_matrix(qr)
+                o = self.cluster_object[c]
+                f = apq @ self.aqq_inv[c] @ sp.inverse()   # the fit F, acting on q = S_p q0
+                det = f.determinant()
+                stretch = rot
+                if det > 1.0e-6:
+                    stretch = f * volume_scale(det)
+                b = self.cluster_share[c]
+                self.goal[c] = ((1.0 - b) * rot + b * stretch) @ sp
+                self.rotation[c] = qr
+                if flow and self.model.obj_plastic[o]:
+                    self.plastic[c] = plastic_flow(rot.transpose() @ f, sp, h, self.model.obj_yield[o],
+                                                   self.model.obj_creep[o], self.model.obj_max_plastic[o])
+
+    @ti.kernel
+    def sample_rhs(self):
+        """beta_i = sum_c k_c a_ic (mean y_c + G_c q_ic - y_i) of every free sample."""
+        for s in range(self.n_samples):
+            if not self.held[s]:
+                y = self.predicted[s]
+                acc = vec3(0.0)
+                for jj in range(self.sample_offset[s], self.sample_offset[s + 1]):
+                    c = self.smem_cluster[jj]
+                    acc += self.cluster_k[c] * self.smem_weight[jj] * (
+                        (self.mean_predicted[c] - y) + self.goal[c] @ self.smem_rest[jj])
+                self.beta[s] = acc
+
+    @ti.kernel
+    def cluster_rhs(self):
+        """r_c = k_c (sum over free members of a beta / D + sum over held ones of a (z - y))."""
+        for c in range(self.k):
+            acc = vec3(0.0)
+            for j in range(self.cluster_offset[c], self.cluster_offset[c + 1]):
+                s = self.mem_sample[j]
+                a = self.mem_weight[j]
+                if self.held[s]:
+                    acc += a * (self.target[s] - self.predicted[s])
+                else:
+                    acc += a * self.inv_diagonal[s] * self.beta[s]
+            self.rhs[c] = self.cluster_k[c] * acc
+
+    @ti.kernel
+    def solve_centres(self):
+        """tau = S^-1 r, object by object (dense rows)."""
+        for c in range(self.k):
+            first, last = self.block[c][0], self.block[c][1]
+            row = self.row_offset[c]
+            acc = vec3(0.0)
+            for d in range(first, last):
+                acc += self.inverse[row + d - first] * self.rhs[d]
+            self.tau[c] = acc
+
+    @ti.kernel
+    def move_samples(self, last: ti.i32, h: ti.f32):
+        """x = y + (beta + sum_c k_c a tau_c) / D; on the last iteration interior samples
+        take their step (surface ones: in the solver's per-splat pass, with contact)."""
+        for s in range(self.n_samples):
+            e = vec3(0.0)
+            if self.held[s]:
+                e = self.target[s] - self.predicted[s]
+            else:
+                acc = self.beta[s]
+                for jj in range(self.sample_offset[s], self.sample_offset[s + 1]):
+                    c = self.smem_cluster[jj]
+                    acc += self.cluster_k[c] * self.smem_weight[jj] * self.tau[c]
+                e = acc * self.inv_diagonal[s]
+            x = self.predicted[s] + e
+            self.iterate[s] = x
+            if last and self.sample_splat[s] < 0:
+                self.interior_velocity[s] = (x - self.previous[s]) / h
+                self.interior_position[s] = x
+
+    # ------------------------------------------------------------------ cuts
+    def cut(self, side_of) -> int:
+        """Remove the memberships a cut separates: `side_of(points)` gives the signed
+        side (and 0 outside the cut's reach) of sample and cluster centre positions;
+        a membership goes when its sample and its cluster centre lie on opposite sides."""
+        if not self.active:
+            return 0
+        x = self.positions_now()
+        centre = self.centre.to_numpy().astype(np.float64)
+        ms, mc = self.host_mem_sample, self.host_mem_cluster
+        cross = side_of(x[ms], centre[mc])
+        if not cross.any():
+            return 0
+        keep = ~cross
+        self.host_mem_sample, self.host_mem_cluster = ms[keep], mc[keep]
+        self._rest_data_keep_positions()
+        return int(cross.sum())
+
+    def _rest_data_keep_positions(self):
+        self._rest_data()
+        self.upload_memberships()
+
+    def interior_momentum(self) -> np.ndarray:
+        if not self.n_interior:
+            return np.zeros(3)
+        v = self.interior_velocity.to_numpy()[self.n_surface:self.n_samples].astype(np.float64)
+        return (self.host_sample_mass[self.n_surface:, None] * v).sum(0)
+
+    def positions_now(self) -> np.ndarray:
+        """Every sample's position (float64)."""
+        x = self.interior_position.to_numpy().astype(np.float64)
+        surface = self.state.position.to_numpy().astype(np.float64)
+        x[:self.n_surface] = surface[self.host_sample_splat[:self.n_surface]]
+        return x
