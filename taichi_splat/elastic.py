@@ -31,16 +31,15 @@ from scipy.spatial import cKDTree
 
 from .clustering import cluster_splats
 from .errors import InputError
+from .geometry import elastic_cluster_count
 from .model import _field_bytes, stable_inverse
 from .solver import extract_rotation, plastic_flow, quat_to_matrix, volume_scale
 
 vec3 = ti.types.vector(3, ti.f32)
 mat3 = ti.types.matrix(3, 3, ti.f32)
 
-ELASTIC_ITERATIONS = 2  # local/global iterations per substep (README: measured)
+ELASTIC_ITERATIONS = 2  # local/global iterations per substep
 OVERLAP = 0.5           # of the elastic clusters (clustering.overlapping_memberships)
-CLUSTER_DEPTHS = 1.2    # an elastic cluster's size, in deep depths (90th percentile) of the interior samples
-MIN_SAMPLES_PER_CLUSTER = 8  # local/global iterations per substep (README: measured)
 MAX_CLUSTERS_PER_OBJECT = 4000  # the dense inverse is K^2 floats per object
 
 
@@ -59,21 +58,6 @@ def cluster_energy_weights(youngs_modulus: float, poisson_ratio: float) -> tuple
     both moduli under affine strain, but the same weight then acts on every cluster's
     non-affine part: a beam with nu = 0.3 came out twice as stiff (README)."""
     return 0.5 * float(youngs_modulus), 0.0
-
-
-def elastic_cluster_count(surface: np.ndarray, interior: np.ndarray, volume: float, fallback: int) -> int:
-    """K of a solid's elastic clusters: blobs about CLUSTER_DEPTHS deep depths across (the
-    depth of an interior sample: its distance to the nearest surface splat; the 90th
-    percentile, which the grid's offset from the surface barely moves), so that a
-    cluster spans a fixed part of the object's thickness at any splat count and
-    cluster setting (about half a slab's thickness). A shell (no interior samples) keeps the surface clusters' count."""
-    n = len(surface) + len(interior)
-    if len(interior) < 8 or not volume > 0:
-        k = fallback
-    else:
-        depth = float(np.quantile(cKDTree(surface).query(interior, k=1)[0], 0.9))
-        k = int(round(volume / (CLUSTER_DEPTHS * depth) ** 3))
-    return int(np.clip(k, 1, max(1, n // MIN_SAMPLES_PER_CLUSTER)))
 
 
 @ti.data_oriented
@@ -111,7 +95,7 @@ class Elastic:
             if b.splats.components is not None:  # an interior sample belongs to its nearest splat's part
                 near = cKDTree(x_surface).query(x_in, k=1)[1] if len(x_in) else np.zeros(0, np.int64)
                 parts = np.concatenate([b.splats.components, b.splats.components[near]])
-            k = elastic_cluster_count(x_surface, x_in, b.splats.volume, b.clustering.k)
+            k = elastic_cluster_count(len(x), b.splats.depth, b.splats.volume, b.clustering.k)
             if k > MAX_CLUSTERS_PER_OBJECT:
                 raise InputError(f"objects[{o}]: {k} elastic clusters, above {MAX_CLUSTERS_PER_OBJECT} "
                                  "(the dense inverse holds K^2 numbers): raise splats_per_cluster")

@@ -185,6 +185,7 @@ class Splats:
     interior: np.ndarray | None = None    # (M, 3) float32 positions, or None: a shell
     volume: float = 0.0                   # enclosed volume (0: open surface or unknown)
     interior_spacing: float = 0.0         # grid step of the interior samples
+    depth: float = 0.0                    # how deep the volume reaches under the surface (with_interior)
 
     def __post_init__(self):
         n = len(self.positions)
@@ -236,7 +237,7 @@ class Splats:
             positions=self.positions @ lin.T + m[:3, 3],
             normals=self.normals @ rot.T, tangent_u=self.tangent_u @ rot.T, tangent_v=self.tangent_v @ rot.T,
             radii=self.radii * scale, spacing=self.spacing * scale, volume=self.volume * scale ** 3,
-            interior_spacing=self.interior_spacing * scale,
+            interior_spacing=self.interior_spacing * scale, depth=self.depth * scale,
             interior=None if self.interior is None else self.interior @ lin.T + m[:3, 3])
 
 
@@ -1079,14 +1080,38 @@ _PLY_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "
 _PLY_TYPES = {"<f4": "float", "u1": "uchar", "<i4": "int"}
 
 
+DEPTH_PROBES = 4000
+ELASTIC_CLUSTER_DEPTHS = 1.4   # an elastic cluster's size, in depths (Splats.depth) of the volume
+MIN_INTERIOR_PER_CLUSTER = 40
+MIN_SAMPLES_PER_CLUSTER = 8
+
+
+def elastic_cluster_count(n_samples: int, depth: float, volume: float, fallback: int) -> int:
+    """K of a solid's elastic clusters (elastic.py): blobs ELASTIC_CLUSTER_DEPTHS x
+    `depth` across (how deep the volume reaches under the surface), so that a cluster
+    spans a fixed part of the object's thickness at any splat count and cluster
+    setting. A shell (no depth) keeps `fallback`, the surface clusters' count."""
+    k = fallback if not (depth > 0 and volume > 0) else int(round(volume / (ELASTIC_CLUSTER_DEPTHS * depth) ** 3))
+    return int(np.clip(k, 1, max(1, n_samples // MIN_SAMPLES_PER_CLUSTER)))
+
+
 def with_interior(splats: Splats, mesh: trimesh.Trimesh, per_splat: float, seed: int = 0) -> Splats:
     """`splats` with interior samples, about `per_splat` per splat, and the enclosed
     volume (a closed mesh; an open one is returned as a shell)."""
     if per_splat <= 0 or not mesh.is_watertight or not mesh.volume > 0:
         return splats
-    count = int(round(per_splat * len(splats)))
+    # Depth: the 90th percentile of the distance to the surface over a fixed fill of
+    # DEPTH_PROBES points, so that it does not move with the splat count.
+    probes = interior_samples(mesh, splats.positions, DEPTH_PROBES, seed + 1)
+    surface = trimesh.sample.sample_surface_even(mesh, 20 * DEPTH_PROBES, seed=seed)[0]
+    depth = float(np.quantile(cKDTree(surface).query(probes, k=1)[0], 0.9)) if len(probes) else 0.0
+    # At least MIN_INTERIOR_PER_CLUSTER samples per elastic cluster (elastic.py): with
+    # fewer, its stiffness falls (a 1.2 m beam sagged 1.34x the formula with 19
+    # samples per cluster, 1.15x with 37, 1.02x with 150).
+    clusters = elastic_cluster_count(len(splats), depth, float(mesh.volume), 1)
+    count = int(round(max(per_splat * len(splats), MIN_INTERIOR_PER_CLUSTER * clusters)))
     inner = interior_samples(mesh, splats.positions, count, seed)
-    return dataclasses.replace(splats, interior=inner, volume=float(mesh.volume),
+    return dataclasses.replace(splats, interior=inner, volume=float(mesh.volume), depth=depth,
                                interior_spacing=float((mesh.volume / max(count, 1)) ** (1.0 / 3.0)))
 
 

@@ -1,0 +1,91 @@
+"""Physical materials (issue #22): a held beam bends like a solid, its stiffness
+from the material in physical units, the same at any resolution and cluster size."""
+import numpy as np
+import pytest
+
+from taichi_splat.bench import beam
+from taichi_splat.errors import InputError
+from taichi_splat.model import Material
+
+pytestmark = pytest.mark.slow
+
+E = beam.reference_modulus()
+
+
+@pytest.fixture(scope="module")
+def base_run(tmp_path_factory):
+    return beam.simulate_beam(1.2, count=4000, folder=tmp_path_factory.mktemp("beam"), seconds=3.0, damping=5.0)
+
+
+def tip_ratio(run, length=1.2):
+    return beam.settled_tip(run, 1.0) / beam.formula_tip(length, E)
+
+
+def test_clamped_beam_sags_as_euler_bernoulli_with_a_beam_curve(base_run):
+    ratio = tip_ratio(base_run)
+    assert 0.8 <= ratio <= 1.2, ratio
+    curve, line = beam.profile_residual(base_run)
+    assert curve <= 0.05 and curve < line, (curve, line)
+    # The splats next to the pin barely move (no hinge): first bin of the free length.
+    assert base_run["profile"][0] <= 0.03 * base_run["profile"][-1]
+
+
+def test_beam_matches_a_linear_fem_solution(base_run):
+    pytest.importorskip("skfem")
+    fem = beam.fem_tip(1.2, E, 0.3, cells=3)
+    assert abs(beam.settled_tip(base_run, 1.0) / fem - 1.0) <= 0.2
+
+
+@pytest.mark.parametrize("kw", [dict(count=2000), dict(count=16000), dict(splats_per_cluster=20),
+                                dict(splats_per_cluster=200), dict(mode="quadratic")])
+def test_stiffness_does_not_depend_on_the_discretisation(kw, base_run, tmp_path):
+    run = beam.simulate_beam(1.2, folder=tmp_path, seconds=3.0, damping=5.0, **{"count": 4000, **kw})
+    ratio, base = tip_ratio(run), tip_ratio(base_run)
+    assert 0.8 <= ratio <= 1.2, (kw, ratio)
+    assert abs(ratio / base - 1.0) <= 0.1, (kw, ratio, base)
+
+
+def test_twice_as_long_sags_sixteen_times_as_much(base_run, tmp_path):
+    run = beam.simulate_beam(2.4, count=4000, folder=tmp_path, seconds=3.0, damping=5.0,
+                             youngs=E * 16.0)  # 16x stiffer: the same small sag, so the ratio is linear
+    ratio = (beam.settled_tip(run, 1.0) * 16.0) / beam.settled_tip(base_run, 1.0)
+    assert abs(ratio / 16.0 - 1.0) <= 0.25, ratio
+
+
+def test_first_bending_frequency_matches_the_beam_formula(tmp_path):
+    run = beam.simulate_beam(1.2, count=4000, folder=tmp_path, seconds=3.0, damping=0.5)
+    f1 = beam.frequency(run)
+    assert abs(f1 / beam.formula_frequency(1.2, E) - 1.0) <= 0.2, f1
+
+
+def test_a_closed_solid_weighs_density_times_volume(base_run):
+    sim = base_run["sim"]
+    total = sim.elastic.host_sample_mass.sum()
+    assert abs(total / (1000.0 * 1.2 * 0.1 * 0.1) - 1.0) < 1e-6
+    assert sim.elastic.n_interior > 0.3 * sim.model.n
+
+
+def test_free_physical_object_conserves_momentum_and_keeps_its_shape():
+    from taichi_splat import geometry
+    from taichi_splat.contact import Environment
+    from taichi_splat.metrics import shape_error
+    from taichi_splat.model import Body
+    from taichi_splat.solver import Simulation
+    mesh = geometry.make_shape("sphere", 0.3)
+    splats = geometry.with_interior(geometry.sample_splats(mesh, count=2000, seed=0), mesh, 0.5)
+    body = Body.from_splats(splats, 25, material=Material(youngs_modulus=2e5, density=1000.0, damping=0.0),
+                            velocity=(0.5, 0.0, 0.0))
+    sim = Simulation([body], Environment(ground=None), gravity=(0.0, 0.0, 0.0))
+    p0 = sim.momentum()
+    sim.step(60)
+    x = sim.positions()
+    assert np.isfinite(x).all()
+    assert np.linalg.norm(sim.momentum() - p0) <= 1e-3 * np.linalg.norm(p0)
+    assert shape_error(sim.model.host_rest_position, x)["rms"] <= 0.01
+
+
+def test_bad_physical_material_is_named():
+    with pytest.raises(InputError, match="poisson_ratio"):
+        Material(youngs_modulus=1e6, poisson_ratio=0.6).validate()
+    with pytest.raises(InputError, match="youngs_modulus"):
+        Material(youngs_modulus=-1.0).validate()
