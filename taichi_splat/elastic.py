@@ -69,6 +69,10 @@ class Elastic:
 
     def __init__(self, model, state, env, bodies, *, seed: int = 0):
         self.model, self.state, self.env = model, state, env
+        # The global step in float64 where the backend has it (CPU, CUDA): a stiff
+        # object's K x K system is ill-conditioned (stiff clusters, soft bending), and
+        # its float32 rounding shook a beam 16x stiffer than bench.beam's by 1e-3 m.
+        self.real = ti.f64 if ti.lang.impl.current_cfg().arch in (ti.x64, ti.arm64, ti.cuda) else ti.f32
         self.solver = None  # set by the Solver: its splat_turn turns grabbed offsets
         self.objects = [o for o, b in enumerate(bodies) if b.material.physical()]
         self.active = bool(self.objects)
@@ -177,50 +181,54 @@ class Elastic:
         self.inverse_size = max(total, 1)
 
     # ------------------------------------------------------------------ fields
+    @property
+    def numpy_real(self):
+        return np.float64 if self.real == ti.f64 else np.float32
+
     def _allocate(self):
         n, k = max(self.n_samples, 1), max(self.k, 1)
         cap = max(len(self.host_mem_sample), 1)
         self.capacity = cap
         self.sample_splat = ti.field(ti.i32, n)
         self.sample_object = ti.field(ti.i32, n)
-        self.sample_mass = ti.field(ti.f32, n)
+        self.sample_mass = ti.field(self.real, n)
         self.sample_anchor = ti.field(ti.i32, n)          # a surface splat near it (its piece damps it)
-        self.interior_position = ti.Vector.field(3, ti.f32, n)
-        self.interior_velocity = ti.Vector.field(3, ti.f32, n)
+        self.interior_position = ti.Vector.field(3, self.real, n)
+        self.interior_velocity = ti.Vector.field(3, self.real, n)
         self.interior_rest = ti.Vector.field(3, ti.f32, n)
         self.interior_pinned = ti.field(ti.i32, n)
-        self.previous = ti.Vector.field(3, ti.f32, n)     # position before the substep
-        self.predicted = ti.Vector.field(3, ti.f32, n)    # y = x + h v + h^2 g
-        self.iterate = ti.Vector.field(3, ti.f32, n)
-        self.target = ti.Vector.field(3, ti.f32, n)       # held samples: where they are held
+        self.previous = ti.Vector.field(3, self.real, n)     # position before the substep
+        self.predicted = ti.Vector.field(3, self.real, n)    # y = x + h v + h^2 g
+        self.iterate = ti.Vector.field(3, self.real, n)
+        self.target = ti.Vector.field(3, self.real, n)       # held samples: where they are held
         self.held = ti.field(ti.i32, n)
-        self.inv_diagonal = ti.field(ti.f32, n)           # 1 / (m / h^2 + sum k a); 0 for held samples
-        self.beta = ti.Vector.field(3, ti.f32, n)
+        self.inv_diagonal = ti.field(self.real, n)           # 1 / (m / h^2 + sum k a); 0 for held samples
+        self.beta = ti.Vector.field(3, self.real, n)
         # Memberships by cluster, and by sample (sample_mem: their cluster-order index).
         self.mem_sample = ti.field(ti.i32, cap)
-        self.mem_weight = ti.field(ti.f32, cap)           # a_ic
+        self.mem_weight = ti.field(self.real, cap)           # a_ic
         self.mem_rest = ti.Vector.field(3, ti.f32, cap)   # q0
         self.cluster_offset = ti.field(ti.i32, k + 1)
         self.sample_offset = ti.field(ti.i32, n + 1)
         self.smem_cluster = ti.field(ti.i32, cap)
-        self.smem_weight = ti.field(ti.f32, cap)
+        self.smem_weight = ti.field(self.real, cap)
         self.smem_rest = ti.Vector.field(3, ti.f32, cap)
         # Clusters.
         self.cluster_object = ti.field(ti.i32, k)
-        self.cluster_k = ti.field(ti.f32, k)
-        self.cluster_mass = ti.field(ti.f32, k)
+        self.cluster_k = ti.field(self.real, k)
+        self.cluster_mass = ti.field(self.real, k)
         self.cluster_share = ti.field(ti.f32, k)
         self.aqq_inv = ti.Matrix.field(3, 3, ti.f32, k)
         self.rotation = ti.Vector.field(4, ti.f32, k)
         self.plastic = ti.Matrix.field(3, 3, ti.f32, k)
         self.goal = ti.Matrix.field(3, 3, ti.f32, k)      # G_c S_p: acts on q0
-        self.mean_predicted = ti.Vector.field(3, ti.f32, k)
-        self.centre = ti.Vector.field(3, ti.f32, k)
-        self.rhs = ti.Vector.field(3, ti.f32, k)
-        self.tau = ti.Vector.field(3, ti.f32, k)
+        self.mean_predicted = ti.Vector.field(3, self.real, k)
+        self.centre = ti.Vector.field(3, self.real, k)
+        self.rhs = ti.Vector.field(3, self.real, k)
+        self.tau = ti.Vector.field(3, self.real, k)
         self.block = ti.Vector.field(2, ti.i32, k)
         self.row_offset = ti.field(ti.i32, k)
-        self.inverse = ti.field(ti.f32, self.inverse_size)
+        self.inverse = ti.field(self.real, self.inverse_size)
 
     def _upload(self):
         if not self.active:
@@ -228,7 +236,7 @@ class Elastic:
         n = self.n_samples
         self.sample_splat.from_numpy(self.host_sample_splat.astype(np.int32))
         self.sample_object.from_numpy(self.host_sample_object.astype(np.int32))
-        self.sample_mass.from_numpy(self.host_sample_mass.astype(np.float32))
+        self.sample_mass.from_numpy(self.host_sample_mass.astype(self.numpy_real))
         rest = np.zeros((n, 3), np.float32)
         rest[self.n_surface:] = self.host_interior_rest
         self.interior_rest.from_numpy(rest)
@@ -254,16 +262,16 @@ class Elastic:
         pad = lambda a, dt, shape=(): np.concatenate([np.asarray(a, dt).reshape((m,) + shape),  # noqa: E731
                                                       np.zeros((cap - m,) + shape, dt)])
         self.mem_sample.from_numpy(pad(self.host_mem_sample, np.int32))
-        self.mem_weight.from_numpy(pad(self.host_a, np.float32))
+        self.mem_weight.from_numpy(pad(self.host_a, self.numpy_real))
         self.mem_rest.from_numpy(pad(self.host_q, np.float32, (3,)))
         order = self.host_sample_order
         self.smem_cluster.from_numpy(pad(self.host_mem_cluster[order], np.int32))
-        self.smem_weight.from_numpy(pad(self.host_a[order], np.float32))
+        self.smem_weight.from_numpy(pad(self.host_a[order], self.numpy_real))
         self.smem_rest.from_numpy(pad(self.host_q[order], np.float32, (3,)))
         self.cluster_offset.from_numpy(self.host_cluster_offset.astype(np.int32))
         self.sample_offset.from_numpy(self.host_sample_offset.astype(np.int32))
-        self.cluster_k.from_numpy(self.host_k.astype(np.float32))
-        self.cluster_mass.from_numpy(self.host_amass.astype(np.float32))
+        self.cluster_k.from_numpy(self.host_k.astype(self.numpy_real))
+        self.cluster_mass.from_numpy(self.host_amass.astype(self.numpy_real))
         self.aqq_inv.from_numpy(self.host_aqq_inv.astype(np.float32))
         self._factored_for = None
 
@@ -277,8 +285,8 @@ class Elastic:
     def _reset_fields(self):
         for s in range(self.n_samples):
             if s >= self.n_surface:
-                self.interior_position[s] = self.interior_rest[s]
-                self.interior_velocity[s] = vec3(0.0)
+                self.interior_position[s] = ti.cast(self.interior_rest[s], self.real)
+                self.interior_velocity[s] = ti.Vector.zero(self.real, 3)
         for c in range(self.k):
             self.rotation[c] = ti.Vector([1.0, 0.0, 0.0, 0.0])
             self.plastic[c] = ti.Matrix.identity(ti.f32, 3)
@@ -312,8 +320,8 @@ class Elastic:
             inv = np.linalg.inv(block)
             r0 = self.host_row_offset[s]
             inverse[r0:r0 + (e - s) ** 2] = inv.reshape(-1)
-        self.inverse.from_numpy(inverse.astype(np.float32))
-        self.inv_diagonal.from_numpy(inv_d.astype(np.float32))
+        self.inverse.from_numpy(inverse.astype(self.numpy_real))
+        self.inv_diagonal.from_numpy(inv_d.astype(self.numpy_real))
         self._factored_for = key
 
     def _held_now(self) -> np.ndarray:
@@ -339,14 +347,6 @@ class Elastic:
             self.solve_centres()
             self.move_samples(int(it == ELASTIC_ITERATIONS - 1), h)
 
-    @ti.func
-    def sample_position(self, s):
-        x = self.interior_position[s]
-        i = self.sample_splat[s]
-        if i >= 0:
-            x = self.state.position[i]
-        return x
-
     @ti.kernel
     def predict(self, h: ti.f32, gx: ti.f32, gy: ti.f32, gz: ti.f32):
         """y = x + h v + h^2 g, the velocity damped relative to the rigid motion of the
@@ -357,43 +357,45 @@ class Elastic:
             x = self.interior_position[s]
             v = self.interior_velocity[s]
             if i >= 0:
-                x = self.state.position[i]
-                v = self.state.velocity[i]
+                x = ti.cast(self.state.position[i], self.real)
+                v = ti.cast(self.state.velocity[i], self.real)
             p = self.state.splat_piece[self.sample_anchor[s]]
             if p >= 0:
-                offset = (x - self.state.piece_ref[p]) - self.state.piece_shift[p]
-                spin = self.state.piece_omega[p].cross(offset)
-                v += self.model.obj_damp[o] * ((self.state.piece_vref[p] - v) + self.state.piece_vshift[p] + spin)
+                offset = ti.cast((ti.cast(x, ti.f32) - self.state.piece_ref[p]) - self.state.piece_shift[p], self.real)
+                spin = ti.cast(self.state.piece_omega[p], self.real).cross(offset)
+                rigid = ti.cast(self.state.piece_vref[p] + self.state.piece_vshift[p], self.real) + spin
+                v += self.model.obj_damp[o] * (rigid - v)
             v *= 1.0 - self.model.obj_drag[o]
-            y = x + h * v + h * h * ti.Vector([gx, gy, gz])
+            y = x + h * v + h * h * ti.Vector([gx, gy, gz], self.real)
             self.previous[s] = x
             self.predicted[s] = y
             self.iterate[s] = y
             held = 0
             if i >= 0:
                 if self.state.pinned[i]:
-                    self.target[s] = self.state.pin_target[i]
+                    self.target[s] = ti.cast(self.state.pin_target[i], self.real)
                     held = 1
                 if self.env.grabbed[i]:
                     turn = self.solver.splat_turn(i, o)
-                    self.target[s] = self.env.handle[None] + turn @ self.env.grab_offset[i]
+                    self.target[s] = ti.cast(self.env.handle[None] + turn @ self.env.grab_offset[i], self.real)
                     held = 1
             elif self.interior_pinned[s]:
-                self.target[s] = self.interior_rest[s]
+                self.target[s] = ti.cast(self.interior_rest[s], self.real)
                 held = 1
             self.held[s] = held
 
     @ti.kernel
     def local_step(self, h: ti.f32, iterations: ti.i32, flow: ti.i32):
         """Every cluster's goal map from the current iterate (rotation warm-started),
-        the mean prediction over it, and (first iteration) its plastic flow."""
+        the mean prediction over it, and (first iteration) its plastic flow. Sums of
+        offsets from the first member (small numbers); A_pq and the goal in float32."""
         for c in range(self.k):
             start, end = self.cluster_offset[c], self.cluster_offset[c + 1]
             if end > start:
                 ref = self.iterate[self.mem_sample[start]]
-                msum = 0.0
-                ysum = vec3(0.0)
-                psum = vec3(0.0)
+                msum = ti.cast(0.0, self.real)
+                ysum = ti.Vector.zero(self.real, 3)
+                psum = ti.Vector.zero(self.real, 3)
                 apq = mat3(0.0)
                 qsum = vec3(0.0)
                 for j in range(start, end):
@@ -403,10 +405,10 @@ class Elastic:
                     msum += a
                     ysum += a * d
                     psum += a * (self.predicted[s] - ref)
-                    apq += (a * d).outer_product(self.mem_rest[j])
-                    qsum += a * self.mem_rest[j]
+                    apq += ti.cast(a * d, ti.f32).outer_product(self.mem_rest[j])
+                    qsum += ti.cast(a, ti.f32) * self.mem_rest[j]
                 centre = ysum / msum
-                apq -= centre.outer_product(qsum)   # sum a (x - cm) q0^T (qsum ~ 0)
+                apq -= ti.cast(centre, ti.f32).outer_product(qsum)   # sum a (x - cm) q0^T (qsum ~ 0)
                 self.centre[c] = ref + centre
                 self.mean_predicted[c] = ref + psum / msum
                 sp = self.plastic[c]
@@ -431,18 +433,18 @@ class Elastic:
         for s in range(self.n_samples):
             if not self.held[s]:
                 y = self.predicted[s]
-                acc = vec3(0.0)
+                acc = ti.Vector.zero(self.real, 3)
                 for jj in range(self.sample_offset[s], self.sample_offset[s + 1]):
                     c = self.smem_cluster[jj]
-                    acc += self.cluster_k[c] * self.smem_weight[jj] * (
-                        (self.mean_predicted[c] - y) + self.goal[c] @ self.smem_rest[jj])
+                    goal = ti.cast(self.goal[c] @ self.smem_rest[jj], self.real)
+                    acc += self.cluster_k[c] * self.smem_weight[jj] * ((self.mean_predicted[c] - y) + goal)
                 self.beta[s] = acc
 
     @ti.kernel
     def cluster_rhs(self):
         """r_c = k_c (sum over free members of a beta / D + sum over held ones of a (z - y))."""
         for c in range(self.k):
-            acc = vec3(0.0)
+            acc = ti.Vector.zero(self.real, 3)
             for j in range(self.cluster_offset[c], self.cluster_offset[c + 1]):
                 s = self.mem_sample[j]
                 a = self.mem_weight[j]
@@ -458,7 +460,7 @@ class Elastic:
         for c in range(self.k):
             first, last = self.block[c][0], self.block[c][1]
             row = self.row_offset[c]
-            acc = vec3(0.0)
+            acc = ti.Vector.zero(self.real, 3)
             for d in range(first, last):
                 acc += self.inverse[row + d - first] * self.rhs[d]
             self.tau[c] = acc
@@ -468,7 +470,7 @@ class Elastic:
         """x = y + (beta + sum_c k_c a tau_c) / D; on the last iteration interior samples
         take their step (surface ones: in the solver's per-splat pass, with contact)."""
         for s in range(self.n_samples):
-            e = vec3(0.0)
+            e = ti.Vector.zero(self.real, 3)
             if self.held[s]:
                 e = self.target[s] - self.predicted[s]
             else:

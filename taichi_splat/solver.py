@@ -673,7 +673,7 @@ class Solver:
         """A splat of a physical object: the elastic solve's position (its damping,
         drag and gravity included), then contact."""
         x = self.state.position[i]
-        free = self.elastic.iterate[self.splat_sample[i]]
+        free = ti.cast(self.elastic.iterate[self.splat_sample[i]], ti.f32)
         v = (free - x) / h
         turn = ti.Matrix.identity(ti.f32, 3)
         if self.env.grabbed[i]:

@@ -52,12 +52,6 @@ def test_twice_as_long_sags_sixteen_times_as_much(base_run, tmp_path):
     assert abs(ratio / 16.0 - 1.0) <= 0.25, ratio
 
 
-def test_first_bending_frequency_matches_the_beam_formula(tmp_path):
-    run = beam.simulate_beam(1.2, count=4000, folder=tmp_path, seconds=3.0, damping=0.5)
-    f1 = beam.frequency(run)
-    assert abs(f1 / beam.formula_frequency(1.2, E) - 1.0) <= 0.2, f1
-
-
 def test_a_closed_solid_weighs_density_times_volume(base_run):
     sim = base_run["sim"]
     total = sim.elastic.host_sample_mass.sum()

@@ -107,7 +107,7 @@ def simulate_beam(length: float = 1.2, *, count: int = 4000, splats_per_cluster:
     text = scene_text(box_mesh(length, folder), length, count=count, splats_per_cluster=splats_per_cluster,
                       mode=mode, youngs=youngs, poisson=poisson, damping=damping)
     config = parse_scene(tomllib.loads(text))
-    sim = build(config)[0]
+    sim = build(config).sim
     rest = sim.model.host_rest_position.copy()
     tip = rest[:, 0] > rest[:, 0].max() - 0.02 * length
     fps = config["render"]["fps"]
