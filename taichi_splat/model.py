@@ -92,6 +92,9 @@ class Material:
                 bound = "[" if lo_ok else "("
                 raise InputError(f"{where}.{name.rstrip('_')}: {value!r} is out of range; "
                                  f"allowed: {bound}{lo:g}, {hi:g}]")
+        if self.youngs_modulus > 0 and self.mode != "rigid" and self.fracture > 0:
+            raise InputError(f"{where}.fracture: {self.fracture!r} with youngs_modulus: tearing a physical solid is "
+                             "not supported yet (cuts are); set fracture = 0 or youngs_modulus = 0")
 
     def physical(self) -> bool:
         """A solid in physical units (youngs_modulus set, not rigid): elastic.py moves it."""
@@ -164,6 +167,16 @@ PRESETS = {
     "clay": dict(mode="linear", alpha=0.5, beta=0.5, solid=0.5, damping=40.0, plastic=True, yield_=0.02,
                  creep=10.0, max_plastic=0.8, restitution=0.0, friction=0.8),
     "rigid": dict(mode="rigid", damping=0.0, restitution=0.3),
+    # Physical materials (youngs_modulus in Pa, density in kg/m3; README "Held objects"). Typical
+    # values, not one sample's: silicone rubber (Sylgard 184 type) E 1-3 MPa, 1030-1100 kg/m3;
+    # liver 3-10 kPa (transient elastography of healthy livers, about 5 kPa; ex vivo
+    # indentation), 1060 kg/m3; plasticine E about 1-3 MPa with a yield stress of tens of kPa,
+    # 1500-1800 kg/m3.
+    "silicone": dict(mode="linear", youngs_modulus=1.0e6, density=1100.0, damping=5.0, restitution=0.0),
+    "liver": dict(mode="quadratic", youngs_modulus=5.0e3, density=1060.0, damping=10.0, restitution=0.0,
+                  friction=0.8),
+    "plasticine": dict(mode="linear", youngs_modulus=2.0e6, density=1700.0, damping=40.0, plastic=True,
+                       yield_stress=4.0e4, creep=10.0, max_plastic=0.8, restitution=0.0, friction=0.8),
 }
 
 

@@ -12,13 +12,16 @@ pytestmark = pytest.mark.slow
 E = beam.reference_modulus()
 
 
+SECONDS, DAMPING = 1.5, 10.0  # settled by then (the tip's mean over the last 0.5 s)
+
+
 @pytest.fixture(scope="module")
 def base_run(tmp_path_factory):
-    return beam.simulate_beam(1.2, count=4000, folder=tmp_path_factory.mktemp("beam"), seconds=3.0, damping=5.0)
+    return beam.simulate_beam(1.2, count=4000, folder=tmp_path_factory.mktemp("beam"), seconds=SECONDS, damping=DAMPING)
 
 
 def tip_ratio(run, length=1.2):
-    return beam.settled_tip(run, 1.0) / beam.formula_tip(length, E)
+    return beam.settled_tip(run, 0.5) / beam.formula_tip(length, E)
 
 
 def test_clamped_beam_sags_as_euler_bernoulli_with_a_beam_curve(base_run):
@@ -33,22 +36,22 @@ def test_clamped_beam_sags_as_euler_bernoulli_with_a_beam_curve(base_run):
 def test_beam_matches_a_linear_fem_solution(base_run):
     pytest.importorskip("skfem")
     fem = beam.fem_tip(1.2, E, 0.3, cells=3)
-    assert abs(beam.settled_tip(base_run, 1.0) / fem - 1.0) <= 0.2
+    assert abs(beam.settled_tip(base_run, 0.5) / fem - 1.0) <= 0.2
 
 
-@pytest.mark.parametrize("kw", [dict(count=2000), dict(count=16000), dict(splats_per_cluster=20),
-                                dict(splats_per_cluster=200), dict(mode="quadratic")])
+@pytest.mark.parametrize("kw", [dict(count=2000), dict(count=16000), dict(splats_per_cluster=20, mode="quadratic"),
+                                dict(splats_per_cluster=200)])
 def test_stiffness_does_not_depend_on_the_discretisation(kw, base_run, tmp_path):
-    run = beam.simulate_beam(1.2, folder=tmp_path, seconds=3.0, damping=5.0, **{"count": 4000, **kw})
+    run = beam.simulate_beam(1.2, folder=tmp_path, seconds=SECONDS, damping=DAMPING, **{"count": 4000, **kw})
     ratio, base = tip_ratio(run), tip_ratio(base_run)
     assert 0.8 <= ratio <= 1.2, (kw, ratio)
     assert abs(ratio / base - 1.0) <= 0.1, (kw, ratio, base)
 
 
 def test_twice_as_long_sags_sixteen_times_as_much(base_run, tmp_path):
-    run = beam.simulate_beam(2.4, count=4000, folder=tmp_path, seconds=3.0, damping=5.0,
-                             youngs=E * 16.0)  # 16x stiffer: the same small sag, so the ratio is linear
-    ratio = (beam.settled_tip(run, 1.0) * 16.0) / beam.settled_tip(base_run, 1.0)
+    run = beam.simulate_beam(2.4, count=4000, folder=tmp_path, seconds=SECONDS, damping=DAMPING,
+                             youngs=E * 16.0)  # 16x stiffer: the same small sag, where the formula holds
+    ratio = (beam.settled_tip(run, 0.5) * 16.0) / beam.settled_tip(base_run, 0.5)
     assert abs(ratio / 16.0 - 1.0) <= 0.25, ratio
 
 

@@ -2,6 +2,7 @@
 Euler-Bernoulli formulas and a linear finite-element solution (scikit-fem).
 
     python -m taichi_splat.bench.beam [--quick] [--out renders/beam.json]
+    python -m taichi_splat.bench.beam --cost 20000   # default vs physical material, time per simulated s
 
 The beam: a box mesh L x 0.1 x 0.1 m (L = 1.2, and 2.4 for the length check),
 density 1000 kg/m3, pinned over its first 5 % ([objects.pin] box), no ground,
@@ -184,6 +185,72 @@ def fem_tip(length: float = 1.2, youngs: float | None = None, poisson: float = 0
     return float(-uy.mean())
 
 
+def cost(count: int = 20000, rounds: int = 6, frames: int = 30) -> dict:
+    """Wall time per simulated second of a sphere (radius 0.3, resting on the ground,
+    default splats per cluster, 4 substeps at 30 frames/s) with the default material
+    (goal blending) and with a physical one (E = 1 MPa, 1000 kg/m3), stepped in
+    alternating rounds in one process; medians."""
+    from .. import scene
+    sims = {}
+    for name, material in (("default", None), ("physical", {"youngs_modulus": 1.0e6, "density": 1000.0})):
+        obj = {"shape": "sphere", "size": 0.3, "count": count, "above_ground": 0.0}
+        if material:
+            obj["material"] = material
+        sims[name] = scene.build(scene.parse_scene({"render": {"fps": 30}, "objects": [obj]})).sim
+        sims[name].step(5)  # compile
+    times = {name: [] for name in sims}
+    for _ in range(rounds):
+        for name, sim in sims.items():
+            started = time.perf_counter()
+            sim.step(frames)
+            times[name].append((time.perf_counter() - started) / (frames / 30.0))
+    out = {name: float(np.median(t)) for name, t in times.items()}
+    out["ratio"] = out["physical"] / out["default"]
+    out["splats"] = sims["physical"].model.n
+    out["samples"] = sims["physical"].elastic.n_samples
+    out["clusters"] = sims["physical"].elastic.k
+    return out
+
+
+HELD_FRAMES = (0, 9, 18, 45)  # at 30 frames/s: rest, falling, near the bottom of the swing, settled
+
+
+def held_liver_config(mesh: str) -> dict:
+    """The shared liver (decimetres: scale 0.1 makes it 0.21 m long) with the `liver`
+    preset, held at its left lobe (the 15 % of its length at lowest x), no ground."""
+    import trimesh
+
+    from .. import scene
+    bounds = trimesh.load(mesh, force="mesh").bounds * 0.1
+    span = bounds[1] - bounds[0]
+    lobe = bounds[0][0] + 0.15 * span[0] - (bounds[0][0] + bounds[1][0]) / 2.0  # recentred at x = 0
+    return scene.parse_scene({
+        "scene": {"name": "held_liver", "substeps": 4}, "render": {"fps": 30},
+        "camera": {"position": [0.0, 0.25, 0.55], "target": [0.0, 0.2, 0.0]},
+        "environment": {"ground_enabled": False},
+        "objects": [{"mesh": mesh, "scale": 0.1, "position": [0.0, 0.3, 0.0], "count": 4000,
+                     "color": [0.62, 0.2, 0.18], "material": {"preset": "liver"},
+                     "pin": {"box_min": [-1.0, -1.0, -1.0], "box_max": [lobe, 1.0, 1.0]}}]})
+
+
+def pictures(out: Path, mesh: str, tile=(320, 240)) -> Path:
+    """renders/examples/held.png: the shipped cantilever (top row) and the shared liver
+    held at one lobe (bottom row) at HELD_FRAMES, as `taichi-splat render` draws them."""
+    from .. import pipeline, scene
+    from .gallery import _tiles, _write, render_frames
+    images = render_frames("cantilever", HELD_FRAMES, tile)
+    built = scene.build(held_liver_config(mesh), resolution=tile)
+    renderer = pipeline.SceneRenderer(built, resolution=tile)
+    done = 0
+    for f in HELD_FRAMES:
+        built.sim.step(f - done)
+        done = f
+        images.append(renderer.render())
+    out.mkdir(parents=True, exist_ok=True)
+    _write(out / "held.png", _tiles(images, len(HELD_FRAMES)))
+    return out / "held.png"
+
+
 def rows(quick: bool = False):
     """(label, keyword arguments of simulate_beam) of the README table."""
     if quick:
@@ -199,7 +266,21 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--quick", action="store_true", help="one row")
     parser.add_argument("--out", default=None, help="write the rows as JSON here")
+    parser.add_argument("--cost", type=int, default=0, metavar="N",
+                        help="instead: wall time per simulated second, default vs physical material, N splats")
+    parser.add_argument("--pictures", default=None, metavar="DIR",
+                        help="instead: write DIR/held.png (the cantilever scene and the shared liver held at a lobe)")
     args = parser.parse_args(argv)
+    if args.pictures:
+        from .solid import SHARED_MESHES
+        print(pictures(Path(args.pictures), str(SHARED_MESHES / "sofa_liver2.obj")))
+        return 0
+    if args.cost:
+        c = cost(args.cost)
+        print(f"sphere, {c['splats']} splats ({c['samples']} samples, {c['clusters']} elastic clusters), "
+              f"s of wall time per simulated s (median of 6 alternating rounds): default {c['default']:.3f}, "
+              f"physical {c['physical']:.3f}, ratio {c['ratio']:.2f}")
+        return 0
     youngs = reference_modulus()
     fem = {length: fem_tip(length, youngs) for length in (1.2, 2.4)}
     print(f"E = {youngs:.4g} Pa, nu = 0.3, rho = {DENSITY:g} kg/m3; FEM tip: "
