@@ -10,10 +10,9 @@ Cluster c stores the co-rotational energy
 
 G_c = (1 - b) R_c + b T_c its goal map (R_c the rotation of its fit F_c, T_c =
 F_c / cbrt(det F_c) the volume-keeping stretch), k_c = k' V_c / (sum a |q|^2 / 6),
-V_c the cluster's volume share. For an isotropic cluster under an affine F this
-is k' ((1 - b)^2 |dev eps|^2 + tr(eps)^2 / 3) per unit volume in small strain:
-with k' = 3 K / 2 and (1 - b)^2 = 2 mu / (3 K) (shear modulus mu, bulk modulus K
-from E and nu) linear elasticity, in physical units at any resolution.
+V_c the cluster's volume share. With k' = E / 2 and b = 0 (cluster_energy_weights)
+an isotropic cluster under an affine F stores (E / 2) |F - R|^2 per unit volume:
+uniaxial and bending stiffness E, no lateral contraction (nu is not modelled).
 
 Per substep, implicit Euler: minimise sum_i m_i / (2 h^2) |x_i - y_i|^2 + sum_c E_c
 (y the inertial prediction) by local steps (every G_c from the current iterate)
@@ -41,13 +40,6 @@ mat3 = ti.types.matrix(3, 3, ti.f32)
 ELASTIC_ITERATIONS = 2  # local/global iterations per substep
 OVERLAP = 0.5           # of the elastic clusters (clustering.overlapping_memberships)
 MAX_CLUSTERS_PER_OBJECT = 4000  # the dense inverse is K^2 floats per object
-
-
-def lame_moduli(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
-    """(shear modulus mu, bulk modulus K)."""
-    mu = youngs_modulus / (2.0 * (1.0 + poisson_ratio))
-    bulk = youngs_modulus / (3.0 * (1.0 - 2.0 * poisson_ratio))
-    return mu, bulk
 
 
 def cluster_energy_weights(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
@@ -500,12 +492,9 @@ class Elastic:
             return 0
         keep = ~cross
         self.host_mem_sample, self.host_mem_cluster = ms[keep], mc[keep]
-        self._rest_data_keep_positions()
-        return int(cross.sum())
-
-    def _rest_data_keep_positions(self):
         self._rest_data()
         self.upload_memberships()
+        return int(cross.sum())
 
     def interior_momentum(self) -> np.ndarray:
         if not self.n_interior:
