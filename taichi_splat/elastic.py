@@ -192,6 +192,8 @@ class Elastic:
         self.previous = ti.Vector.field(3, self.real, n)     # position before the substep
         self.predicted = ti.Vector.field(3, self.real, n)    # y = x + h v + h^2 g
         self.iterate = ti.Vector.field(3, self.real, n)
+        self.older = ti.Vector.field(3, self.real, n)        # the iterate before (convergence_rate)
+        self.change = ti.field(self.real, max(len(self.objects), 1))
         self.target = ti.Vector.field(3, self.real, n)       # held samples: where they are held
         self.held = ti.field(ti.i32, n)
         self.inv_diagonal = ti.field(self.real, n)           # 1 / (m / h^2 + sum k a); 0 for held samples

@@ -1125,16 +1125,77 @@ def interior_samples(mesh: trimesh.Trimesh, surface: np.ndarray, count: int, see
         return np.zeros((0, 3), np.float32)
     step = (volume / count) ** (1.0 / 3.0)
     lo, hi = mesh.bounds
-    axes = [np.arange(a + 0.5 * step, b, step) for a, b in zip(lo, hi)]
-    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
     rng = np.random.default_rng(seed + 1013)
-    grid = grid + rng.uniform(-0.25, 0.25, grid.shape) * step  # breaks the grid's planes of symmetry
+    # Columns along x on a (y, z) lattice, each shifted by its own jitter, and points
+    # jittered along their column: no planes of symmetry, and the inside test stays
+    # one ray per column (inside_along_x).
+    ys, zs = (np.arange(a + 0.5 * step, b, step) for a, b in zip(lo[1:], hi[1:]))
+    columns = np.stack(np.meshgrid(ys, zs, indexing="ij"), -1).reshape(-1, 2)
+    columns = columns + rng.uniform(-0.25, 0.25, columns.shape) * step
+    xs = np.arange(lo[0] + 0.5 * step, hi[0], step)
+    column = np.repeat(np.arange(len(columns)), len(xs))
+    x = np.tile(xs, len(columns)) + rng.uniform(-0.25, 0.25, len(column)) * step
+    grid = np.column_stack([x, columns[column]])
     near, _ = cKDTree(surface).query(grid, k=1, workers=-1)
-    grid = grid[near > 0.5 * step]
+    keep = near > 0.5 * step
+    grid, column = grid[keep], column[keep]
     if len(grid) == 0:
         return np.zeros((0, 3), np.float32)
-    inside = mesh.contains(grid)
+    inside = inside_along_x(mesh, columns, column, grid[:, 0])
     return grid[inside].astype(np.float32)
+
+
+def inside_along_x(mesh: trimesh.Trimesh, columns: np.ndarray, column: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Whether points (x, columns[column]) lie inside a closed mesh: the winding number
+    along the ray from each point to +x, the signed crossings of its column's line
+    with the triangles (+1 leaving through a face whose normal points to +x). Nonzero
+    means inside, so touching or overlapping closed parts fill as their union (where
+    ray parity, trimesh's contains, empties the overlap). Vectorised: the work is the
+    triangles' (y, z) footprints in columns, not points x triangles (trimesh's ray
+    test without embree took 39 s for 5000 points on a 20k-face sphere)."""
+    tri = np.asarray(mesh.triangles, np.float64)
+    if len(columns) == 0 or len(tri) == 0:
+        return np.zeros(len(x), bool)
+    yz = tri[:, :, 1:]
+    # Candidate (triangle, column) pairs: columns whose point lies in the triangle's
+    # (y, z) box, found by sorting the columns along y and scanning each box's range.
+    order = np.argsort(columns[:, 0], kind="stable")
+    cy = columns[order, 0]
+    lo_i = np.searchsorted(cy, yz[:, :, 0].min(1), "left")
+    hi_i = np.searchsorted(cy, yz[:, :, 0].max(1), "right")
+    counts = hi_i - lo_i
+    tri_of = np.repeat(np.arange(len(tri)), counts)
+    offsets = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    col_of = order[np.repeat(lo_i, counts) + offsets]
+    p = columns[col_of]
+    zlo, zhi = yz[tri_of, :, 1].min(1), yz[tri_of, :, 1].max(1)
+    box = (p[:, 1] >= zlo) & (p[:, 1] <= zhi)
+    tri_of, col_of, p = tri_of[box], col_of[box], p[box]
+    # 2-D barycentric test in (y, z); half-open on shared edges by the sign convention.
+    a, b, c = yz[tri_of, 0], yz[tri_of, 1], yz[tri_of, 2]
+    det = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])
+    ok = np.abs(det) > 0
+    safe = np.where(ok, det, 1.0)
+    u = ((p[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (c[:, 0] - a[:, 0]) * (p[:, 1] - a[:, 1])) / safe
+    v = ((b[:, 0] - a[:, 0]) * (p[:, 1] - a[:, 1]) - (p[:, 0] - a[:, 0]) * (b[:, 1] - a[:, 1])) / safe
+    hit = ok & (u >= 0) & (v >= 0) & (u + v < 1)
+    tri_of, col_of, u, v, det = tri_of[hit], col_of[hit], u[hit], v[hit], det[hit]
+    t = tri[tri_of, :, 0]
+    cross_x = (1.0 - u - v) * t[:, 0] + u * t[:, 1] + v * t[:, 2]
+    sign = np.sign(det)  # the sign of the face normal's x component (counter-clockwise in y, z)
+    # Sum of the signs of the crossings beyond each point, column by column: sort the
+    # crossings by (column, x) and count from each column's end.
+    span = float(max(x.max(), cross_x.max() if len(cross_x) else 0.0) - min(x.min(), cross_x.min() if len(cross_x) else 0.0)) + 1.0
+    base = min(x.min(), cross_x.min() if len(cross_x) else x.min())
+    key_cross = col_of + (cross_x - base) / span * 0.5
+    key_point = column + (x - base) / span * 0.5
+    srt = np.argsort(key_cross, kind="stable")
+    key_cross, sign = key_cross[srt], sign[srt]
+    before = np.concatenate([[0.0], np.cumsum(sign)])
+    at_point = np.searchsorted(key_cross, key_point, "right")
+    column_end = np.searchsorted(key_cross, column + 0.75, "right")
+    winding = before[column_end] - before[at_point]
+    return np.abs(winding) > 0.5
 
 
 def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, np.ndarray] | None = None) -> None:

@@ -441,3 +441,25 @@ def test_stl_checks_tell_unreadable_from_empty(tmp_path):
     obj.write_text("just some words\n")
     with pytest.raises(InputError, match=r"mesh is empty \(no faces\): the file holds no triangles or is not a readable OBJ file"):
         g.load_mesh(obj)
+
+
+def test_inside_test_matches_trimesh_and_fills_overlapping_parts():
+    """g.inside_along_x (the interior samples' inside test) against trimesh's
+    ray parity on a sphere; on two overlapping boxes it fills the union, where parity
+    leaves the overlap empty."""
+    rng = np.random.default_rng(3)
+    sphere = g.make_shape("sphere", 0.3)
+    columns = rng.uniform(-0.35, 0.35, (200, 2))
+    column = rng.integers(0, 200, 2000)
+    x = rng.uniform(-0.35, 0.35, 2000)
+    points = np.column_stack([x, columns[column]])
+    inside = g.inside_along_x(sphere, columns, column, x)
+    assert (inside == sphere.contains(points)).all() and 0.2 < inside.mean() < 0.8
+    a = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    b = trimesh.creation.box(extents=(1.0, 1.0, 1.0))
+    b.apply_translation((0.5, 0.0, 0.0))
+    both = trimesh.util.concatenate([a, b])
+    columns = np.array([[0.1, 0.2]])
+    x = np.array([-0.7, -0.25, 0.25, 0.75, 1.2])
+    inside = g.inside_along_x(both, columns, np.zeros(5, int), x)
+    assert inside.tolist() == [False, True, True, True, False]

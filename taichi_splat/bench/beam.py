@@ -99,14 +99,14 @@ def box_mesh(length: float, folder: Path) -> str:
 
 def simulate_beam(length: float = 1.2, *, count: int = 4000, splats_per_cluster: int = 80, mode: str = "linear",
                   youngs: float | None = None, poisson: float = 0.3, damping: float = 5.0, seconds: float = 3.0,
-                  folder: Path | None = None) -> dict:
+                  folder: Path | None = None, substeps: int = 4) -> dict:
     """The pinned beam as a user builds it (a scene); returns the tip's drop (m) over
     time, the final deflection profile in 12 bins of the free length, and counts."""
     from ..scene import build, parse_scene
     youngs = reference_modulus() if youngs is None else youngs
     folder = Path(folder or tempfile.mkdtemp(prefix="beam_"))
     text = scene_text(box_mesh(length, folder), length, count=count, splats_per_cluster=splats_per_cluster,
-                      mode=mode, youngs=youngs, poisson=poisson, damping=damping)
+                      mode=mode, youngs=youngs, poisson=poisson, damping=damping, substeps=substeps)
     config = parse_scene(tomllib.loads(text))
     sim = build(config).sim
     rest = sim.model.host_rest_position.copy()
