@@ -40,6 +40,18 @@ mat3 = ti.types.matrix(3, 3, ti.f32)
 ELASTIC_ITERATIONS = 2  # local/global iterations per substep
 OVERLAP = 0.5           # of the elastic clusters (clustering.overlapping_memberships)
 MAX_CLUSTERS_PER_OBJECT = 4000  # the dense inverse is K^2 floats per object
+# Substeps for stiff objects (substeps_for). The local/global iteration leaves a share
+# rho of the elastic correction of the slow (bending, rotation-led) modes each
+# substep, so with few iterations a stiff object vibrates too slowly while its sag
+# stays right: with kappa = rho / (1 - rho), ELASTIC_ITERATIONS = 2 applies
+# 1 - rho^2 of its stiffness. Measured on bench.beam (first frequency against the
+# formula, 4k splats): the 1.2 m beam 0.52x / 0.78x / 0.91x at 4 / 8 / 16 substeps
+# (kappa 5.9 / 1.7 / 0.7: it scales as h^2), the 2.4 m beam, 16x stiffer, 0.27x at 4
+# (kappa 27): kappa = KAPPA_FIT (c h / L)^2, c = sqrt(E / rho), L the object's longest
+# extent (12 fits both within 10 %). Substeps are raised until kappa <= KAPPA.
+KAPPA_FIT = 12.0
+KAPPA = 0.5
+MAX_SUBSTEPS = 64
 
 
 def cluster_energy_weights(youngs_modulus: float, poisson_ratio: float) -> tuple[float, float]:
@@ -192,8 +204,6 @@ class Elastic:
         self.previous = ti.Vector.field(3, self.real, n)     # position before the substep
         self.predicted = ti.Vector.field(3, self.real, n)    # y = x + h v + h^2 g
         self.iterate = ti.Vector.field(3, self.real, n)
-        self.older = ti.Vector.field(3, self.real, n)        # the iterate before (convergence_rate)
-        self.change = ti.field(self.real, max(len(self.objects), 1))
         self.target = ti.Vector.field(3, self.real, n)       # held samples: where they are held
         self.held = ti.field(ti.i32, n)
         self.inv_diagonal = ti.field(self.real, n)           # 1 / (m / h^2 + sum k a); 0 for held samples
@@ -478,6 +488,27 @@ class Elastic:
             if last and self.sample_splat[s] < 0:
                 self.interior_velocity[s] = (x - self.previous[s]) / h
                 self.interior_position[s] = x
+
+    # ------------------------------------------------------------------ stiffness and the substep
+    def stiffness_kappa(self, h: float) -> float:
+        """kappa at substeps of length h, the largest over the physical objects:
+        KAPPA_FIT (c h / L)^2, c = sqrt(E / rho) the material's wave speed, L the
+        object's longest extent (see KAPPA_FIT for where the law comes from)."""
+        out = 0.0
+        for o in self.objects:
+            mat = self.model.bodies[o].material
+            x = self.host_sample_rest[self.host_sample_object == o]
+            extent = float(np.ptp(x, axis=0).max()) if len(x) else 0.0
+            if extent > 0:
+                out = max(out, KAPPA_FIT * mat.youngs_modulus / mat.density * (h / extent) ** 2)
+        return out
+
+    def substeps_for(self, dt: float, substeps: int) -> int:
+        """The substeps per frame of length dt: at least `substeps`, raised until
+        kappa <= KAPPA (kappa scales as h^2), at most MAX_SUBSTEPS."""
+        kappa = self.stiffness_kappa(dt / substeps)
+        needed = int(np.ceil(substeps * np.sqrt(kappa / KAPPA))) if kappa > KAPPA else substeps
+        return int(min(needed, max(substeps, MAX_SUBSTEPS)))
 
     # ------------------------------------------------------------------ cuts
     def cut(self, side_of) -> int:

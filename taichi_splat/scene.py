@@ -125,7 +125,10 @@ SCENE = {
     "name": Key("str", "scene", "title"),
     "description": Key("str", "", "one line shown by `taichi-splat scenes`"),
     "seed": Key("int", 0, "seed for sampling and clustering", 0, 2**31 - 1),
-    "substeps": Key("int", 4, "solver substeps per frame", 1, 1000),
+    "substeps": Key("int", 4, "solver substeps per frame (the least: stiff physical materials raise it, "
+                    "see auto_substeps)", 1, 1000),
+    "auto_substeps": Key("bool", True, "raise substeps for a stiff physical material until it vibrates at "
+                         "its own frequency (with a warning naming the number)"),
     "gravity": Key("vec3", (0.0, -9.81, 0.0), "gravity"),
     "arch": Key("str", None, "Taichi arch (default: the one already initialised, else TAICHI_SPLAT_ARCH, else cpu)",
                 choices=("cpu", "cuda", "vulkan", "gpu")),
@@ -502,7 +505,7 @@ def build(config: dict, *, arch: str | None = None, resolution=None, frames: int
     env = build_environment(config)
     sc = config["scene"]
     sim = Simulation(bodies, env, dt=1.0 / render["fps"], substeps=sc["substeps"], gravity=sc["gravity"],
-                     orphans=sc["orphans"], seed=sc["seed"])
+                     orphans=sc["orphans"], seed=sc["seed"], auto_substeps=sc["auto_substeps"])
     x = sim.model.host_rest_position
     lo, hi = x.min(0), x.max(0)
     res = tuple(resolution or render["resolution"])

@@ -18,6 +18,8 @@ memberships and their rest data before the next substep. The drawn splat frames
 (rotation, ellipse axes, normal) are formed apart, only when read
 (`Simulation.form_frames`: `form_splat_frames`, then `follow_surface_frames`).
 """
+import warnings
+
 import numpy as np
 import taichi as ti
 
@@ -1048,7 +1050,8 @@ class Simulation:
     """Bodies + environment + solver: the public simulation object."""
 
     def __init__(self, bodies: list[Body], env: Environment | None = None, *, dt: float = 1 / 60,
-                 substeps: int = 4, gravity=(0.0, -9.81, 0.0), orphans: str = "reattach", seed: int = 0):
+                 substeps: int = 4, gravity=(0.0, -9.81, 0.0), orphans: str = "reattach", seed: int = 0,
+                 auto_substeps: bool = True):
         runtime.ensure_init()
         if not (np.isfinite(dt) and 0 < dt <= 1.0):
             raise InputError(f"dt: {dt!r} is out of range; allowed: (0, 1]")
@@ -1065,6 +1068,15 @@ class Simulation:
         self.solver = Solver(self.model, self.state, self.env, self.elastic)
         self.dt, self.substeps = float(dt), int(substeps)
         self.gravity = gravity
+        if auto_substeps and self.elastic.active:
+            # Stiff physical objects need shorter substeps to vibrate at their own
+            # frequency (elastic.substeps_for): raised here, once, for this dt.
+            needed = self.elastic.substeps_for(self.dt, self.substeps)
+            if needed > self.substeps:
+                warnings.warn(f"substeps: {self.substeps} raised to {needed} per frame for the stiffness of "
+                              "the physical material (so that it vibrates at its own frequency; "
+                              "scene.auto_substeps = false keeps the number given)", stacklevel=2)
+            self.substeps = needed
         self._fracturing = any(b.material.fracture > 0 for b in bodies)
         self.orphans = orphans
         self.fracture_enabled = True

@@ -13,11 +13,14 @@ E = beam.reference_modulus()
 
 
 SECONDS, DAMPING = 1.5, 10.0  # settled by then (the tip's mean over the last 0.5 s)
+# The sag tests keep 4 substeps (auto_substeps off: the sag does not depend on them,
+# and they run 4x faster); the frequency test takes the substeps the solver picks.
+STATIC = dict(seconds=SECONDS, damping=DAMPING, auto_substeps=False)
 
 
 @pytest.fixture(scope="module")
 def base_run(tmp_path_factory):
-    return beam.simulate_beam(1.2, count=4000, folder=tmp_path_factory.mktemp("beam"), seconds=SECONDS, damping=DAMPING)
+    return beam.simulate_beam(1.2, count=4000, folder=tmp_path_factory.mktemp("beam"), **STATIC)
 
 
 def tip_ratio(run, length=1.2):
@@ -42,17 +45,40 @@ def test_beam_matches_a_linear_fem_solution(base_run):
 @pytest.mark.parametrize("kw", [dict(count=2000), dict(count=16000), dict(splats_per_cluster=20, mode="quadratic"),
                                 dict(splats_per_cluster=200)])
 def test_stiffness_does_not_depend_on_the_discretisation(kw, base_run, tmp_path):
-    run = beam.simulate_beam(1.2, folder=tmp_path, seconds=SECONDS, damping=DAMPING, **{"count": 4000, **kw})
+    run = beam.simulate_beam(1.2, folder=tmp_path, **STATIC, **{"count": 4000, **kw})
     ratio, base = tip_ratio(run), tip_ratio(base_run)
     assert 0.8 <= ratio <= 1.2, (kw, ratio)
     assert abs(ratio / base - 1.0) <= 0.1, (kw, ratio, base)
 
 
 def test_twice_as_long_sags_sixteen_times_as_much(base_run, tmp_path):
-    run = beam.simulate_beam(2.4, count=4000, folder=tmp_path, seconds=SECONDS, damping=DAMPING,
-                             youngs=E * 16.0)  # 16x stiffer: the same small sag, where the formula holds
+    run = beam.simulate_beam(2.4, count=4000, folder=tmp_path, youngs=E * 16.0, **STATIC)  # 16x stiffer: the same small sag, where the formula holds
     ratio = (beam.settled_tip(run, 0.5) * 16.0) / beam.settled_tip(base_run, 0.5)
     assert abs(ratio / 16.0 - 1.0) <= 0.25, ratio
+
+
+def test_first_bending_frequency_matches_the_beam_formula(tmp_path):
+    """Released straight with light damping, the tip swings about its sag at the
+    cantilever's first frequency; the solver raised the substeps for it (at the 4
+    given, the two local/global iterations leave it at 0.52x: elastic.KAPPA_FIT)."""
+    run = beam.simulate_beam(1.2, count=2000, folder=tmp_path, seconds=2.0, damping=0.5)
+    assert run["substeps"] > 4
+    ratio = beam.frequency(run) / beam.formula_frequency(1.2, E)
+    assert 0.8 <= ratio <= 1.2, (ratio, run["substeps"])
+
+
+def test_substeps_are_raised_for_stiff_materials_only():
+    from taichi_splat.elastic import KAPPA, Elastic
+    from types import SimpleNamespace
+    fake = SimpleNamespace(objects=[0], host_sample_object=np.zeros(2, int),
+                           host_sample_rest=np.array([[0.0, 0.0, 0.0], [1.2, 0.0, 0.0]]),
+                           model=SimpleNamespace(bodies=[SimpleNamespace(material=Material(
+                               youngs_modulus=E, density=1000.0))]))
+    fake.stiffness_kappa = lambda h: Elastic.stiffness_kappa(fake, h)
+    raised = Elastic.substeps_for(fake, 1 / 60, 4)
+    assert raised > 4 and Elastic.stiffness_kappa(fake, 1 / 60 / raised) <= KAPPA
+    fake.model.bodies[0].material = Material.preset("liver")
+    assert Elastic.substeps_for(fake, 1 / 60, 4) == 4
 
 
 def test_a_closed_solid_weighs_density_times_volume(base_run):

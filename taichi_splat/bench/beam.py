@@ -63,11 +63,12 @@ def beam_curve(xi: np.ndarray) -> np.ndarray:
 
 
 def scene_text(mesh: str, length: float, *, count: int, splats_per_cluster: int, mode: str, youngs: float,
-               poisson: float, damping: float, fps: int = 60, substeps: int = 4) -> str:
+               poisson: float, damping: float, fps: int = 60, substeps: int = 4, auto_substeps: bool = True) -> str:
     pin_x = -length / 2.0 + PIN_FRACTION * length
     return f"""
 [scene]
 substeps = {substeps}
+auto_substeps = {str(auto_substeps).lower()}
 [render]
 fps = {fps}
 [environment]
@@ -99,14 +100,15 @@ def box_mesh(length: float, folder: Path) -> str:
 
 def simulate_beam(length: float = 1.2, *, count: int = 4000, splats_per_cluster: int = 80, mode: str = "linear",
                   youngs: float | None = None, poisson: float = 0.3, damping: float = 5.0, seconds: float = 3.0,
-                  folder: Path | None = None, substeps: int = 4) -> dict:
+                  folder: Path | None = None, substeps: int = 4, auto_substeps: bool = True) -> dict:
     """The pinned beam as a user builds it (a scene); returns the tip's drop (m) over
     time, the final deflection profile in 12 bins of the free length, and counts."""
     from ..scene import build, parse_scene
     youngs = reference_modulus() if youngs is None else youngs
     folder = Path(folder or tempfile.mkdtemp(prefix="beam_"))
     text = scene_text(box_mesh(length, folder), length, count=count, splats_per_cluster=splats_per_cluster,
-                      mode=mode, youngs=youngs, poisson=poisson, damping=damping, substeps=substeps)
+                      mode=mode, youngs=youngs, poisson=poisson, damping=damping, substeps=substeps,
+                      auto_substeps=auto_substeps)
     config = parse_scene(tomllib.loads(text))
     sim = build(config).sim
     rest = sim.model.host_rest_position.copy()
@@ -126,7 +128,7 @@ def simulate_beam(length: float = 1.2, *, count: int = 4000, splats_per_cluster:
     profile = np.array([drop[(xi >= a) & (xi < b)].mean() for a, b in zip(edges[:-1], edges[1:])])
     return {"drops": np.array(drops), "profile": profile, "xi": 0.5 * (edges[1:] + edges[:-1]), "fps": fps,
             "splats": sim.model.n, "samples": sim.elastic.n_samples, "clusters": sim.elastic.k, "wall": wall,
-            "youngs": youngs, "length": length, "sim": sim}
+            "youngs": youngs, "length": length, "substeps": sim.substeps, "sim": sim}
 
 
 def settled_tip(run: dict, last: float = 1.0) -> float:
