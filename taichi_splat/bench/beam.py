@@ -190,15 +190,19 @@ def fem_tip(length: float = 1.2, youngs: float | None = None, poisson: float = 0
 def cost(count: int = 20000, rounds: int = 6, frames: int = 30) -> dict:
     """Wall time per simulated second of a sphere (radius 0.3, resting on the ground,
     default splats per cluster, 4 substeps at 30 frames/s) with the default material
-    (goal blending) and with a physical one (E = 1 MPa, 1000 kg/m3), stepped in
+    (goal blending), with a physical one (E = 1 MPa, 1000 kg/m3) at the substeps it
+    picks (auto_substeps), and with the same physical one held at 4; stepped in
     alternating rounds in one process; medians."""
     from .. import scene
     sims = {}
-    for name, material in (("default", None), ("physical", {"youngs_modulus": 1.0e6, "density": 1000.0})):
+    physical = {"youngs_modulus": 1.0e6, "density": 1000.0}
+    for name, material, auto in (("default", None, True), ("physical", physical, True),
+                                 ("physical_4", physical, False)):
         obj = {"shape": "sphere", "size": 0.3, "count": count, "above_ground": 0.0}
         if material:
             obj["material"] = material
-        sims[name] = scene.build(scene.parse_scene({"render": {"fps": 30}, "objects": [obj]})).sim
+        config = {"scene": {"auto_substeps": auto}, "render": {"fps": 30}, "objects": [obj]}
+        sims[name] = scene.build(scene.parse_scene(config)).sim
         sims[name].step(5)  # compile
     times = {name: [] for name in sims}
     for _ in range(rounds):
@@ -208,6 +212,8 @@ def cost(count: int = 20000, rounds: int = 6, frames: int = 30) -> dict:
             times[name].append((time.perf_counter() - started) / (frames / 30.0))
     out = {name: float(np.median(t)) for name, t in times.items()}
     out["ratio"] = out["physical"] / out["default"]
+    out["ratio_4"] = out["physical_4"] / out["default"]
+    out["substeps"] = sims["physical"].substeps
     out["splats"] = sims["physical"].model.n
     out["samples"] = sims["physical"].elastic.n_samples
     out["clusters"] = sims["physical"].elastic.k
@@ -281,7 +287,8 @@ def main(argv=None) -> int:
         c = cost(args.cost)
         print(f"sphere, {c['splats']} splats ({c['samples']} samples, {c['clusters']} elastic clusters), "
               f"s of wall time per simulated s (median of 6 alternating rounds): default {c['default']:.3f}, "
-              f"physical {c['physical']:.3f}, ratio {c['ratio']:.2f}")
+              f"physical at {c['substeps']} substeps (auto) {c['physical']:.3f} (ratio {c['ratio']:.2f}), "
+              f"physical at 4 {c['physical_4']:.3f} (ratio {c['ratio_4']:.2f})")
         return 0
     youngs = reference_modulus()
     fem = {length: fem_tip(length, youngs) for length in (1.2, 2.4)}
