@@ -101,6 +101,24 @@ def build_parser() -> argparse.ArgumentParser:
     b.add_argument("--quick", action="store_true",
                    help="a smoke run in under a minute: small sizes, one mode, scaling skipped in 'all'")
 
+    w = sub.add_parser("sweep", help="run a scene over a product of parameter values (a pool of processes, or Ray)")
+    w.add_argument("scene", nargs="?", default=None, help="scene file or shipped scene name")
+    w.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUES",
+                   help="a scene key path and its values: a,b,c or a:b (integers) or a:b:n (n values); repeatable")
+    w.add_argument("--out", help="output folder (one folder per job and manifest.jsonl)")
+    w.add_argument("--summary", metavar="DIR", help="instead: print the manifest in DIR as a table")
+    w.add_argument("--simulate-only", action="store_true", help="no rendering: PLY frames of the splats per job")
+    w.add_argument("--every", type=_positive_int, default=1, help="with --simulate-only: every k-th frame")
+    w.add_argument("--png", action="store_true", help="also PNG frames beside each job's MP4")
+    w.add_argument("--frames", type=_positive_int, help="frames per job (default: the scene's)")
+    w.add_argument("--resolution", type=_resolution, help="WxH")
+    w.add_argument("--workers", type=_positive_int, help="worker processes (default: one per core)")
+    w.add_argument("--ray", nargs="?", const="", default=None, metavar="ADDRESS",
+                   help="run the jobs as Ray tasks (the cluster at ADDRESS or RAY_ADDRESS, else a local one)")
+    w.add_argument("--gpus-per-job", type=float, default=0.0, help="with --ray: GPUs each task asks for")
+    w.add_argument("--cpus-per-job", type=float, default=1.0, help="with --ray: CPUs each task asks for")
+    w.add_argument("--quiet", action="store_true")
+
     sc = sub.add_parser("scenes", help="list the shipped scenes")
     sc.add_argument("--reference", action="store_true", help="print the scene file reference (Markdown)")
     return p
@@ -311,8 +329,37 @@ def cmd_scenes(args):
         print(f"{path.stem:22s} {cfg['scene']['description']}", file=args.result)
 
 
+def cmd_sweep(args):
+    from . import scene, sweep
+    if args.summary:
+        print(sweep.summary(Path(args.summary)), file=args.result)
+        return 0
+    if not args.scene or not args.out:
+        raise InputError("sweep: give a SCENE and --out DIR (or --summary DIR)")
+    if not args.sets:
+        raise InputError("sweep: give at least one --set KEY=VALUES")
+    if args.ray is not None:  # checked before any job: say how to install it
+        try:
+            import ray  # noqa: F401
+        except ImportError:
+            raise InputError('--ray needs Ray: pip install "taichi-splat[ray]" (or pip install ray)') from None
+    sets = [sweep.parse_set(text) for text in args.sets]
+    try:
+        result = sweep.sweep(scene.find_scene(args.scene), sets, args.out, workers=args.workers,
+                             simulate_only=args.simulate_only, frames=args.frames, resolution=args.resolution,
+                             every=args.every, png=args.png, use_ray=args.ray is not None,
+                             ray_address=args.ray or None, gpus_per_job=args.gpus_per_job,
+                             cpus_per_job=args.cpus_per_job, quiet=args.quiet)
+    except KeyboardInterrupt:
+        print(f"interrupted: running jobs ended, their partial outputs removed; {args.out}/manifest.jsonl is "
+              "valid and the same command runs the rest", file=sys.stderr)
+        return 130
+    print(json.dumps(result), file=args.result)
+    return 0 if result["failed"] == 0 else 1
+
+
 COMMANDS = {"render": cmd_render, "view": cmd_view, "simulate": cmd_simulate, "splat": cmd_splat,
-            "bench": cmd_bench, "scenes": cmd_scenes}
+            "bench": cmd_bench, "scenes": cmd_scenes, "sweep": cmd_sweep}
 
 if __name__ == "__main__":
     sys.exit(main())
