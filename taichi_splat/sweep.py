@@ -207,7 +207,6 @@ def _worker_init(threads: int | None):
     if threads:
         os.environ["TAICHI_SPLAT_CPU_THREADS"] = str(threads)
     os.environ.setdefault("ENABLE_TAICHI_HEADER_PRINT", "0")
-    os.environ.setdefault("TI_LOG_LEVEL", "error")  # not the offline cache's lock warnings of busy workers
 
 
 # --------------------------------------------------------------------------- the manifest
@@ -288,7 +287,8 @@ def sweep(scene_path, sets, out_dir, *, workers: int | None = None, simulate_onl
     ends running jobs, records them as interrupted and re-raises."""
     out_dir = Path(out_dir)
     jobs = plan(Path(scene_path), sets)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    from .sink import check_output_dir
+    check_output_dir(str(out_dir), "--out")  # writable, created: before any job
     rows = read_manifest(out_dir)
     order = [j.id for j in jobs]
     todo = [j for j in jobs if not (rows.get(j.id, {}).get("status") == "done" and (out_dir / j.id).is_dir())]
@@ -334,6 +334,9 @@ def _run_pool(todo, out_dir, options, finish, *, workers=None, **_):
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
     workers = max(1, min(workers or cores, len(todo)))
     threads = max(1, cores // workers)  # the cores shared out: no oversubscription
+    # Read by Taichi when a worker imports it (before its initializer runs): not the
+    # offline cache's lock warnings of workers compiling at once.
+    os.environ.setdefault("TI_LOG_LEVEL", "error")
     pool = futures.ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
                                        initializer=_worker_init, initargs=(threads,))
     try:
