@@ -526,6 +526,39 @@ def face_components(mesh: trimesh.Trimesh) -> np.ndarray:
     return trimesh.graph.connected_component_labels(merged.face_adjacency, node_count=len(merged.faces))
 
 
+TOUCH_GAP = 0.5  # of the spacing: mesh parts nearer than this to each other are one piece
+
+
+def join_touching_parts(parts: np.ndarray, positions: np.ndarray, normals: np.ndarray, radii: np.ndarray,
+                        mesh: trimesh.Trimesh, face_part: np.ndarray, gap: float) -> np.ndarray:
+    """Part labels of the splats with the parts that touch or overlap merged: parts
+    P and Q join when a point of P (a splat centre or a vertex of its faces) lies
+    within `gap` of a disk of Q (the disk, not its centre: a part parallel to Q at
+    a spacing's distance stays apart). Splat disks cover Q hole-free, so a part
+    lying on Q's surface, or crossing it, is found however small it is."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    n_parts = int(max(parts.max(), face_part.max())) + 1
+    vertex_part = np.full(len(mesh.vertices), -1)
+    vertex_part[mesh.faces.reshape(-1)] = np.repeat(face_part, 3)
+    used = vertex_part >= 0
+    probes = np.concatenate([positions, np.asarray(mesh.vertices, np.float64)[used]])
+    probe_part = np.concatenate([parts, vertex_part[used]])
+    reach = float(radii.max()) + gap
+    pairs = cKDTree(probes).sparse_distance_matrix(cKDTree(positions), reach, output_type="ndarray")
+    i, j = pairs["i"], pairs["j"]
+    other = probe_part[i] != parts[j]
+    i, j = i[other], j[other]
+    d = probes[i] - positions[j]
+    along = np.einsum("md,md->m", d, normals[j])
+    across = np.sqrt(np.maximum(np.einsum("md,md->m", d, d) - along ** 2, 0.0))
+    near = along ** 2 + np.maximum(across - radii[j], 0.0) ** 2 <= gap ** 2
+    a, b = probe_part[i[near]], parts[j[near]]
+    graph = coo_matrix((np.ones(len(a)), (a, b)), shape=(n_parts, n_parts))
+    _, label = connected_components(graph, directed=False)
+    return label[parts].astype(np.int32)
+
+
 def spacing_for_count(area: float, count: int) -> float:
     """Spacing at which saturated dart throwing gives about `count` samples."""
     return float(np.sqrt(0.565 * area / count))  # measured for oversample 6 on smooth shapes
@@ -873,15 +906,24 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     # Growth overshoots a little (within the bounds): fewer rounds.
     measured = _cover(state, mesh, target=coverage, seed=seed, growth=1.3, insert=dict(fit=fit, **bounds))
     order = morton_order(state.positions)
-    parts = face_components(mesh)[state.faces[order]]
-    _, parts = np.unique(parts, return_inverse=True)  # parts that got splats, numbered 0..C-1
+    face_part = face_components(mesh)
+    mesh_parts = int(face_part.max()) + 1 if len(face_part) else 1
+    parts = face_part[state.faces[order]]
+    if mesh_parts > 1:  # parts that touch or overlap are one piece (scans, modelled meshes)
+        parts = join_touching_parts(parts, state.positions[order], state.normals[order], state.radii[order],
+                                    mesh, face_part, TOUCH_GAP * spacing)
+    _, parts = np.unique(parts, return_inverse=True)  # pieces that got splats, numbered 0..C-1
     n_parts = int(parts.max()) + 1
     splats = Splats(state.positions[order], state.normals[order], state.t1[order], state.t2[order],
                     state.radii[order], colors=np.tile(np.asarray(color, np.float32), (len(order), 1)),
                     spacing=spacing, coverage=measured, components=parts if n_parts > 1 else None)
     if n_parts > 1:
-        warnings.warn(f"{label}: the mesh has {n_parts} disconnected parts; their splats never share a cluster, "
-                      "so each part is a separate piece when simulated", stacklevel=2)
+        joined = f" (touching parts joined: {mesh_parts} parts by face connectivity)" if n_parts < mesh_parts else ""
+        warnings.warn(f"{label}: the mesh has {n_parts} separate parts{joined}; their splats never share a "
+                      "cluster, so each part is a separate piece when simulated", stacklevel=2)
+    elif mesh_parts > 1:
+        warnings.warn(f"{label}: the mesh's {mesh_parts} parts by face connectivity all touch: one piece",
+                      stacklevel=2)
     if splats.coverage < coverage:
         warnings.warn(f"{label}: the splats cover {splats.coverage:.2%} of the surface, below the target "
                       f"{coverage:.2%} (thin parts or a rough mesh; more splats, a finer spacing or a lower "

@@ -415,6 +415,11 @@ def test_transformed_keeps_frames(sphere_splats):
     m[:3, :3] *= 2.0
     m[:3, 3] = [1, 2, 3]
     t = s.transformed(m)
+    rot = m[:3, :3] / 2.0
+    assert np.allclose(t.positions, s.positions @ m[:3, :3].T + m[:3, 3], atol=1e-5)
+    assert np.allclose(t.normals, s.normals @ rot.T, atol=1e-5)    # turned, not only unit
+    assert np.allclose(t.tangent_u, s.tangent_u @ rot.T, atol=1e-5)
+    assert np.allclose(t.tangent_v, s.tangent_v @ rot.T, atol=1e-5)
     assert np.allclose(t.radii, 2 * s.radii, rtol=1e-6)
     assert np.allclose(np.linalg.norm(t.normals, axis=1), 1, atol=1e-5)
     assert t.spacing == pytest.approx(2 * s.spacing)

@@ -26,7 +26,7 @@ def test_triangle_soup_parts_are_kept_apart(tmp_path):
     path = _soup(tmp_path / "soup.stl")
     mesh, label = geometry.load_mesh(path)
     assert len(np.unique(geometry.face_components(mesh))) == 100
-    with pytest.warns(UserWarning, match=r"soup\.stl: the mesh has \d+ disconnected parts"):
+    with pytest.warns(UserWarning, match=r"soup\.stl: the mesh has \d+ separate parts"):
         splats = geometry.sample_splats(mesh, count=3000, label=label)
     parts = splats.components
     assert parts is not None and len(np.unique(parts)) >= 95  # (a tiny triangle may get no splat)
@@ -69,7 +69,7 @@ count = 600
 clusters = 8
 """)
     cfg = scene.load_scene_dict(tmp_path / "two.toml")
-    with pytest.warns(UserWarning, match="2 disconnected parts"):
+    with pytest.warns(UserWarning, match="2 separate parts"):
         built = scene.build(cfg)
     sim = built.sim
     assert sim.n_pieces == 2
@@ -81,3 +81,33 @@ clusters = 8
     drop_high = x0[is_high, 1].min() - x[is_high, 1].min()
     assert sim.n_pieces == 2
     assert drop_low < 0.05 and drop_high > 0.25, (drop_low, drop_high)
+
+
+def test_parts_that_touch_are_one_piece_and_parts_with_a_gap_are_not(tmp_path):
+    """A body with small parts lying on it or crossing its surface (what scans and
+    modelled meshes carry: issue #23) is one piece; a patch floating two spacings
+    off the surface and a second sphere stay separate pieces."""
+    body = trimesh.creation.icosphere(subdivisions=3, radius=0.3)
+    bits = []
+    for f in (100, 300, 500, 700, 900, 1100):  # apart: no two share a vertex
+        tri = body.vertices[body.faces[f]]
+        bits.append(trimesh.Trimesh(tri * 1.002, [[0, 1, 2]], process=False))  # on the surface
+    crossing = body.vertices[body.faces[7]] * np.array([[0.95], [1.05], [1.001]])
+    bits.append(trimesh.Trimesh(crossing, [[0, 1, 2]], process=False))  # through the surface
+    far = body.copy()
+    far.apply_translation([1.0, 0.0, 0.0])
+    top = body.vertices[body.faces[11]]
+    floating = trimesh.Trimesh(top * 1.25, [[0, 1, 2]], process=False)  # 0.075 off: several spacings
+    mesh = trimesh.util.concatenate([body, *bits, far, floating])
+    path = tmp_path / "bits.obj"
+    mesh.export(path)
+    loaded, label = geometry.load_mesh(path)
+    assert len(np.unique(geometry.face_components(loaded))) == 10
+    with pytest.warns(UserWarning, match=r"3 separate parts \(touching parts joined: 10 parts"):
+        splats = geometry.sample_splats(loaded, count=4000, label=label)
+    assert splats.spacing < 0.02  # the floating patch is > 3 spacings away
+    pieces = splats.components
+    body_piece = pieces[np.argmin(np.linalg.norm(splats.positions - body.vertices[0], axis=1))]
+    on_body = np.linalg.norm(splats.positions, axis=1) < 0.33
+    assert (pieces[on_body] == body_piece).all()  # the bits went with the body
+    assert len(np.unique(pieces)) == 3

@@ -284,6 +284,13 @@ def test_supersampling_keeps_coverage():
     m2 = coverage_mask(_render(r2, cam, s))
     assert r2.to_numpy().shape == (96, 96, 3)
     assert iou(m1, m2) > 0.97
+    # Anti-aliasing happens: the silhouette's pixels change (147 of 228 by more than
+    # 8 of 255 here), the inside does not (at most 4). An ignored setting gives 0.
+    diff = np.abs(r1.to_numpy().astype(float) - r2.to_numpy().astype(float)).max(-1)
+    edge = m1 ^ ndimage.binary_erosion(m1)
+    ring = ndimage.binary_dilation(edge)
+    assert (diff[ring] > 8).sum() >= 0.3 * edge.sum(), (diff[ring] > 8).sum()
+    assert diff[~ring].max() <= 8
 
 
 def test_camera_helpers():
