@@ -112,3 +112,37 @@ def test_bad_physical_material_is_named():
         Material(youngs_modulus=1e6, poisson_ratio=0.6).validate()
     with pytest.raises(InputError, match="youngs_modulus"):
         Material(youngs_modulus=-1.0).validate()
+
+
+def test_physical_press_silicone_recovers_and_plasticine_keeps_its_dent():
+    """Two 0.3 m spheres on the ground, each pressed by a probe to 2/3 of its height,
+    held, lifted: the silicone preset returns to its shape, plasticine (yield stress
+    40 kPa) keeps a dent at the top."""
+    from taichi_splat import geometry
+    from taichi_splat.contact import Environment, Probe
+    from taichi_splat.metrics import shape_error
+    from taichi_splat.model import Body
+    from taichi_splat.solver import Simulation
+    mesh = geometry.make_shape("sphere", 0.15)
+    bodies, probes = [], []
+    for o, preset in enumerate(("silicone", "plasticine")):
+        splats = geometry.with_interior(geometry.sample_splats(mesh, count=1500, seed=0), mesh, 0.5)
+        splats = splats.transformed(np.array([[1, 0, 0, o], [0, 1, 0, 0.15], [0, 0, 1, 0], [0, 0, 0, 1.0]]))
+        bodies.append(Body.from_splats(splats, 20, material=Material.preset(preset)))
+        # A broad probe (radius 0.5): a stiff ball under a small one squirts out sideways.
+        probes.append(Probe(0.5, [(0.0, (o, 0.85, 0)), (0.5, (o, 0.7, 0)), (0.9, (o, 0.7, 0)), (1.3, (o, 1.2, 0))]))
+    sim = Simulation(bodies, Environment(ground=0.0, probes=probes), dt=1 / 60, substeps=4, gravity=(0, 0, 0))
+    rest, ids = sim.model.host_rest_position, sim.model.host_object
+    sim.step(48)
+    pressed = sim.positions()
+    sim.step(102)
+    x = sim.positions()
+    assert np.isfinite(x).all()
+    err = [shape_error(rest[ids == o], x[ids == o])["rms"] for o in range(2)]
+    was = [shape_error(rest[ids == o], pressed[ids == o])["rms"] for o in range(2)]
+    assert min(was) > 0.03, was           # both were pressed
+    assert err[0] < 0.01, err             # silicone recovers
+    assert err[1] > 0.03, err             # plasticine keeps a dent
+    print("press shape error, pressed / after:", was, err)
+    top = x[ids == 1, 1].max() - x[ids == 1, 1].min()
+    assert top < 0.3 - 0.01               # the dent is at the top (0.287 here: 1.3 cm of the 10 cm press kept)
