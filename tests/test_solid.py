@@ -51,8 +51,11 @@ def test_same_material_at_any_resolution_and_step(name):
 
 @pytest.mark.parametrize("name", ALL)
 def test_rigid_mode_is_rigid(name):
+    # Measured (2026-12-18): rigid 0.010-0.018 % rms on these shapes at rest and after
+    # the drop, the default elastic material 0.053-0.14 %: a rigid mode that deformed
+    # like the default would fail this bound.
     for case, e in errors(name, 4000, "rigid").items():
-        assert e["rms"] <= 0.005, (name, case, e)
+        assert e["rms"] <= 0.0003, (name, case, e)
 
 
 @pytest.mark.parametrize("mode", ["rigid", "linear", "quadratic"])
