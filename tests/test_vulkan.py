@@ -22,6 +22,14 @@ def vulkan_available() -> bool:
     return res.returncode == 0 and res.stdout.strip().endswith("True")
 
 
+@functools.lru_cache(maxsize=None)
+def cuda_available() -> bool:
+    probe = ("import taichi as ti; ti.init(arch=ti.cuda); "
+             "print(ti.lang.impl.current_cfg().arch == ti.cuda)")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    return res.returncode == 0 and res.stdout.strip().endswith("True")
+
+
 needs_vulkan = pytest.mark.skipif("not vulkan_available()", reason="no Vulkan device (install mesa-vulkan-drivers)")
 
 
@@ -39,7 +47,10 @@ def test_solver_tests_pass_on_vulkan():
 @needs_vulkan
 @pytest.mark.parametrize("scene_name,frames", [("elastic_drop", 12), ("surgery", 8)])
 def test_frames_match_between_cpu_and_vulkan(tmp_path, scene_name, frames):
-    """The same scene rendered on both backends: mean absolute difference <= 3 of 255 in every frame."""
+    """The same scene rendered on both backends: mean absolute difference <= 0.05 of 255 in
+    every frame. Measured 0.0001-0.0013 (elastic_drop) and 0.0008-0.0142 (surgery): float32
+    rounding on two backends; consecutive frames differ by 0.15-2.5, so a run one frame
+    behind, or frozen, fails."""
     import imageio.v3 as iio
     images = {}
     for arch in ("cpu", "vulkan"):
@@ -51,17 +62,17 @@ def test_frames_match_between_cpu_and_vulkan(tmp_path, scene_name, frames):
         images[arch] = [iio.imread(p).astype(np.float64) for p in sorted(out.glob("*.png"))]
     assert len(images["cpu"]) == len(images["vulkan"]) == frames
     for a, b in zip(images["cpu"], images["vulkan"]):
-        assert np.abs(a - b).mean() <= 3.0
+        assert np.abs(a - b).mean() <= 0.05
 
 
 def test_missing_gpu_arch_falls_back_with_one_line(tmp_path):
     """--arch cuda where CUDA is absent renders on the CPU and says so in one line
     (Taichi's own fallback warnings are not shown)."""
+    if cuda_available():  # asked of the runtime, not read from the output under test
+        pytest.skip("CUDA is available here: nothing falls back")
     res = run_cli("render", "elastic_drop", "--arch", "cuda", "--frames", "1", "--resolution", "32x24", "--no-mp4",
                   "--frames-dir", str(tmp_path / "f"), "--quiet")
     assert res.returncode == 0, res.stderr[-2000:]
-    if "not available" not in res.stderr:
-        pytest.skip("CUDA is available here")
     lines = [line for line in res.stderr.splitlines() if "cuda" in line.lower()]
     assert lines == ["arch: cuda is not available here; running on cpu"], res.stderr
     assert (tmp_path / "f" / "frame_00000.png").exists()
