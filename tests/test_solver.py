@@ -126,7 +126,7 @@ def test_one_step_matches_numpy_reference():
     results = []
     for o, (mode, pl, c, vol) in enumerate(REF_CASES):
         sl, sk = body_slice(sim, o), slice(o * k, (o + 1) * k)
-        pull, _, drag = bodies[o].material.step_factors(h)
+        pull, drag = closed_form_pull(REF_PARAMS["alpha"], h), -np.expm1(-REF_DRAG * h)  # not the code's
         xr, vr, spr, _ = ref.step(x[sl], v[sl], m, mode=mode, h=h, gravity=(0, -9.81, 0), alpha=pull, beta=REF_PARAMS["beta"],
                                   drag=drag, plastic=PLASTIC if pl else None, sp=sp[sk], centred=c, volume=vol)
         ex = np.abs(xt[sl] - xr).max() / np.abs(xr).max()
@@ -140,6 +140,23 @@ def test_one_step_matches_numpy_reference():
     for a in range(len(results)):
         for b in range(a + 1, len(results)):
             assert np.abs(results[a] - results[b]).max() > 1e-3 * np.abs(results[a]).max(), (REF_CASES[a], REF_CASES[b])
+
+
+def closed_form_pull(alpha, h, h0=1.0 / 120.0):
+    """alpha is the pull at the reference substep h0 = 1/120 s of a mode of angular
+    frequency w, w h0 = 2 asin(sqrt(alpha) / 2) (symplectic Euler with v += pull (g - x) / h
+    oscillates at w when pull = 4 sin^2(w h / 2)); capped at a full projection."""
+    w = 2.0 * np.arcsin(np.sqrt(alpha) / 2.0) / h0
+    return min(1.0, 4.0 * np.sin(0.5 * w * h) ** 2)
+
+
+@pytest.mark.parametrize("alpha", [0.05, 0.3, 0.9])
+def test_pull_is_the_closed_form_of_alpha(alpha):
+    for h in (1 / 480, 1 / 120, 1 / 60, 1 / 24):
+        pull, damp, drag = Material(alpha=alpha, damping=2.0, drag=0.5).step_factors(h)
+        assert pull == pytest.approx(closed_form_pull(alpha, h), rel=1e-9), (alpha, h)
+        assert damp == pytest.approx(1 - np.exp(-2.0 * h)) and drag == pytest.approx(1 - np.exp(-0.5 * h))
+    assert Material(alpha=alpha).step_factors(1 / 120)[0] == pytest.approx(alpha, rel=1e-12)
 
 
 # ---------------------------------------------------------------------- 2. free flight
