@@ -764,3 +764,26 @@ def test_rotation_extraction_stops_early_only_when_converged():
                 starts.append(ref.polar_rotation(m) @ rotation(rng.normal(size=3), dist))
     err = extraction_errors(mats, starts, ROTATION_ITERATIONS)
     assert max(err) < 1.5e-6, max(err)
+
+
+def test_disk_cut_cuts_only_inside_its_disk():
+    """A plane cut with radius > 0 removes only memberships whose crossing lies
+    within the radius of its point: a disk over the top of a sphere makes an
+    incision there (one piece), nothing below it is cut; the same plane without a
+    radius splits the sphere."""
+    mat = Material(mode="linear", alpha=0.5, beta=0.3, damping=1.0)
+    sim = Simulation([sphere_body((0.0, 0, 0), mat), sphere_body((3.0, 0, 0), mat)],
+                     Environment(ground=None), dt=1 / 60, substeps=2, gravity=(0, 0, 0))
+    before = np.bincount(sim.model.host_mem_splat, minlength=sim.model.n)
+    disk = sim.cut_plane((0.0, 0.5, 0.0), (1.0, 0.0, 0.0), radius=0.25)
+    whole = sim.cut_plane((3.0, 0.0, 0.0), (1.0, 0.0, 0.0))
+    sim.step(2)
+    assert disk > 0 and whole > disk
+    assert sim.body_pieces() == [1, 2]
+    now = np.bincount(sim.state.host_mem_splat, minlength=sim.model.n)
+    sl = body_slice(sim, 0)
+    rest = sim.model.host_rest_position[sl]
+    cut = (now < before)[sl]
+    # Memberships reach about a cluster across, so splats a little outside the disk
+    # lose some; those well away from it (the lower half) keep all theirs.
+    assert cut.any() and not cut[rest[:, 1] < 0.0].any()
