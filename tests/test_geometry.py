@@ -468,3 +468,13 @@ def test_inside_test_matches_trimesh_and_fills_overlapping_parts():
     x = np.array([-0.7, -0.25, 0.25, 0.75, 1.2])
     inside = g.inside_along_x(both, columns, np.zeros(5, int), x)
     assert inside.tolist() == [False, True, True, True, False]
+
+
+def test_mesh_face_count_limit_is_named(tmp_path, monkeypatch):
+    """A mesh above MAX_MESH_FACES is refused on load with its file, count and the limit."""
+    path = tmp_path / "big.obj"
+    trimesh.creation.icosphere(subdivisions=3).export(path)  # 1280 faces
+    assert len(g.load_mesh(path)[0].faces) == 1280
+    monkeypatch.setattr(g, "MAX_MESH_FACES", 1000)
+    with pytest.raises(InputError, match=r"big\.obj: mesh has 1280 faces, above the limit of 1000"):
+        g.load_mesh(path)
