@@ -174,3 +174,23 @@ def test_point_primitives_stay_points_while_simulated():
     # ...and the splat rasteriser draws none of them
     drawn = renderer.splats.ids_numpy()
     assert not np.isin(drawn[drawn >= 0], ids).any()
+
+
+@pytest.mark.parametrize("policy", ["stop", "reset"])
+def test_divergence_guard_end_to_end(tmp_path, policy):
+    """A scene whose speed limit every motion exceeds: `stop` exits 1 with one line
+    naming the step and the object; `reset` finishes, its summary listing the resets."""
+    text = tiny_scene(duration=0.3).replace('name = "tiny"', f'name = "tiny"\nmax_speed = 1e-6\non_divergence = "{policy}"')
+    path = tmp_path / "fast.toml"
+    path.write_text(text)
+    res = run_cli("render", str(path), "--no-mp4", "--frames-dir", str(tmp_path / "f"), "--quiet")
+    if policy == "stop":
+        assert res.returncode == 1, res.stderr
+        lines = [line for line in res.stderr.splitlines() if line.startswith("error:")]
+        assert len(lines) == 1 and "diverged at step 1: object 0 (object)" in lines[0], res.stderr
+        assert "Traceback" not in res.stderr
+        assert (tmp_path / "f" / "frame_00000.png").exists()  # the frames before stay readable
+    else:
+        assert res.returncode == 0, res.stderr
+        summary = json.loads(res.stdout)
+        assert summary["resets"] and summary["resets"][0] == [1, 0], summary
