@@ -787,3 +787,29 @@ def test_disk_cut_cuts_only_inside_its_disk():
     # Memberships reach about a cluster across, so splats a little outside the disk
     # lose some; those well away from it (the lower half) keep all theirs.
     assert cut.any() and not cut[rest[:, 1] < 0.0].any()
+
+
+def test_friction_and_restitution_do_what_they_say():
+    """Two boxes sliding at 2 m/s on the ground: friction 0.8 stops one sooner than 0.1
+    (1.87 m against 0.22 m here); two spheres dropped from 0.5: restitution 0.8 rebounds
+    higher than 0 (6.3 cm against 2.8 cm here)."""
+    from taichi_splat import scene
+    objs = [{"shape": "box", "size": 0.2, "count": 600, "clusters": 6, "position": [0.0, 0.0, 2.0 * i],
+             "above_ground": 0.0, "velocity": [2.0, 0.0, 0.0], "material": {"friction": mu}}
+            for i, mu in enumerate((0.1, 0.8))]
+    objs += [{"shape": "sphere", "size": 0.2, "count": 600, "clusters": 6, "position": [4.0, 0.0, 2.0 * i],
+              "above_ground": 0.5, "material": {"restitution": e}} for i, e in enumerate((0.0, 0.8))]
+    sim = scene.build(scene.parse_scene({"render": {"fps": 30}, "objects": objs})).sim
+    ids, x0 = sim.model.host_object, sim.positions()
+    rebound, landed = [0.0, 0.0], [False, False]
+    for _ in range(45):
+        sim.step(1)
+        x = sim.positions()
+        for k, o in enumerate((2, 3)):
+            low = float(x[ids == o, 1].min())
+            landed[k] = landed[k] or low < 0.01
+            if landed[k]:
+                rebound[k] = max(rebound[k], low)
+    slid = [float(x[ids == o, 0].mean() - x0[ids == o, 0].mean()) for o in (0, 1)]
+    assert slid[0] > 3.0 * slid[1] > 0, slid
+    assert all(landed) and rebound[1] > 1.5 * rebound[0], rebound
