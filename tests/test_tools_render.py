@@ -247,3 +247,25 @@ def test_surgery_renders_tray_and_probe_with_ids_unaffected():
     assert np.array_equal(ids, r.splats.ids_numpy()) and np.array_equal(mask, r.splats.mask())
     drawn = (np.abs(shown - hidden).sum(-1) > 0) & ~mask
     assert drawn.sum() > 0.05 * drawn.size and steel(shown)[drawn].mean() > 0.8
+
+
+def test_surgery_cut_shows_the_interior_colour_only_after_it():
+    """`surgery` drawn grey with a green interior: no interior-coloured pixel before its
+    blade cut (t = 1.5 s), many along the cut once it is through (t = 2.6 s)."""
+    from taichi_splat import pipeline, scene
+    from taichi_splat.bench import fidelity as F
+    config = scene.load_scene_dict(scene.find_scene("surgery"))
+    config["objects"][0].update(color=list(F.GREY), interior_color=list(F.GREEN), count=3000)
+    built = scene.build(config, resolution=(160, 120))
+    renderer = pipeline.SceneRenderer(built, resolution=(160, 120), draw_tools=False)
+    fps = built.fps
+    built.sim.step(int(round(1.5 * fps)))
+    before = F.interior_pixels(renderer.render())
+    built.sim.step(int(round(1.1 * fps)))
+    after_img = renderer.render()
+    after = F.interior_pixels(after_img)
+    assert before == 0, before
+    assert after >= 10, after  # 19 here at 160x120 (the gap between the halves, seen obliquely)
+    # Along the cut: the interior pixels lie near the cut plane's image (x . (1, 0, 0.15) ~ 0).
+    ys, xs = np.nonzero(F.interior_mask(after_img))
+    assert np.ptp(xs) < 0.5 * after_img.shape[1], (xs.min(), xs.max())
