@@ -813,3 +813,34 @@ def test_friction_and_restitution_do_what_they_say():
     slid = [float(x[ids == o, 0].mean() - x0[ids == o, 0].mean()) for o in (0, 1)]
     assert slid[0] > 3.0 * slid[1] > 0, slid
     assert all(landed) and rebound[1] > 1.5 * rebound[0], rebound
+
+
+def test_pile_objects_stay_apart_through_their_proxies():
+    """The shipped `pile` (six rubber balls, six rigid cubes dropped on each other):
+    no object starts inside another, and after 3 s none is inside another deeper than
+    20 % of its half size (measured 9 %: the cluster-sphere proxies keep them apart),
+    none below the ground. Depth: the other objects' splats mapped into each object's
+    rest frame by its best rigid fit (ball: distance from the centre over the radius;
+    cube: the largest |coordinate| over the half extent; 1 = on its surface)."""
+    from taichi_splat import scene
+    from taichi_splat.metrics import best_rigid_fit
+    sim = scene.build(scene.load_scene_dict(scene.find_scene("pile"))).sim
+    ids, rest = sim.model.host_object, sim.model.host_rest_position
+
+    def shallowest():
+        x = sim.positions()
+        out = []
+        for b in range(sim.model.n_objects):
+            r, t = best_rigid_fit(rest[ids == b], x[ids == b])
+            c0 = rest[ids == b].mean(0)
+            half = np.abs(rest[ids == b] - c0).max(0)
+            local = (x[ids != b] - t) @ r - c0
+            box = sim.model.bodies[b].name.startswith("cube")
+            out.append(float((np.abs(local / half).max(1) if box else np.linalg.norm(local, axis=1) / half.max()).min()))
+        return np.array(out)
+
+    assert (shallowest() >= 1.0).all()
+    sim.step(90)
+    depth = shallowest()
+    assert (depth >= 0.8).all(), depth
+    assert sim.positions()[:, 1].min() > -0.01
