@@ -15,19 +15,20 @@ from conftest import ROOT, run_cli
 
 
 @functools.lru_cache(maxsize=None)
+def arch_available(arch: str) -> bool:
+    """Whether Taichi initialises on `arch` here (asked in a fresh process)."""
+    probe = (f"import taichi as ti; ti.init(arch=ti.{arch}); "
+             f"print(ti.lang.impl.current_cfg().arch == ti.{arch})")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    return res.returncode == 0 and res.stdout.strip().endswith("True")
+
+
 def vulkan_available() -> bool:
-    probe = ("import taichi as ti; ti.init(arch=ti.vulkan); "
-             "print(ti.lang.impl.current_cfg().arch == ti.vulkan)")
-    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
-    return res.returncode == 0 and res.stdout.strip().endswith("True")
+    return arch_available("vulkan")
 
 
-@functools.lru_cache(maxsize=None)
 def cuda_available() -> bool:
-    probe = ("import taichi as ti; ti.init(arch=ti.cuda); "
-             "print(ti.lang.impl.current_cfg().arch == ti.cuda)")
-    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
-    return res.returncode == 0 and res.stdout.strip().endswith("True")
+    return arch_available("cuda")
 
 
 needs_vulkan = pytest.mark.skipif("not vulkan_available()", reason="no Vulkan device (install mesa-vulkan-drivers)")
