@@ -1227,8 +1227,8 @@ def inside_along_x(mesh: trimesh.Trimesh, columns: np.ndarray, column: np.ndarra
     sign = np.sign(det)  # the sign of the face normal's x component (counter-clockwise in y, z)
     # Sum of the signs of the crossings beyond each point, column by column: sort the
     # crossings by (column, x) and count from each column's end.
-    span = float(max(x.max(), cross_x.max() if len(cross_x) else 0.0) - min(x.min(), cross_x.min() if len(cross_x) else 0.0)) + 1.0
-    base = min(x.min(), cross_x.min() if len(cross_x) else x.min())
+    every_x = np.concatenate([x, cross_x])
+    base, span = float(every_x.min()), float(np.ptp(every_x)) + 1.0  # keys of a column within [c, c + 0.5]
     key_cross = col_of + (cross_x - base) / span * 0.5
     key_point = column + (x - base) / span * 0.5
     srt = np.argsort(key_cross, kind="stable")

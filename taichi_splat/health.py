@@ -37,12 +37,15 @@ class HealthGuard:
         self.sim, self.max_speed, self.policy = sim, float(max_speed), policy
         self.worst = ti.field(ti.f32, sim.model.n_objects)
         self.resets: list[tuple[int, int]] = []  # (step, object)
+        self.top_speed = 0.0  # the largest splat speed any check has seen
 
     def check(self, step: int) -> list[int]:
         """Objects found bad at this step (after handling them by the policy)."""
         s, m = self.sim.state, self.sim.model
         _worst_speed_per_object(s.position, s.velocity, m.object_id, self.worst)
         worst = self.worst.to_numpy()
+        if len(worst):
+            self.top_speed = max(self.top_speed, float(np.sqrt(worst.max())))
         bad = [int(o) for o in np.flatnonzero(~(worst <= self.max_speed ** 2))]
         for o in bad:
             name = m.bodies[o].name

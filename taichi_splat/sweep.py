@@ -159,7 +159,6 @@ def run_job(config: dict, values: dict, out_dir: str, job: str, options: dict) -
         sim = built.sim
         guard = health_guard(built)
         frames = built.frames
-        top_speed = 0.0
         simulate_only = options.get("simulate_only", False)
         sinks = None
         if not simulate_only:
@@ -172,7 +171,6 @@ def run_job(config: dict, values: dict, out_dir: str, job: str, options: dict) -
                 if frame > 0:
                     sim.step(1)
                     guard.check(frame)
-                    top_speed = max(top_speed, float(np.sqrt(guard.worst.to_numpy().max())))
                 if simulate_only:
                     every = options.get("every", 1)
                     if frame % every == 0 or frame == frames - 1:
@@ -185,7 +183,7 @@ def run_job(config: dict, values: dict, out_dir: str, job: str, options: dict) -
         x = sim.positions()
         rest, ids = sim.model.host_rest_position, sim.model.host_object
         row.update(status="done", frames=frames, splats=int(sim.num_splats), pieces=int(sim.n_pieces),
-                   substeps=int(sim.substeps), max_speed=round(top_speed, 6),
+                   substeps=int(sim.substeps), max_speed=round(guard.top_speed, 6),
                    shape_error=[round(shape_error(rest[ids == o], x[ids == o])["rms"], 6)
                                 for o in range(sim.model.n_objects)],
                    resets=[list(r) for r in guard.resets])
