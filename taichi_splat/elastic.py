@@ -32,7 +32,7 @@ from .clustering import cluster_splats
 from .errors import InputError
 from .geometry import elastic_cluster_count
 from .model import _field_bytes, stable_inverse
-from .solver import extract_rotation, plastic_flow, quat_to_matrix, volume_scale
+from .solver.linalg import extract_rotation, plastic_flow, quat_to_matrix, volume_scale
 
 vec3 = ti.types.vector(3, ti.f32)
 mat3 = ti.types.matrix(3, 3, ti.f32)

@@ -497,7 +497,7 @@ def build(config: dict, *, arch: str | None = None, resolution=None, frames: int
     """Simulation, camera and render settings of a validated scene."""
     from . import runtime
     from .render import Camera
-    from .solver import Simulation
+    from .simulation import Simulation
     requested = arch or config["scene"]["arch"]
     runtime.init(requested) if requested else runtime.ensure_init()
     render = config["render"]

@@ -183,7 +183,7 @@ def _time_sim(splats, k, area, mode, primitive, cam, W, H, batches, steps_per_ba
     from ..contact import Environment
     from ..model import Body
     from ..render import PointRenderer, SplatRenderer
-    from ..solver import Simulation
+    from ..simulation import Simulation
 
     body = Body.from_splats(splats, k, area=area, material=_material(mode), primitive=primitive)
     sim = Simulation([body], Environment(ground=None), gravity=(0.0, 0.0, 0.0))
@@ -450,7 +450,7 @@ def run_scaling(out: Path, quick: bool) -> dict:
     from ..contact import Environment
     from ..model import Body, Material
     from ..render import Camera, PointRenderer, SplatRenderer
-    from ..solver import Simulation
+    from ..simulation import Simulation
     import taichi as ti
 
     runtime.ensure_init()

@@ -131,7 +131,7 @@ def cost(n: int = 20000, rounds: int = 4, steps: int = 100, progress=print) -> l
     from .. import geometry
     from ..contact import Environment
     from ..model import MODES, Body, Material
-    from ..solver import Simulation
+    from ..simulation import Simulation
     mesh, _ = geometry.load_mesh("sphere", size=0.5)
     splats = geometry.sample_splats(mesh, count=n)
     k = max(1, len(splats) // 50)

@@ -114,7 +114,7 @@ def ours_simulation(blk: Block, primitive: str = "splats", solid: float = 0.0):
     """The block in taichi_splat through the public API (one object, no ground)."""
     from ..contact import Environment
     from ..model import Body
-    from ..solver import Simulation
+    from ..simulation import Simulation
     runtime.ensure_init()
     radii = np.full(len(blk.positions), 0.6 * blk.spacing)
     body = Body.from_arrays(blk.positions, None, radii, blk.offsets, blk.members, primitive=primitive,

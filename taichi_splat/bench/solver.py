@@ -28,7 +28,7 @@ from .. import geometry, runtime
 from . import numpy_reference as reference
 from ..contact import Environment
 from ..model import MODES, Body, Material
-from ..solver import Simulation
+from ..simulation import Simulation
 
 CASES = [("rigid", False), ("quadratic", False), ("quadratic", True)]
 FRAME_SUBSTEPS = 4
