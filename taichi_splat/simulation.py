@@ -31,7 +31,7 @@ class Simulation:
         self.state = State(self.model)
         self.env = env or Environment()
         self.env.attach(self.model, self.state)
-        from .elastic import Elastic  # elastic.py builds on this module's kernels
+        from .elastic import Elastic  # elastic.py builds on the solver's kernels
         self.elastic = Elastic(self.model, self.state, self.env, bodies, seed=seed)
         self.solver = Solver(self.model, self.state, self.env, self.elastic)
         self.dt, self.substeps = float(dt), int(substeps)

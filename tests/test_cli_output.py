@@ -165,9 +165,10 @@ def test_splat_prints_the_file_size_and_the_memory_apart(tmp_path):
 def test_splat_warns_when_the_coverage_target_is_missed(tmp_path, monkeypatch, capfd):
     # The sampler inserts splats until the target is met, so no ordinary mesh
     # misses it any more: make its coverage loop come up short.
-    from taichi_splat import cli, geometry
-    real = geometry._cover
-    monkeypatch.setattr(geometry, "_cover", lambda *a, **kw: min(real(*a, **kw), 0.98))
+    from taichi_splat import cli
+    from taichi_splat.geometry import coverage
+    real = coverage._cover
+    monkeypatch.setattr(coverage, "_cover", lambda *a, **kw: min(real(*a, **kw), 0.98))
     assert cli.main(["splat", "torus", "--count", "300", "-o", str(tmp_path / "s.ply")]) == 0
     out, err = capfd.readouterr()
     info = json.loads(out)

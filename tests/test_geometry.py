@@ -475,6 +475,6 @@ def test_mesh_face_count_limit_is_named(tmp_path, monkeypatch):
     path = tmp_path / "big.obj"
     trimesh.creation.icosphere(subdivisions=3).export(path)  # 1280 faces
     assert len(g.load_mesh(path)[0].faces) == 1280
-    monkeypatch.setattr(g, "MAX_MESH_FACES", 1000)
+    monkeypatch.setattr(g.meshes, "MAX_MESH_FACES", 1000)  # where load_mesh looks it up
     with pytest.raises(InputError, match=r"big\.obj: mesh has 1280 faces, above the limit of 1000"):
         g.load_mesh(path)

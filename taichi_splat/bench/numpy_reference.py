@@ -8,7 +8,7 @@ rotations are the polar factor from an SVD with the determinant fixed to +1.
 import numpy as np
 
 MODES = ("rigid", "linear", "quadratic")
-MAX_VOLUME_SCALE = 1.5  # as in taichi_splat/solver.py
+MAX_VOLUME_SCALE = 1.5  # as in taichi_splat/solver/constants.py
 
 
 def polar_rotation(a: np.ndarray) -> np.ndarray:

@@ -1,0 +1,162 @@
+"""Coverage: the fraction of the surface the splats cover, and growing radii / inserting splats until the
+target is met (hole-free).
+"""
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import trimesh
+from scipy.spatial import cKDTree
+
+from ..errors import InputError
+from .splats import Splats, tangent_frames
+from .fit import MAX_RADIUS, _Fit, _ROW_OFFSET, _SplatSet, _dart_throw, _surface_normals
+
+
+def surface_test_points(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    points, faces = trimesh.sample.sample_surface(mesh, n, seed=seed)
+    return points, mesh.face_normals[faces]
+
+
+def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
+              k: int = 8, plane_tol: float = 0.5, normal_cos: float = 0.3, limit: np.ndarray | None = None):
+    """Per test point: covered?, and the nearest splat that could cover it with its
+    in-plane distance (within `limit`, the largest radius of each splat, if given)."""
+    k = min(k, len(splats.positions))
+    _, idx = tree.query(points, k=k, workers=-1)
+    idx = idx.reshape(len(points), k)
+    offset = points[:, None, :] - splats.positions[idx]
+    n = splats.normals[idx]
+    height = np.einsum("pkd,pkd->pk", offset, n)
+    inplane_sq = np.maximum(np.einsum("pkd,pkd->pk", offset, offset) - height**2, 0.0)
+    radius = splats.radii[idx]
+    facing = np.einsum("pkd,pd->pk", n, normals) > normal_cos
+    near_plane = np.abs(height) <= plane_tol * np.maximum(radius, np.sqrt(inplane_sq))
+    candidate = facing & near_plane
+    covered = np.any(candidate & (inplane_sq <= radius**2), axis=1)
+    if limit is not None:
+        candidate &= inplane_sq <= limit[idx] ** 2
+    # Grow candidate: the compatible splat with the smallest in-plane distance.
+    cost = np.where(candidate, inplane_sq, np.inf)
+    best = np.argmin(cost, axis=1)
+    rows = np.arange(len(points))
+    best_idx = idx[rows, best]
+    best_dist = np.sqrt(inplane_sq[rows, best])
+    has_candidate = np.isfinite(cost[rows, best])
+    return covered, best_idx, best_dist, has_candidate
+
+
+def coverage_fraction(splats: Splats, mesh: trimesh.Trimesh, n_samples: int = 200_000, seed: int = 12345) -> float:
+    """Fraction of random surface points lying inside some splat disk (METHOD.md 2.3)."""
+    points, normals = surface_test_points(mesh, n_samples, seed)
+    covered, *_ = _covering(splats, cKDTree(splats.positions), points, normals)
+    return float(covered.mean())
+
+
+def grow_radii_to_cover(splats: Splats, mesh: trimesh.Trimesh, target: float = 0.999, seed: int = 0,
+                        max_rounds: int = 40, growth: float = 1.05) -> float:
+    """Grow the radii of splats nearest to uncovered points until `target` is met
+    (no radius bound, no splats added: sample_splats does both).
+
+    Each round draws fresh surface points, so coverage is not fitted to one
+    sample: a round whose sample already meets the target (with a margin) before
+    any growth is an independent measurement of the final radii, and its covered
+    fraction is what gets stored and returned. Radii only grow, so a point once
+    covered stays covered.
+    """
+    if len(splats) == 0:
+        raise InputError("splats: cannot cover a surface with no splats")
+    radii = splats.radii.astype(np.float64)
+    state = _SplatSet(splats.positions, np.zeros(len(splats), np.int64), splats.normals, splats.tangent_u,
+                      splats.tangent_v, radii, np.full(len(splats), np.inf))
+    measured = _cover(state, mesh, target=target, seed=seed, max_rounds=max_rounds, growth=growth)
+    splats.radii[:] = state.radii
+    splats.coverage = measured
+    return measured
+
+
+def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, max_rounds: int = 40,
+           growth: float = 1.05, insert: dict | None = None) -> float:
+    """The coverage loop of sample_splats and grow_radii_to_cover (see there): per
+    round, fresh test points; a splat that can cover an uncovered one within its
+    limit grows to it; the rest get new splats (`insert`) or, without, their
+    nearest splat grows a little. Returns the covered fraction measured."""
+    n_test = int(np.clip(10 * len(state.positions), 50_000, 300_000))
+    goal = min(1.0, target + 0.5 * (1 - target))  # a margin, so other samples also meet the target
+    measured = float("nan")
+    for round_ in range(max_rounds):
+        tree = cKDTree(state.positions)
+        points, faces = trimesh.sample.sample_surface(mesh, n_test, seed=seed + 1000 + round_)
+        covered, best_idx, best_dist, has_candidate = _covering(state, tree, points, mesh.face_normals[faces],
+                                                                limit=state.limit)
+        measured = float(covered.mean())
+        if measured >= goal:
+            break
+        miss = ~covered & has_candidate
+        np.maximum.at(state.radii, best_idx[miss],
+                      np.minimum(best_dist[miss] * growth, state.limit[best_idx[miss]]))
+        stuck = ~covered & ~has_candidate
+        if not stuck.any():
+            continue
+        if insert is None:  # no compatible splat near: grow the nearest one a little
+            _, nearest = tree.query(points[stuck])
+            state.radii[np.unique(nearest)] *= growth
+            continue
+        _insert_splats(state, mesh, points[stuck], faces[stuck], seed + 64 * round_, growth=growth, **insert)
+    else:
+        # Rounds ran out while still growing: measure the final radii on a fresh sample.
+        points, normals = surface_test_points(mesh, n_test, seed + 99_991)
+        covered, *_ = _covering(state, cKDTree(state.positions), points, normals)
+        measured = float(covered.mean())
+    return measured
+
+
+def _pair_covers(pos, nrm, radius, points, normals, plane_tol: float = 0.5, normal_cos: float = 0.3):
+    """Whether each disk covers its paired point, by the test of _covering."""
+    off = points - pos
+    h = np.einsum("nd,nd->n", off, nrm)
+    inplane = np.sqrt(np.maximum(np.einsum("nd,nd->n", off, off) - h * h, 0.0))
+    return ((np.einsum("nd,nd->n", nrm, normals) > normal_cos)
+            & (np.abs(h) <= plane_tol * np.maximum(radius, inplane)) & (inplane <= radius))
+
+
+def _insert_splats(state: _SplatSet, mesh, points, faces, seed: int, *, fit: _Fit,
+                   spacing: float, tol: float, sag: float, growth: float = 1.05, max_passes: int = 16) -> None:
+    """Cover `points` (uncovered, out of every splat's reach) with new splats: at a
+    blue-noise subset of them (half the spacing apart), each as large as its bound
+    allows up to the spacing (near a feature edge, moved away from it: see below);
+    new splats grow to the points they can reach, and the points still left get
+    the next pass."""
+    normals = np.asarray(mesh.face_normals, np.float64)[faces]
+    r_max = MAX_RADIUS * spacing
+    for pass_ in range(max_passes):
+        if len(points) == 0:
+            break
+        priority = np.random.default_rng(seed + pass_).permutation(len(points))
+        chosen = _dart_throw(points, priority, 0.5 * spacing)
+        p, f = points[chosen], faces[chosen]
+        n = _surface_normals(mesh, p, f, fit.features)
+        limit = fit.radii(p, f, r_max, tol, sag)
+        if fit.features.n_features:
+            # Near a feature edge a splat at the point itself can only be about tol
+            # large: put it a row's distance from the edge instead, where it still
+            # covers the point and a long stretch of the edge, if that holds.
+            q, qf = fit.away_from_features(p, f, _ROW_OFFSET * spacing, mesh)
+            moved = np.flatnonzero(np.any(q != p, axis=1))
+            qn = _surface_normals(mesh, q[moved], qf[moved], fit.features)
+            ql = fit.radii(q[moved], qf[moved], r_max, tol, sag)
+            ok = (_pair_covers(q[moved], qn, np.minimum(0.95 * ql, spacing), p[moved], normals[chosen[moved]])
+                  & (ql > limit[moved]))
+            sel = moved[ok]
+            p, f, n, limit = p.copy(), f.copy(), n.copy(), limit.copy()
+            p[sel], f[sel], n[sel], limit[sel] = q[sel], qf[sel], qn[ok], ql[ok]
+        t1, t2 = tangent_frames(n)
+        new = _SplatSet(p, f, n, t1, t2, np.minimum(limit, spacing), limit)
+        covered, best_idx, best_dist, reach = _covering(new, cKDTree(p), points, normals, limit=limit)
+        grow = ~covered & reach
+        np.maximum.at(new.radii, best_idx[grow], np.minimum(best_dist[grow] * growth, limit[best_idx[grow]]))
+        state.append(**dataclasses.asdict(new))
+        left = ~covered & ~reach
+        left[chosen] = False  # not covered even by its own splat (a degenerate spot): give up on it
+        points, faces, normals = points[left], faces[left], normals[left]
