@@ -120,7 +120,7 @@ def build_parser() -> argparse.ArgumentParser:
     w.add_argument("--quiet", action="store_true")
 
     sc = sub.add_parser("scenes", help="list the shipped scenes")
-    sc.add_argument("--reference", action="store_true", help="print the scene file reference (Markdown)")
+    sc.add_argument("--reference", action="store_true", help="print the scene file reference (Markdown: docs/scene-format.md)")
     return p
 
 
@@ -322,7 +322,8 @@ def cmd_bench(args):
 def cmd_scenes(args):
     from . import scene
     if args.reference:
-        print(scene.reference_markdown(), file=args.result)
+        from .scene_docs import reference_document
+        print(reference_document(), end="", file=args.result)
         return
     for path in scene.shipped_scenes():
         cfg = scene.load_scene_dict(path)

@@ -61,6 +61,22 @@ def cluster_energy_weights(youngs_modulus: float, poisson_ratio: float) -> tuple
     return 0.5 * float(youngs_modulus), 0.0
 
 
+def _object_clusters(body, o: int, seed: int):
+    """A physical object's interior samples and its elastic clusters over surface + interior samples."""
+    x_in = body.splats.interior if body.splats.interior is not None else np.zeros((0, 3), np.float32)
+    x_surface = body.splats.positions.astype(np.float64)
+    x = np.concatenate([x_surface, x_in.astype(np.float64)])
+    parts = None
+    if body.splats.components is not None:  # an interior sample belongs to its nearest splat's part
+        near = cKDTree(x_surface).query(x_in, k=1)[1] if len(x_in) else np.zeros(0, np.int64)
+        parts = np.concatenate([body.splats.components, body.splats.components[near]])
+    k = elastic_cluster_count(len(x), body.splats.depth, body.splats.volume, body.clustering.k)
+    if k > MAX_CLUSTERS_PER_OBJECT:
+        raise InputError(f"objects[{o}]: {k} elastic clusters, above {MAX_CLUSTERS_PER_OBJECT} "
+                         "(the dense inverse holds K^2 numbers): raise splats_per_cluster")
+    return x_in, cluster_splats(x.astype(np.float32), k, overlap=OVERLAP, seed=seed, components=parts)
+
+
 @ti.data_oriented
 class Elastic(ElasticStep):
     """The samples, clusters and kernels of every physical object of a model.
@@ -93,18 +109,7 @@ class Elastic(ElasticStep):
             b = bodies[o]
             mat = b.material
             s0, ns = int(model.splat_start[o]), len(b.splats)
-            x_in = b.splats.interior if b.splats.interior is not None else np.zeros((0, 3), np.float32)
-            x_surface = b.splats.positions.astype(np.float64)
-            x = np.concatenate([x_surface, x_in.astype(np.float64)])
-            parts = None
-            if b.splats.components is not None:  # an interior sample belongs to its nearest splat's part
-                near = cKDTree(x_surface).query(x_in, k=1)[1] if len(x_in) else np.zeros(0, np.int64)
-                parts = np.concatenate([b.splats.components, b.splats.components[near]])
-            k = elastic_cluster_count(len(x), b.splats.depth, b.splats.volume, b.clustering.k)
-            if k > MAX_CLUSTERS_PER_OBJECT:
-                raise InputError(f"objects[{o}]: {k} elastic clusters, above {MAX_CLUSTERS_PER_OBJECT} "
-                                 "(the dense inverse holds K^2 numbers): raise splats_per_cluster")
-            cl = cluster_splats(x.astype(np.float32), k, overlap=OVERLAP, seed=seed, components=parts)
+            x_in, cl = _object_clusters(b, o, seed)
             clusters.append((cl.members.astype(np.int64), np.repeat(np.arange(cl.k), np.diff(cl.offsets)), ns))
             surface_ids.append(np.arange(s0, s0 + ns))
             inner.append(x_in.astype(np.float64))

@@ -2,8 +2,8 @@
 what is allowed; building the simulation, camera and render settings.
 
 Every key, its type and its default is in SCHEMA below: the one place where
-defaults are documented (the README's scene reference is generated from it by
-`taichi-splat scenes --reference`).
+defaults are documented (docs/scene-format.md is generated from it by
+`taichi-splat scenes --reference`, scene_docs.py).
 """
 import dataclasses
 import functools
@@ -578,29 +578,3 @@ def find_scene(name_or_path: str) -> Path:
             return candidate
     names = ", ".join(p.stem for p in shipped_scenes())
     raise InputError(f"{name_or_path}: no such scene file, and not a shipped scene ({names})")
-
-
-def reference_markdown() -> str:
-    """The scene format reference, from SCHEMA (for the README)."""
-    lines = []
-
-    def emit(schema, prefix, header):
-        nested = []
-        if any(key.kind not in ("table", "tables") for key in schema.values()):
-            lines.append(f"\n**{header}**\n")
-            lines.append("| key | type | default | meaning |")
-            lines.append("|---|---|---|---|")
-        for name, key in schema.items():
-            if key.kind in ("table", "tables"):
-                nested.append((name, key))
-                continue
-            default = "required" if key.required else ("—" if key.default is None else repr(key.default))
-            extra = f" ({', '.join(key.choices)})" if key.choices else (
-                f" [{key.lo:g}, {key.hi:g}]" if key.lo is not None else "")
-            lines.append(f"| `{name}` | {key.kind} | {default} | {key.help}{extra} |")
-        for name, key in nested:
-            sub = f"{prefix}.{name}" if prefix else name
-            emit(key.schema, sub, f"[[{sub}]]" if key.kind == "tables" else f"[{sub}]")
-
-    emit(SCHEMA, "", "top level")
-    return "\n".join(lines)

@@ -5,7 +5,7 @@ from pathlib import Path
 
 def test_readme_python_example_runs():
     text = (Path(__file__).resolve().parent.parent / "README.md").read_text()
-    code = re.search(r"## Python API\n\n```python\n(.*?)```", text, re.S).group(1)
+    code = re.search(r"From Python:\n\n```python\n(.*?)```", text, re.S).group(1)
     namespace = {}
     exec(compile(code, "README.md", "exec"), namespace)
     assert namespace["sim"].n_pieces == 2  # the cut split the blob
