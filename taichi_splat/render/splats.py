@@ -34,13 +34,11 @@ import taichi as ti
 
 from .camera import Camera
 from .constants import DEPTH_FAR_BITS, FIXED, NO_ID, NO_KEY, TILE
-
-FRONT = 1  # splat flags: the splat faces the eye
-OPEN = 2  # it lies on an open surface (a cut, a tear, an open mesh): its back shows the interior colour
-RIM_COS2 = 0.2**2  # closed surfaces: back faces facing away by more than asin(0.2) = 11.5 degrees are culled
-KERNEL_FLOOR = 1.0 / 4096.0  # smallest blending weight (the kernel's rim), 16 fixed-point units
 from .shading import Shading
+from .splat_binning import FRONT, OPEN, RIM_COS2, SplatBinning  # noqa: F401 (flags used by the passes)
 from .target import RasterTarget
+
+KERNEL_FLOOR = 1.0 / 4096.0  # smallest blending weight (the kernel's rim), 16 fixed-point units
 
 __all__ = ["SplatRenderer"]
 
@@ -56,7 +54,7 @@ def _round_fixed(x):
 
 
 @ti.data_oriented
-class SplatRenderer(RasterTarget):
+class SplatRenderer(SplatBinning, RasterTarget):
     """EWA-style surface-splat rasteriser.
 
     ``render(camera, centers, axes_u, axes_v, normals, colors, interior_colors, n)``
@@ -246,192 +244,6 @@ class SplatRenderer(RasterTarget):
         self._list_cap = 1 << 16
         self._tile_list = ti.field(ti.i32, shape=self._list_cap)
         return self._tile_list
-
-    # -- Taichi: per-splat setup --------------------------------------------------
-    @ti.func
-    def _splat_frame(self, c: ti.math.vec3, u: ti.math.vec3, v: ti.math.vec3):
-        """Camera-space centre, plane normal and dual axes (so that s = d.a,
-        t = d.b for an offset d in the plane), the high-res pixel box
-        [x0, x1) x [y0, y1) (the ellipse's, grown to the prefilter disk around
-        the projected centre), the depth epsilon, the projected centre, the
-        nearest depth and whether to draw it."""
-        cc = self._world_to_cam(c)
-        uc = self._world_to_cam_dir(u)
-        vc = self._world_to_cam_dir(v)
-        uu, vv, uv = uc.dot(uc), vc.dot(vc), uc.dot(vc)
-        det = uu * vv - uv * uv
-        ok = uu > 0.0 and vv > 0.0 and det > 1e-12 * uu * vv
-        a = ti.math.vec3(0.0)
-        b = ti.math.vec3(0.0)
-        pn = uc.cross(vc)
-        x0, x1, y0, y1 = 0, 0, 0, 0
-        centre_px = ti.math.vec3(-1.0e9, -1.0e9, 0.0)  # projected centre (high-res pixels), prefilter radius
-        if ok:
-            a = (vv * uc - uv * vc) / det
-            b = (uu * vc - uv * uc) / det
-            ext = ti.sqrt(uc * uc + vc * vc)  # half extents of the ellipse's box
-            zmin, zmax = cc[2] - ext[2], cc[2] + ext[2]
-            near = self.cam_par[2]
-            if zmax <= near:
-                ok = False
-            elif zmin <= near:  # crosses the near plane: test every pixel
-                x0, x1, y0, y1 = 0, self.wi, 0, self.hi
-            else:
-                # exact screen bounds of the projected ellipse: the planes
-                # through the eye containing the lines x = X z (y = Y z) that
-                # touch the ellipse, a quadratic in X (Y)
-                X0, X1 = self._conic_bounds(cc[0], cc[2], uc[0], uc[2], vc[0], vc[2])
-                Y0, Y1 = self._conic_bounds(cc[1], cc[2], uc[1], uc[2], vc[1], vc[2])
-                pad = 0.05  # pixels, for rounding: a pixel centre this close to the rim is tested anyway
-                centre_px = ti.math.vec3(self._screen_x(cc[0] / cc[2]), self._screen_y(cc[1] / cc[2]), 0.0)
-                # the prefilter only for splats under a pixel across: on larger ones
-                # it would only dilate the silhouette
-                across = ti.sqrt(ti.max(uu, vv)) / cc[2] * (0.5 * self.hi / self.cam_par[1])
-                rp = ti.select(across < ti.static(float(self.ss)), self.params[1], 0.0)
-                centre_px[2] = rp
-                fx0 = ti.max(ti.min(ti.ceil(self._screen_x(X0) - pad), ti.ceil(centre_px[0] - rp)), -1.0)
-                fx1 = ti.min(ti.max(ti.floor(self._screen_x(X1) + pad), ti.floor(centre_px[0] + rp)) + 1.0, self.wi + 1.0)
-                fy0 = ti.max(ti.min(ti.ceil(self._screen_y(Y0) - pad), ti.ceil(centre_px[1] - rp)), -1.0)
-                fy1 = ti.min(ti.max(ti.floor(self._screen_y(Y1) + pad), ti.floor(centre_px[1] + rp)) + 1.0, self.hi + 1.0)
-                x0 = ti.max(ti.cast(fx0, ti.i32), 0)
-                x1 = ti.min(ti.cast(fx1, ti.i32), self.wi)
-                y0 = ti.max(ti.cast(fy0, ti.i32), 0)
-                y1 = ti.min(ti.cast(fy1, ti.i32), self.hi)
-                if x0 >= x1 or y0 >= y1:
-                    ok = False
-        eps = self.params[0] * ti.sqrt(ti.max(uu, vv))
-        zlo = cc[2] - ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2])
-        return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px
-
-    @ti.func
-    def _conic_bounds(self, A: ti.f32, B: ti.f32, ux: ti.f32, uz: ti.f32, vx: ti.f32, vz: ti.f32):
-        """Range [X0, X1] of x/z over the ellipse {(A, B) + cos(q) (ux, uz) +
-        sin(q) (vx, vz)} (x, z camera components), for an ellipse wholly in
-        front of the eye: the roots of (A - X B)^2 = (ux - X uz)^2 + (vx - X vz)^2."""
-        qa = B * B - uz * uz - vz * vz  # > 0: the ellipse is in front of the eye
-        qb = A * B - ux * uz - vx * vz
-        # discriminant qb^2 - qa qc, expanded so that no large terms cancel
-        w = ux * vz - vx * uz
-        disc = (A * uz - B * ux) ** 2 + (A * vz - B * vx) ** 2 - w * w
-        r = ti.sqrt(ti.max(disc, 0.0))
-        return (qb - r) / qa, (qb + r) / qa
-
-    @ti.func
-    def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3,
-                   centre_px: ti.math.vec3):
-        """Intersect the pixel ray with the splat plane: (inside, depth, r2, s, t)
-        with r2 = s^2 + t^2. Screen-space prefilter: a pixel within the prefilter
-        radius of the projected centre is inside too (at the centre's depth,
-        r2 its screen distance over that radius), so a splat smaller than a
-        pixel still covers the pixel it falls in."""
-        d = self._pixel_dir_cam(px, py)
-        denom = d.dot(pn)
-        inside = False
-        z = 0.0
-        r2 = 2.0
-        s, t = 0.0, 0.0
-        if denom != 0.0:
-            z = cc.dot(pn) / denom
-            if z > self.cam_par[2]:
-                off = z * d - cc
-                s = off.dot(a)
-                t = off.dot(b)
-                r2 = s * s + t * t
-                inside = r2 <= 1.0
-        rp = centre_px[2]
-        dp = ti.math.vec2(ti.cast(px, ti.f32) - centre_px[0], ti.cast(py, ti.f32) - centre_px[1])
-        r2_screen = dp.norm_sqr() / ti.max(rp * rp, 1e-12)
-        if r2_screen < ti.min(r2, 1.0):
-            if not inside:
-                z, s, t = cc[2], 0.0, 0.0
-            inside = True
-            r2 = r2_screen
-        return inside, z, r2, s, t
-
-    @ti.func
-    def _tile_range(self, i: ti.i32):
-        b = self.sf_box[i]
-        t0, t1, u0, u1 = 0, 0, 0, 0
-        if b[0] < b[1] and b[2] < b[3]:
-            t0, t1 = b[0] // TILE, (b[1] - 1) // TILE + 1
-            u0, u1 = b[2] // TILE, (b[3] - 1) // TILE + 1
-        return t0, t1, u0, u1
-
-    @ti.kernel
-    def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(),
-               du: ti.template(), dv: ti.template(), opened: ti.template(), n: ti.i32):
-        """Per splat: camera-space frame and pixel box, and how many splats touch
-        each tile. A back-facing splat of a closed surface gets no box (culled)."""
-        for t in self.tile_cnt:
-            self.tile_cnt[t] = 0
-        for i in range(n):
-            ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px = self._splat_frame(c[i], u[i], v[i])
-            self.sf_zmin[i] = zlo
-            self.sf_px[i] = centre_px
-            ni = nrm[i]
-            if ni.norm_sqr() == 0.0:
-                ni = u[i].cross(v[i])
-            to_eye = self.cam_vec[0] - c[i]
-            facing = ni.dot(to_eye)
-            front = facing > 0.0
-            open_surface = opened[i] != 0
-            self.sf_flags[i] = ti.select(front, FRONT, 0) | ti.select(open_surface, OPEN, 0)
-            # a closed surface's back faces are culled, but for those seen nearly
-            # edge-on, just past the silhouette: they cover its rim
-            if not front and not open_surface and facing * facing > RIM_COS2 * ni.norm_sqr() * to_eye.norm_sqr():
-                ok = False
-            self.sf_n[i] = ni.normalized()
-            self.sf_du[i] = du[i]
-            self.sf_dv[i] = dv[i]
-            self.sf_col[i] = col[i]
-            self.sf_icol[i] = icol[i]
-            self.sf_cc[i] = cc
-            self.sf_pn[i] = pn
-            self.sf_a[i] = a
-            self.sf_b[i] = b
-            self.sf_eps[i] = eps
-            if not ok:
-                x0, x1, y0, y1 = 0, 0, 0, 0
-            self.sf_box[i] = ti.math.ivec4(x0, x1, y0, y1)
-            t0, t1, u0, u1 = self._tile_range(i)
-            for ty in range(u0, u1):
-                for tx in range(t0, t1):
-                    ti.atomic_add(self.tile_cnt[ty * self.ntx + tx], 1)
-
-    @ti.kernel
-    def _prefix(self) -> ti.i32:
-        total = 0
-        ti.loop_config(serialize=True)
-        for t in range(self.ntx * self.nty):
-            self.tile_start[t] = total
-            self.tile_fill[t] = 0
-            total += self.tile_cnt[t]
-        return total
-
-    @ti.kernel
-    def _fill(self, lst: ti.template(), n: ti.i32):
-        """List every splat in the tiles it touches (order within a tile is
-        arbitrary; every per-pixel reduction below is order-independent)."""
-        for i in range(n):
-            t0, t1, u0, u1 = self._tile_range(i)
-            for ty in range(u0, u1):
-                for tx in range(t0, t1):
-                    t = ty * self.ntx + tx
-                    slot = ti.atomic_add(self.tile_fill[t], 1)
-                    lst[self.tile_start[t] + slot] = i
-
-    @ti.func
-    def _tile_off_max(self, tx0: ti.i32, tx1: ti.i32, ty0: ti.i32, ty1: ti.i32) -> ti.i32:
-        m = 0
-        for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
-            m = ti.max(m, self.depth_off[px, py])
-        return m
-
-    @ti.func
-    def _culled(self, i: ti.i32, off_max: ti.i32) -> ti.i32:
-        # 1e-3 relative margin: far above the rounding of a ray's depth; a
-        # splat crossing the near plane has zmin < 0, negative bits, never culled
-        return ti.bit_cast(self.sf_zmin[i] * (1.0 - 1e-3), ti.i32) > off_max
 
     @ti.kernel
     def _tiles(self, lst: ti.template()):
