@@ -106,8 +106,9 @@ class State(StateUploads):
         self.piece_plastic = ti.field(ti.i32, k)
         self.piece_moment = ti.Matrix.field(3, 3, ti.f32, k)
         self.piece_radius = ti.field(ti.f32, k)           # rms rest radius
-        self.piece_cm = ti.Vector.field(3, ti.f32, k)       # centre of the (contact-weighted) fit, match_piece
-        self.piece_ref = ti.Vector.field(3, ti.f32, k)      # this substep's centre is ref + shift
+        # Centre of the piece's (contact-weighted) fit, match_piece: ref + shift (piece_centre), kept apart so
+        # that offsets (x - ref) - shift keep their float32 precision far from the origin.
+        self.piece_ref = ti.Vector.field(3, ti.f32, k)
         self.piece_shift = ti.Vector.field(3, ti.f32, k)
         self.contact = ti.field(ti.i32, n)                  # held last substep: 0, or contact.HELD_BY_CONTACT / HELD_BY_ATTACHMENT
         self.piece_rest_cm = ti.Vector.field(3, ti.f32, k)  # rest centre the offsets were measured from
@@ -185,7 +186,8 @@ class State(StateUploads):
         for d in range(3):
             cm[live, d] = np.bincount(cl, wm * x[:, d], k)[live] / self.cluster_mass[live]
         self.cm.from_numpy(cm.astype(np.float32))
-        self.piece_cm.from_numpy(self._piece_centres().astype(np.float32))
+        self.piece_ref.from_numpy(self._piece_centres().astype(np.float32))
+        self.piece_shift.fill(0.0)
 
     def _piece_centres(self) -> np.ndarray:
         """Current centre of mass of every piece slot (float64)."""
@@ -259,6 +261,11 @@ class State(StateUploads):
         self._load_piece_blocks(i32(block_start), i32(block_end), i32(block_piece), i32(block_offset))
         self.host_splat_piece_slot = splat_piece
         self.n_piece_slots = p_count
+
+    @ti.func
+    def piece_centre(self, p):
+        """Centre of piece p's last fit (match_piece)."""
+        return self.piece_ref[p] + self.piece_shift[p]
 
     def field_bytes(self) -> dict[str, int]:
         return _field_bytes(self)

@@ -106,7 +106,8 @@ class StateUploads:
             self.piece_radius[p] = radius[p]
             self.piece_qbar[p] = ti.Vector([0.0, 0.0, 0.0])
             self.piece_rotation[p] = rotation[p]
-            self.piece_cm[p] = cm[p]
+            self.piece_ref[p] = cm[p]
+            self.piece_shift[p] = ti.Vector([0.0, 0.0, 0.0])
             self.piece_rest_cm[p] = rest_cm[p]
 
     @ti.kernel

@@ -22,7 +22,7 @@ class PieceLevel:
         p = self.state.block_piece[b]
         start, end = self.state.block_start[b], self.state.block_end[b]
         o = self.state.piece_object[p]
-        ref = self.state.piece_cm[p]
+        ref = self.state.piece_centre(p)
         vref = self.state.piece_velocity[p]
         sums = PieceSums(msum=0.0, wsum=0.0, ym=vec3(0.0), qm=vec3(0.0), yw=vec3(0.0), qw=vec3(0.0),
                          vw=vec3(0.0), lw=vec3(0.0), ayq=mat3(0.0), aqq=mat3(0.0), ayy=mat3(0.0))
@@ -98,7 +98,7 @@ class PieceLevel:
         first, last = self.state.piece_block_offset[p], self.state.piece_block_offset[p + 1]
         if last > first:
             o = self.state.piece_object[p]
-            ref = self.state.piece_cm[p]
+            ref = self.state.piece_centre(p)
             vref = self.state.piece_velocity[p]
             quadratic = self.model.obj_mode[o] == 2
             inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
@@ -148,7 +148,6 @@ class PieceLevel:
             omega = ti.Vector([0.0, 0.0, 0.0])
             if ti.abs(inertia.determinant()) > 1.0e-20 * ti.pow(inertia.trace(), 3.0):
                 omega = inertia.inverse() @ ang
-            self.state.piece_cm[p] = ref + d
             self.state.piece_ref[p] = ref
             self.state.piece_shift[p] = d
             self.state.piece_qbar[p] = qbar
