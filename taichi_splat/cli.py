@@ -83,8 +83,18 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"])
     s.add_argument("--quiet", action="store_true")
 
-    sp = sub.add_parser("splat", help="sample splats on a mesh or built-in shape and write a PLY")
-    sp.add_argument("mesh", help="mesh file or shape (sphere, box, torus, capsule, blob)")
+    sp = sub.add_parser("splat", help="sample splats on a mesh or built-in shape, or import a Gaussian-splat "
+                        "capture, and write a PLY")
+    sp.add_argument("mesh", help="mesh file or shape (sphere, box, torus, capsule, blob), or a Gaussian-splat PLY "
+                    "(3DGS, 2DGS, SuperSplat compressed)")
+    sp.add_argument("--format", choices=["splats", "3dgs", "2dgs"], default="splats",
+                    help="output layout: the project's splat PLY (default), or standard 3DGS / 2DGS Gaussians")
+    sp.add_argument("--sh-degree", type=int, choices=[0, 1, 2, 3], default=0,
+                    help="SH degree of a mesh's Gaussians (--format 3dgs/2dgs; higher degrees are zero)")
+    sp.add_argument("--min-opacity", type=float, default=1.0 / 255.0, help="capture: drop Gaussians below this opacity")
+    sp.add_argument("--up", choices=["+y", "-y", "+z", "-z", "+x", "-x"], default="+y",
+                    help="capture: the file's up axis (COLMAP-based captures: -y)")
+    sp.add_argument("--largest-component", action="store_true", help="capture: keep only the largest connected part")
     g = sp.add_mutually_exclusive_group()
     g.add_argument("--spacing", type=float, help="target spacing d")
     g.add_argument("--count", type=int, help="target splat count (default 5000)")
@@ -288,8 +298,11 @@ def cmd_splat(args):
 
     from . import geometry
     from .sink import check_output_file
+    from . import captures
     t0 = time.perf_counter()
     out = check_output_file(args.output or f"renders/{Path(args.mesh).stem}.ply", "-o" if args.output else "output")
+    if Path(args.mesh).suffix.lower() == ".ply" and captures.is_gaussian_ply(args.mesh):
+        return _splat_capture(args, out, t0)
     mesh, label = geometry.load_mesh(args.mesh, size=args.size, seed=args.seed)
     count = args.count if args.count is not None or args.spacing is not None else 5000
     splats = geometry.sample_splats(mesh, spacing=args.spacing, count=count, coverage=args.coverage,
@@ -302,13 +315,39 @@ def cmd_splat(args):
         cl = cluster_splats(splats.positions, args.clusters, seed=args.seed, components=splats.components)
         splats.cluster_ids = cl.assignment
         info["clusters"] = cl.summary()
-    geometry.write_splats_ply(out, splats)
+    if args.format == "splats":
+        geometry.write_splats_ply(out, splats)
+    else:
+        captures.write_capture(out, captures.mesh_gaussians(splats, args.sh_degree, two_d=args.format == "2dgs"))
+    info["format"] = args.format
     info["output"] = str(out)
     info["file_bytes"] = out.stat().st_size
     info["seconds"] = round(time.perf_counter() - t0, 2)
     print(f"{info['splats']} splats, coverage {info['coverage']:.4%} (target {args.coverage:.4%}), "
           f"mean radius {info['mean_radius']:.4g} -> {out} ({info['file_bytes']} bytes; "
           f"{info['memory_bytes']} bytes of splat arrays in memory)", file=sys.stderr)
+    print(json.dumps(info), file=args.result)
+
+
+def _splat_capture(args, out, t0):
+    """`taichi-splat splat CAPTURE.ply`: import a capture as disks and write them
+    (the project's splat PLY) or its Gaussians (3DGS / 2DGS)."""
+    from . import captures, geometry
+    splats, rest, report = captures.load_capture_splats(args.mesh, captures.ImportOptions(
+        min_opacity=args.min_opacity, up=args.up, largest_component=args.largest_component))
+    print(report.line(), file=sys.stderr)
+    if args.format == "splats":
+        geometry.write_splats_ply(out, splats)
+    else:
+        if args.format == "2dgs" and not rest.two_d or args.format == "3dgs" and rest.two_d:
+            rest = captures.with_layout(rest, two_d=args.format == "2dgs")
+        r = splats.radii[:, None]
+        gauss = captures.gaussians_from_frames(splats.positions, splats.tangent_u * r, splats.tangent_v * r,
+                                               splats.normals, splats.tangent_u, splats.tangent_v, splats.normals,
+                                               splats.radii, rest)
+        captures.write_capture(out, gauss)
+    info = {"source": args.mesh, **report.summary(), "splats": len(splats), "format": args.format,
+            "output": str(out), "file_bytes": out.stat().st_size, "seconds": round(time.perf_counter() - t0, 2)}
     print(json.dumps(info), file=args.result)
 
 

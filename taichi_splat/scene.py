@@ -90,10 +90,26 @@ PIN = {
     "indices": Key("indices", None, "pin these splat indices (of this object)"),
 }
 
+CAPTURE = {
+    "min_opacity": Key("float", 1.0 / 255.0, "drop Gaussians whose opacity is below this (the renderer skips "
+                       "alpha below 1/255, so the default drops none that show)", 0.0, 1.0),
+    "crop_min": Key("vec3", None, "keep only Gaussians inside the box [crop_min, crop_max] (after `up`, before "
+                    "recentre/size/position), e.g. to cut away a stand"),
+    "crop_max": Key("vec3", None, "see crop_min"),
+    "largest_component": Key("bool", False, "keep only the largest connected group of Gaussians (drops floaters "
+                             "and detached stands)"),
+    "up": Key("str", "+y", "the file's up axis, turned to +y (COLMAP-based captures: -y)",
+              choices=("+y", "-y", "+z", "-z", "+x", "-x")),
+    "look": Key("str", "captured", "captured: drawn as Gaussians (falloff, opacity, SH colour, depth-sorted); "
+                "surface: the opaque surface splatting of sampled meshes", choices=("captured", "surface")),
+}
+
 OBJECT = {
     "name": Key("str", "object", "label"),
     "shape": Key("str", None, "procedural shape", choices=("sphere", "box", "torus", "capsule", "blob")),
     "mesh": Key("str", None, "mesh file, relative to the scene file (any format trimesh reads)"),
+    "splats": Key("str", None, "a Gaussian-splat capture (3DGS / 2DGS / SuperSplat compressed PLY), relative to the "
+                  "scene file: its Gaussians become the object's splats (a shell; see [objects.capture])"),
     "size": Key("float", None, "a shape's radius / half extent (default 0.5); a mesh is scaled so that its "
                 "largest half extent is this (default: the file's own units)", 1e-6, 1e6),
     "recentre": Key("bool", True, "move a mesh's bounding-box centre to the origin (then position places it)"),
@@ -119,6 +135,7 @@ OBJECT = {
     "repeat_jitter": Key("float", 0.0, "seeded random horizontal offset per copy", 0.0, 1e6),
     "material": Key("table", {}, "material", schema=MATERIAL),
     "pin": Key("table", {}, "pinned splats", schema=PIN),
+    "capture": Key("table", {}, "import options of a `splats` capture", schema=CAPTURE),
 }
 
 SCENE = {
@@ -330,13 +347,22 @@ def parse_scene(data: dict, src: str = "<scene>", base_dir: Path | None = None) 
         raise InputError(f"{src}: 'objects' is empty; add at least one [[objects]] table")
     for i, obj in enumerate(scene["objects"]):
         where = f"objects[{i}]"
-        if (obj["shape"] is None) == (obj["mesh"] is None):
-            raise InputError(f"{src}: {where} needs exactly one of 'shape' and 'mesh'")
-        if obj["mesh"] is not None:
-            mesh_path = Path(obj["mesh"])
-            if not mesh_path.is_absolute() and base_dir is not None:
-                mesh_path = base_dir / mesh_path
-            obj["mesh"] = str(mesh_path)
+        if sum(obj[k] is not None for k in ("shape", "mesh", "splats")) != 1:
+            raise InputError(f"{src}: {where} needs exactly one of 'shape', 'mesh' and 'splats'")
+        for key in ("mesh", "splats"):
+            if obj[key] is not None:
+                file_path = Path(obj[key])
+                if not file_path.is_absolute() and base_dir is not None:
+                    file_path = base_dir / file_path
+                obj[key] = str(file_path)
+        if obj["mesh"] is not None and Path(obj["mesh"]).suffix.lower() == ".ply":
+            from .captures import is_gaussian_ply
+            if is_gaussian_ply(obj["mesh"]):
+                raise InputError(f"{src}: {where}.mesh = {obj['mesh']!r} is a Gaussian-splat capture, not a mesh; "
+                                 f"load it with splats = {obj['mesh']!r}")
+        cap = obj["capture"]
+        if (cap["crop_min"] is None) != (cap["crop_max"] is None):
+            raise InputError(f"{src}: {where}.capture needs both crop_min and crop_max")
         obj["material"] = _resolved_material(obj["material"])
         pin = obj["pin"]
         if (pin["box_min"] is None) != (pin["box_max"] is None):
@@ -347,7 +373,7 @@ def parse_scene(data: dict, src: str = "<scene>", base_dir: Path | None = None) 
                               cut["duration"])
         if problem:
             raise InputError(f"{src}: tools.cuts[{i}]: {problem}")
-    total = sum(o["count"] * o["repeat"] for o in scene["objects"] if o["spacing"] is None)
+    total = sum(o["count"] * o["repeat"] for o in scene["objects"] if o["spacing"] is None and o["splats"] is None)
     if total > MAX_TOTAL_SPLATS:
         raise InputError(f"{src}: the objects ask for {total} splats in all, above the limit of {MAX_TOTAL_SPLATS}")
     scene["source"] = src
@@ -396,6 +422,30 @@ def _sampled(source: str, size: float | None, scale: float, count: int | None, s
     return splats, float(mesh.area), not mesh.is_watertight
 
 
+@functools.lru_cache(maxsize=8)
+def _captured(path: str, size: float | None, scale: float, recentre: bool, min_opacity: float, crop_min, crop_max,
+              largest_component: bool, up: str):
+    """Disks and Gaussians of a capture file, in its own frame (turned to `up`),
+    recentred and scaled as a mesh would be (cached: copies share them)."""
+    import warnings
+
+    from .captures import ImportOptions, load_capture_splats
+    splats, gaussians, report = load_capture_splats(path, ImportOptions(
+        min_opacity=min_opacity, crop_min=crop_min, crop_max=crop_max, largest_component=largest_component, up=up))
+    warnings.warn(report.line())
+    lo, hi = splats.positions.min(0), splats.positions.max(0)
+    matrix = np.eye(4)
+    if recentre:
+        matrix[:3, 3] = -(lo + hi) / 2.0
+    factor = scale * (size / (0.5 * float(np.max(hi - lo))) if size else 1.0)
+    if factor != 1.0:
+        matrix = np.diag([factor, factor, factor, 1.0]) @ matrix
+    if not np.allclose(matrix, np.eye(4)):
+        splats = splats.transformed(matrix)
+    area = float(np.pi * np.sum(splats.radii.astype(np.float64) ** 2) / 2.0)
+    return splats, gaussians, area
+
+
 def build_bodies(config: dict):
     from .model import Body, Material
     bodies = []
@@ -406,10 +456,18 @@ def build_bodies(config: dict):
         mat = dict(obj["material"])
         preset = mat.pop("preset")
         material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
+        gaussians = None
         try:
-            splats, area, open_surface = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
-                                    obj["coverage"], seed, obj["recentre"],
-                                    material.interior if material.physical() else 0.0)
+            if obj["splats"] is not None:
+                cap = obj["capture"]
+                splats, gaussians, area = _captured(obj["splats"], obj["size"], obj["scale"], obj["recentre"],
+                                                    cap["min_opacity"], cap["crop_min"], cap["crop_max"],
+                                                    cap["largest_component"], cap["up"])
+                open_surface = True  # a shell of Gaussians: where it is seen from inside, the inside colour
+            else:
+                splats, area, open_surface = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
+                                                      obj["coverage"], seed, obj["recentre"],
+                                                      material.interior if material.physical() else 0.0)
         except InputError as exc:  # name the scene file and the object too
             raise InputError(f"{config['source']}: objects[{i}]: {exc}") from None
         k = obj["clusters"] or int(np.clip(round(len(splats) / obj["splats_per_cluster"]), 1, max(1, len(splats) // 4)))
@@ -431,7 +489,8 @@ def build_bodies(config: dict):
                 # Placed partly under the ground (e.g. a recentred mesh at the default
                 # position): the ground would fling it into the air; rest it on the ground.
                 placed = placed.transformed(_translation([0.0, ground - lowest, 0.0]))
-            placed.colors = np.tile(np.asarray(obj["color"], np.float32), (len(placed), 1))
+            if gaussians is None:
+                placed.colors = np.tile(np.asarray(obj["color"], np.float32), (len(placed), 1))
             if clustering_cache is None:
                 body = Body.from_splats(placed, k, overlap=obj["overlap"], seed=seed, area=area)
                 clustering_cache = body.clustering
@@ -444,6 +503,9 @@ def build_bodies(config: dict):
             body.color, body.interior_color = obj["color"], obj["interior_color"]
             body.velocity = obj["velocity"]
             body.open_surface = open_surface
+            if gaussians is not None:  # a capture: its Gaussians turn with the placement
+                body.gaussians = gaussians.turned(euler_matrix(obj["rotation"])[:3, :3])
+                body.look = obj["capture"]["look"]
             body.pinned = _pinned(obj["pin"], placed.positions, config["source"], f"objects[{i}].pin")
             if placed.interior is not None and len(placed.interior):  # a region pin holds the inside too
                 body.interior_pinned = _pinned(dict(obj["pin"], indices=None), placed.interior, config["source"],
