@@ -37,6 +37,12 @@ class SceneRenderer:
         m = sim.model
         is_points = np.array([b.primitive == "points" for b in m.bodies])[m.host_object]
         self.point_ids = np.flatnonzero(is_points)
+        self.gaussians = capture_renderer(sim, w, h, shading)
+        if self.gaussians is not None:  # the opaque pass draws the rest, from axes without the captures'
+            import taichi as ti
+            self._masked = tuple(ti.Vector.field(3, ti.f32, shape=m.n) for _ in range(2))
+            self._hidden = ti.field(ti.i32, shape=m.n)
+            self._hidden.from_numpy((self.gaussians.drawn.to_numpy()[:m.n] != 0).astype(np.int32))
         self.points = None
         if len(self.point_ids):
             self.points = PointRenderer(w, h, len(self.point_ids), point_size=1, shading=shading)
@@ -51,8 +57,19 @@ class SceneRenderer:
         fields = self.sim.render_fields()
         tools = self.tools()
         self.splats.set_tools(tools)
-        self.splats.render(self.camera, *fields, **self.sim.shading_fields())
-        image = self.splats.to_numpy()
+        front = self.splats
+        if self.gaussians is None:
+            self.splats.render(self.camera, *fields, **self.sim.shading_fields())
+            image = self.splats.to_numpy()
+        else:
+            from .render.gaussians import masked_axes
+            pos, au, av, nrm, n = fields[0], fields[1], fields[2], fields[3], fields[-1]
+            masked_axes(au, av, self._hidden, *self._masked, n)
+            self.splats.render(self.camera, pos, *self._masked, *fields[3:], **self.sim.shading_fields())
+            self.gaussians.render(self.camera, pos, au, av, nrm, background=self.splats.to_numpy(),
+                                  background_depth=self.splats.depth_numpy())
+            image = self.gaussians.to_numpy()
+            front = self.gaussians
         if self.points is None:
             return image
         ids = self.point_ids
@@ -62,9 +79,33 @@ class SceneRenderer:
         self.points.set_tools(tools)  # both draw them: each image is right where its objects are nearer
         self.points.render(self.camera, x, n, col)
         pimg = self.points.to_numpy()
-        nearer = self.points.depth_numpy() < self.splats.depth_numpy()
+        nearer = self.points.depth_numpy() < front.depth_numpy()
         image[nearer] = pimg[nearer]
         return image
+
+
+def capture_renderer(sim, width: int, height: int, shading):
+    """A GaussianRenderer for the scene's captures drawn as captured (None: there are none)."""
+    m = sim.model
+    bodies = [(o, b) for o, b in enumerate(m.bodies) if b.gaussians is not None and b.look == "captured"]
+    if not bodies:
+        return None
+    from .render.gaussians import GaussianRenderer
+    k = max(b.gaussians.sh.shape[1] for _, b in bodies)
+    rel = np.zeros((m.n, 3))
+    opacity = np.zeros(m.n)
+    sh = np.zeros((m.n, k, 3), np.float32)
+    drawn = np.zeros(m.n, np.int32)
+    for o, b in bodies:
+        lo, hi = m.splat_start[o], m.splat_start[o + 1]
+        g = b.gaussians
+        rel[lo:hi], opacity[lo:hi] = g.rel_scales, g.opacity
+        sh[lo:hi, :g.sh.shape[1]] = g.sh
+        drawn[lo:hi] = 2 if g.two_d else 1
+    renderer = GaussianRenderer(width, height, m.n)
+    renderer.shading = shading
+    renderer.set_gaussians(m.host_tangent_u, m.host_tangent_v, m.host_normal, m.host_radius, rel, opacity, sh, drawn)
+    return renderer
 
 
 def hide_point_primitives(sim, ids) -> None:
