@@ -699,18 +699,45 @@ def with_layout(rest: GaussianRest, two_d: bool) -> GaussianRest:
     return dataclasses.replace(rest, rel_scales=rel, two_d=two_d, axis_order=None, axis_sign=None)
 
 
-def mesh_gaussians(splats, sh_degree: int = 0, two_d: bool = False) -> Capture:
-    """A mesh's splats (geometry.Splats) as Gaussians: in-plane standard deviation
+def disk_gaussians(colors: np.ndarray, sh_degree: int = 0, two_d: bool = False) -> GaussianRest:
+    """Gaussians for sampled disks (a mesh's splats): in-plane standard deviation
     radius / DISK_SIGMAS (so that reading them back gives the same disks), thickness
     MESH_THICKNESS of that (3DGS), opacity MESH_OPACITY, colour as degree-0 SH (the
     higher degrees zero)."""
-    n = len(splats)
+    n = len(colors)
+    sh = np.zeros((n, (sh_degree + 1) ** 2, 3))
+    sh[:, 0, :] = (np.asarray(colors, np.float64) - 0.5) / C0
+    rel = np.tile([1.0 / DISK_SIGMAS, 1.0 / DISK_SIGMAS, 0.0 if two_d else MESH_THICKNESS / DISK_SIGMAS], (n, 1))
+    return GaussianRest(rel_scales=rel, logit_opacity=np.full(n, math.log(MESH_OPACITY / (1.0 - MESH_OPACITY))),
+                        sh=sh, two_d=two_d)
+
+
+def with_sh_degree(rest: GaussianRest, degree: int) -> GaussianRest:
+    """The Gaussians with SH of `degree` (higher coefficients added as zeros, or dropped)."""
+    k = (degree + 1) ** 2
+    if rest.sh.shape[1] == k:
+        return rest
+    sh = np.zeros((len(rest), k, 3))
+    m = min(k, rest.sh.shape[1])
+    sh[:, :m] = rest.sh[:, :m]
+    return dataclasses.replace(rest, sh=sh)
+
+
+def concatenate(caps: list[Capture]) -> Capture:
+    """One capture of several (same layout and SH degree)."""
+    cat = lambda name: np.concatenate([getattr(c, name) for c in caps])  # noqa: E731
+    normals = None if any(c.normals is None for c in caps) else cat("normals")
+    return Capture(positions=cat("positions"), log_scales=cat("log_scales"), quaternions=cat("quaternions"),
+                   logit_opacity=cat("logit_opacity"), f_dc=cat("f_dc"), f_rest=cat("f_rest"),
+                   normals=np.zeros((sum(len(c) for c in caps), 3)) if normals is None else normals,
+                   layout=caps[0].layout)
+
+
+def mesh_gaussians(splats, sh_degree: int = 0, two_d: bool = False) -> Capture:
+    """A mesh's splats (geometry.Splats) as Gaussians (disk_gaussians)."""
     radius = splats.radii.astype(np.float64)
-    rest = GaussianRest(rel_scales=np.tile([1.0 / DISK_SIGMAS, 1.0 / DISK_SIGMAS,
-                                            0.0 if two_d else MESH_THICKNESS / DISK_SIGMAS], (n, 1)),
-                        logit_opacity=np.full(n, math.log(MESH_OPACITY / (1.0 - MESH_OPACITY))), sh=np.zeros((n, (sh_degree + 1) ** 2, 3)), two_d=two_d)
-    colors = splats.colors if splats.colors is not None else np.full((n, 3), 0.8)
-    rest.sh[:, 0, :] = (np.asarray(colors, np.float64) - 0.5) / C0
+    colors = splats.colors if splats.colors is not None else np.full((len(splats), 3), 0.8)
+    rest = disk_gaussians(colors, sh_degree, two_d)
     t1, t2, nn = (getattr(splats, k).astype(np.float64) for k in ("tangent_u", "tangent_v", "normals"))
     return gaussians_from_frames(splats.positions, t1 * radius[:, None], t2 * radius[:, None], nn, t1, t2, nn,
                                  radius, rest)

@@ -80,6 +80,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--steps", type=_nonnegative_int, required=True, help="frames to simulate")
     s.add_argument("--export", help="directory for step_NNNNNN.ply files")
     s.add_argument("--every", type=_positive_int, default=1, help="export every k-th step (default 1)")
+    s.add_argument("--format", choices=["splats", "3dgs", "2dgs"], default="splats",
+                   help="export layout: the project's splat PLY (default), or standard 3DGS / 2DGS Gaussians "
+                        "(deformed covariances, turned SH) that Gaussian-splat viewers open")
     s.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"])
     s.add_argument("--quiet", action="store_true")
 
@@ -289,7 +292,7 @@ def cmd_simulate(args):
         check_output_dir(args.export, "--export")
     built = scene.build(config, arch=args.arch)
     print(json.dumps({k: v for k, v in simulate_export(built, args.steps, args.export, args.every,
-                                                       quiet=args.quiet).items() if k != "files"}),
+                                                       quiet=args.quiet, fmt=args.format).items() if k != "files"}),
           file=args.result)
 
 

@@ -153,9 +153,15 @@ def health_guard(built: BuiltScene) -> HealthGuard:
     return HealthGuard(built.sim, max_speed=sc["max_speed"], policy=sc["on_divergence"])
 
 
+EXPORT_FORMATS = ("splats", "3dgs", "2dgs")
+
+
 def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every: int = 1,
-                    quiet: bool = False) -> dict:
-    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically)."""
+                    quiet: bool = False, fmt: str = "splats") -> dict:
+    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically):
+    the project's splat layout, or standard 3DGS / 2DGS Gaussians (export_state_gaussians)."""
+    if fmt not in EXPORT_FORMATS:
+        raise InputError(f"--format {fmt!r}: allowed: {', '.join(EXPORT_FORMATS)}")
     if steps < 0:
         raise InputError(f"--steps must be >= 0, got {steps}")
     if every < 1:
@@ -174,7 +180,10 @@ def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every
             progress.update()
         if export_dir and step % every == 0:
             path = Path(export_dir) / f"step_{step:06d}.ply"
-            export_state_ply(sim, path)
+            if fmt == "splats":
+                export_state_ply(sim, path)
+            else:
+                export_state_gaussians(sim, path, two_d=fmt == "2dgs")
             written.append(str(path))
     progress.finish()
     return {"steps": steps, "resets": guard.resets, "files": written, "pieces": sim.n_pieces, "splats": m.n}
@@ -190,6 +199,43 @@ def export_state_ply(sim, path) -> None:
                              colors=m.color.to_numpy(), cluster_ids=own_clusters(sim))
     geometry.write_splats_ply(path, splats, extra={"object": m.host_object.astype(np.int32),
                                                    "piece": np.asarray(s.splat_pieces(), np.int32)})
+
+
+def state_gaussians(sim, two_d: bool = False):
+    """Every object's Gaussians now (captures.Capture, 3DGS or 2DGS): a capture's own
+    (covariance F Sigma F^T of each disk's local deformation, SH turned by its
+    rotation), a sampled object's disks as flat Gaussians of its colour."""
+    from . import captures
+    m = sim.model
+    frames = sim.frames()
+    x = sim.state.position.to_numpy()
+    turn = None  # rigid objects: F is the splat's rotation (the drawn frames also follow contact's nudges)
+    rests = []
+    for o, body in enumerate(m.bodies):
+        lo, hi = m.splat_start[o], m.splat_start[o + 1]
+        rest = body.gaussians if body.gaussians is not None else captures.disk_gaussians(m.host_color[lo:hi])
+        rests.append(captures.with_layout(rest, two_d))
+    degree = max(captures.sh_degree_of(r.sh.shape[1]) for r in rests)
+    parts = []
+    for o, rest in enumerate(rests):
+        lo, hi = m.splat_start[o], m.splat_start[o + 1]
+        sl = slice(lo, hi)
+        t1, t2, n0, r = m.host_tangent_u[sl], m.host_tangent_v[sl], m.host_normal[sl], m.host_radius[sl]
+        u, v, n = frames["axis_u"][sl], frames["axis_v"][sl], frames["normal"][sl]
+        if m.bodies[o].material.mode == "rigid":
+            if turn is None:
+                turn = captures.quaternion_matrices(sim.state.rotation.to_numpy().astype(np.float64))
+            rot = turn[sl]
+            u, v, n = (np.einsum("nij,nj->ni", rot, a) for a in (t1 * r[:, None], t2 * r[:, None], n0))
+        parts.append(captures.gaussians_from_frames(x[sl], u, v, n, t1, t2, n0, r,
+                                                    captures.with_sh_degree(rest, degree)))
+    return captures.concatenate(parts)
+
+
+def export_state_gaussians(sim, path, two_d: bool = False) -> None:
+    """One standard 3DGS (2DGS) PLY of the whole state (state_gaussians), written atomically."""
+    from . import captures
+    captures.write_capture(path, state_gaussians(sim, two_d))
 
 
 def own_clusters(sim) -> np.ndarray:
