@@ -154,11 +154,13 @@ class Capture:
     def colors(self) -> np.ndarray:
         return np.maximum(0.5 + C0 * self.f_dc, 0.0)
 
-    def sh(self) -> np.ndarray:
+    def sh(self, dtype=np.float64) -> np.ndarray:
         """(N, K, 3) SH coefficients, K = (degree + 1)^2, coefficient 0 the DC term."""
         k = self.f_rest.shape[1] // 3
-        rest = self.f_rest.reshape(len(self), 3, k).transpose(0, 2, 1)
-        return np.concatenate([self.f_dc[:, None, :], rest], axis=1)
+        out = np.empty((len(self), k + 1, 3), dtype)
+        out[:, 0, :] = self.f_dc
+        out[:, 1:, :] = self.f_rest.reshape(len(self), 3, k).transpose(0, 2, 1)
+        return out
 
     def subset(self, keep: np.ndarray) -> "Capture":
         return dataclasses.replace(self, positions=self.positions[keep], log_scales=self.log_scales[keep],
@@ -201,9 +203,14 @@ def read_capture(path: str | os.PathLike) -> Capture:
         raise InputError(f"{path}: f_rest properties are not numbered f_rest_0..f_rest_{len(rest) - 1}")
     if len(rest) not in (0, 9, 24, 45):
         raise InputError(f"{path}: {len(rest)} f_rest properties; allowed: 0, 9, 24 or 45 (SH degree 0-3)")
-    col = lambda cs: np.stack([vertex[c].astype(np.float64) for c in cs], axis=1)  # noqa: E731
+    if all(vertex.dtype.fields[c][0] == np.dtype("<f4") for c in names):  # the usual all-float32 file: one
+        table = vertex.view("<f4").reshape(len(vertex), len(names))       # (n, properties) view, a gather per group
+        index = {c: j for j, c in enumerate(names)}
+        col = lambda cs: table[:, [index[c] for c in cs]].astype(np.float64)  # noqa: E731
+    else:
+        col = lambda cs: np.stack([vertex[c].astype(np.float64) for c in cs], axis=1)  # noqa: E731
     cap = Capture(positions=col(["x", "y", "z"]), log_scales=col([f"scale_{i}" for i in range(n_scales)]),
-                  quaternions=col([f"rot_{i}" for i in range(4)]), logit_opacity=vertex["opacity"].astype(np.float64),
+                  quaternions=col([f"rot_{i}" for i in range(4)]), logit_opacity=col(["opacity"])[:, 0],
                   f_dc=col(["f_dc_0", "f_dc_1", "f_dc_2"]),
                   f_rest=col(rest) if rest else np.zeros((len(vertex), 0)),
                   normals=col(["nx", "ny", "nz"]) if "nx" in names else None, source=str(path), layout=layout)
@@ -457,7 +464,8 @@ def rotate_sh(sh: np.ndarray, rotation: np.ndarray) -> np.ndarray:
 class GaussianRest:
     """What a capture's disks keep of their Gaussians, in the disk frame (t1, t2, n):
     the standard deviations along t1, t2, n relative to the disk radius (n: 0 for
-    2DGS), the opacity, and the SH coefficients (N, K, 3) in the world rest frame."""
+    2DGS), the opacity, and the SH coefficients (N, K, 3) in the world rest frame
+    (float32, as files store them: a read keeps them exactly)."""
     rel_scales: np.ndarray    # (N, 3)
     logit_opacity: np.ndarray  # (N,) as stored (the opacity before its sigmoid)
     sh: np.ndarray            # (N, K, 3)
@@ -479,7 +487,7 @@ class GaussianRest:
         """The same Gaussians placed with a rotation (the SH turn with it)."""
         if np.allclose(rotation, np.eye(3)):
             return self
-        return dataclasses.replace(self, sh=rotate_sh(self.sh, rotation))
+        return dataclasses.replace(self, sh=rotate_sh(self.sh, rotation).astype(np.float32))
 
     def subset(self, keep) -> "GaussianRest":
         pick = lambda a: None if a is None else a[keep]  # noqa: E731
@@ -593,18 +601,20 @@ def capture_splats(cap: Capture, options: ImportOptions | None = None):
         report.thickness_ratio_median = float(np.median(ratio))
         report.thickness_ratio_p90 = float(np.quantile(ratio, 0.9))
     report.anisotropy_median = float(np.median(s_sorted[:, 0] / np.maximum(s_sorted[:, 1], 1e-30)))
-    sub = cap.subset(keep)
+    sub = cap if keep.all() else cap.subset(keep)
     colors = np.clip(sub.colors, 0.0, 1.0)
     splats = Splats(pos, normal, t1, t2, radius, colors=colors)
-    tree = cKDTree(pos)
-    k = min(2, n)
-    dist, _ = tree.query(pos, k=k)
-    splats.spacing = float(np.median(dist[:, -1])) if n > 1 else float(radius[0])
+    if n > 1:  # the median distance to the nearest other centre (of up to 20k of them)
+        probe = pos if n <= 20_000 else pos[np.random.default_rng(0).choice(n, 20_000, replace=False)]
+        dist, _ = cKDTree(pos).query(probe, k=2)
+        splats.spacing = float(np.median(dist[:, 1]))
+    else:
+        splats.spacing = float(radius[0])
     sign = np.ones((n, 3))
     sign[:, 2] = outward
     sign[:, 1] = np.sign(np.einsum("ni,ni->n", t2, rot[rows, :, order[:, 1]]))
     sign[sign == 0] = 1.0
-    rest = GaussianRest(rel, sub.logit_opacity, sub.sh(), two_d=cap.two_d, normals_stored=cap.normals is not None,
+    rest = GaussianRest(rel, sub.logit_opacity, sub.sh(np.float32), two_d=cap.two_d, normals_stored=cap.normals is not None,
                         axis_order=order.astype(np.int8), axis_sign=sign.astype(np.float32))
     rest = rest.turned(up)
     report.seconds = time.perf_counter() - t0
@@ -733,10 +743,24 @@ def concatenate(caps: list[Capture]) -> Capture:
                    layout=caps[0].layout)
 
 
-def mesh_gaussians(splats, sh_degree: int = 0, two_d: bool = False) -> Capture:
-    """A mesh's splats (geometry.Splats) as Gaussians (disk_gaussians)."""
+BAKE_LIGHT = (0.35, 0.8, 0.5)  # direction towards the light whose shading bake_shading paints in
+
+
+def bake_shading(colors: np.ndarray, normals: np.ndarray, ambient: float = 0.35) -> np.ndarray:
+    """Colours with a fixed light's Lambert shading painted in, as a photo capture
+    holds the lighting it was taken in (a mesh made into a capture-style file)."""
+    light = np.asarray(BAKE_LIGHT) / np.linalg.norm(BAKE_LIGHT)
+    lambert = np.clip(np.asarray(normals, np.float64) @ light, 0.0, 1.0)
+    return np.clip(np.asarray(colors, np.float64) * (ambient + (1.0 - ambient) * lambert)[:, None], 0.0, 1.0)
+
+
+def mesh_gaussians(splats, sh_degree: int = 0, two_d: bool = False, bake: bool = False) -> Capture:
+    """A mesh's splats (geometry.Splats) as Gaussians (disk_gaussians); `bake`: with
+    bake_shading's lighting in their colour."""
     radius = splats.radii.astype(np.float64)
     colors = splats.colors if splats.colors is not None else np.full((len(splats), 3), 0.8)
+    if bake:
+        colors = bake_shading(colors, splats.normals)
     rest = disk_gaussians(colors, sh_degree, two_d)
     t1, t2, nn = (getattr(splats, k).astype(np.float64) for k in ("tangent_u", "tangent_v", "normals"))
     return gaussians_from_frames(splats.positions, t1 * radius[:, None], t2 * radius[:, None], nn, t1, t2, nn,

@@ -94,6 +94,11 @@ def build_parser() -> argparse.ArgumentParser:
                     help="output layout: the project's splat PLY (default), or standard 3DGS / 2DGS Gaussians")
     sp.add_argument("--sh-degree", type=int, choices=[0, 1, 2, 3], default=0,
                     help="SH degree of a mesh's Gaussians (--format 3dgs/2dgs; higher degrees are zero)")
+    sp.add_argument("--color", type=float, nargs=3, metavar=("R", "G", "B"),
+                    help="a mesh's splat colour (default 0.8 grey)")
+    sp.add_argument("--bake-shading", action="store_true",
+                    help="--format 3dgs/2dgs of a mesh: paint a fixed light's shading into the colours, as a photo "
+                         "capture holds its lighting")
     sp.add_argument("--min-opacity", type=float, default=1.0 / 255.0, help="capture: drop Gaussians below this opacity")
     sp.add_argument("--up", choices=["+y", "-y", "+z", "-z", "+x", "-x"], default="+y",
                     help="capture: the file's up axis (COLMAP-based captures: -y)")
@@ -321,7 +326,10 @@ def cmd_splat(args):
     if args.format == "splats":
         geometry.write_splats_ply(out, splats)
     else:
-        captures.write_capture(out, captures.mesh_gaussians(splats, args.sh_degree, two_d=args.format == "2dgs"))
+        if args.color:
+            splats.colors = np.tile(np.clip(args.color, 0.0, 1.0), (len(splats), 1))
+        captures.write_capture(out, captures.mesh_gaussians(splats, args.sh_degree, two_d=args.format == "2dgs",
+                                                            bake=args.bake_shading))
     info["format"] = args.format
     info["output"] = str(out)
     info["file_bytes"] = out.stat().st_size

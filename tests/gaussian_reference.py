@@ -1,7 +1,7 @@
 """A NumPy renderer of Gaussian splats written from the 3DGS paper's equations
 (Kerbl et al. 2023, eqs. 2-3; EWA, Zwicker et al. 2001) and the reference
 rasteriser's constants, for the tests of render/gaussians.py: one Gaussian at a
-time in depth order over the pixels of its 3-sigma box."""
+time in depth order over the pixels of its 3-sigma ellipse."""
 import numpy as np
 
 from taichi_splat.captures import quaternion_matrices, sh_colors
@@ -38,19 +38,18 @@ def render_reference(cap, camera, width, height, background=(1.0, 1.0, 1.0)):
         if det <= 0:
             continue
         conic = np.linalg.inv(cov)
-        mid = 0.5 * np.trace(cov)
-        rad = np.ceil(3.0 * np.sqrt(mid + np.sqrt(max(0.1, mid * mid - det))))
+        rx, ry = 3.0 * np.sqrt(cov[0, 0]) + 1, 3.0 * np.sqrt(cov[1, 1]) + 1  # (a pixel more than the 3-sigma box)
         mx = fx * t[i, 0] / tz + 0.5 * width - 0.5          # pixel centres at integers, x right
         my = fy * t[i, 1] / tz + 0.5 * height - 0.5         # y up (row 0 the bottom)
-        x0, x1 = int(max(np.floor(mx - rad), 0)), int(min(np.ceil(mx + rad) + 1, width))
-        y0, y1 = int(max(np.floor(my - rad), 0)), int(min(np.ceil(my + rad) + 1, height))
+        x0, x1 = int(max(np.floor(mx - rx), 0)), int(min(np.ceil(mx + rx) + 1, width))
+        y0, y1 = int(max(np.floor(my - ry), 0)), int(min(np.ceil(my + ry) + 1, height))
         if x0 >= x1 or y0 >= y1:
             continue
         px, py = xs[y0:y1, x0:x1], ys[y0:y1, x0:x1]
         d = np.stack([mx - px, my - py], -1)
         power = -0.5 * np.einsum("...i,ij,...j->...", d, conic, d)
         alpha = np.minimum(0.99, opacity[i] * np.exp(power))
-        alpha[power > 0] = 0.0
+        alpha[power < -4.5] = 0.0                       # cut at the 3-sigma ellipse
         sl = (slice(y0, y1), slice(x0, x1))
         live = (alpha >= 1.0 / 255.0) & ~done[sl]
         test = trans[sl] * (1 - alpha)

@@ -8,13 +8,15 @@ Zwicker et al. 2001), in Taichi:
    F^T of the disk's local deformation F), projected as ``Sigma' = J W Sigma W^T
    J^T`` with 0.3 px^2 added to the diagonal, its conic (the inverse), a 3-sigma
    pixel box, and its colour: the SH of degree 0-3 evaluated for the view
-   direction turned into the rest frame (the rotation of F), 0.5 + sum c Y,
+   direction turned into the rest frame (the rotation of the disk's frame), 0.5 + sum c Y,
    clamped at 0;
 2. the Gaussians sorted by view depth (NumPy's stable argsort of the centres'
    depths) and listed per 16 x 16 pixel tile in that order;
 3. one thread per tile composites every pixel front to back:
-   ``alpha = min(0.99, opacity exp(-d^T Sigma'^-1 d / 2))``, skipped below
-   1/255, ``C += T alpha c``, ``T *= 1 - alpha``, stopping before T falls under
+   ``alpha = min(0.99, opacity exp(-d^T Sigma'^-1 d / 2))`` inside the 3-sigma
+   ellipse (the reference rasteriser evaluates a Gaussian over the whole of every
+   tile its 3-sigma circle touches; beyond 3 sigma alpha is under 1.1 % of the
+   opacity), skipped below 1/255, ``C += T alpha c``, ``T *= 1 - alpha``, stopping before T falls under
    1e-4; then ``C + T background``.
 
 A 2DGS Gaussian (no third axis) is evaluated instead where the pixel ray meets
@@ -36,7 +38,8 @@ ALPHA_MIN = 1.0 / 255.0
 ALPHA_MAX = 0.99
 T_MIN = 1e-4
 LOW_PASS = 0.3       # pixels^2 added to the projected covariance
-SIGMAS = 3.0         # a Gaussian's pixel box reaches 3 standard deviations
+SIGMAS = 3.0         # a Gaussian is cut at 3 standard deviations (its ellipse and that ellipse's box)
+CUT_POWER = -0.5 * SIGMAS * SIGMAS
 SH_MAX = 16
 
 __all__ = ["GaussianRenderer"]
@@ -91,6 +94,7 @@ class GaussianRenderer(RasterTarget):
         self.g_color = ti.Vector.field(3, ti.f32, shape=n)
         self.g_cc, self.g_da, self.g_db, self.g_pn = vec(), vec(), vec(), vec()  # 2D Gaussians: plane and dual axes
         self.g_box = ti.Vector.field(4, ti.i32, shape=n)     # tile range x0, x1, y0, y1 (empty: not drawn)
+        self.g_pbox = ti.Vector.field(4, ti.i32, shape=n)    # pixel range x0, x1, y0, y1 of its 3-sigma box
         self.order = ti.field(ti.i32, shape=n)
         self.ntx = (self.width + TILE - 1) // TILE
         self.nty = (self.height + TILE - 1) // TILE
@@ -98,6 +102,11 @@ class GaussianRenderer(RasterTarget):
         self.tile_start = ti.field(ti.i32, shape=self.ntx * self.nty)
         self.bg_color = ti.Vector.field(3, ti.f32, shape=(self.width, self.height))
         self.bg_depth = ti.field(ti.f32, shape=(self.width, self.height))
+        # per-pixel compositing state (one thread owns a tile's pixels)
+        self.px_trans = ti.field(ti.f32, shape=(self.width, self.height))
+        self.px_col = ti.Vector.field(3, ti.f32, shape=(self.width, self.height))
+        self.px_near = ti.field(ti.f32, shape=(self.width, self.height))
+        self.px_done = ti.field(ti.i32, shape=(self.width, self.height))
         self.n_drawn = 0
         self._list_cap = 0
         self._tile_list = None
@@ -202,16 +211,21 @@ class GaussianRenderer(RasterTarget):
                 det = cxx * cyy - cxy * cxy
                 if det > 0.0:
                     self.g_conic[i] = ti.math.vec3(cyy / det, -cxy / det, cxx / det)
-                    mid = 0.5 * (cxx + cyy)
-                    lam = mid + ti.sqrt(ti.max(0.1, mid * mid - det))
-                    rad = ti.ceil(SIGMAS * ti.sqrt(lam))
+                    # the exact box of the 3-sigma ellipse (half widths 3 sqrt of the diagonal)
+                    hx = SIGMAS * ti.sqrt(cxx)
+                    hy = SIGMAS * ti.sqrt(cyy)
                     mx = fx * t[0] / tz + 0.5 * self.width - 0.5
                     my = fy * t[1] / tz + 0.5 * self.height - 0.5
                     self.g_mean[i] = ti.math.vec2(mx, my)
-                    x0 = ti.max(ti.cast(ti.floor((mx - rad) / TILE), ti.i32), 0)
-                    x1 = ti.min(ti.cast(ti.floor((mx + rad) / TILE), ti.i32) + 1, self.ntx)
-                    y0 = ti.max(ti.cast(ti.floor((my - rad) / TILE), ti.i32), 0)
-                    y1 = ti.min(ti.cast(ti.floor((my + rad) / TILE), ti.i32) + 1, self.nty)
+                    px0 = ti.max(ti.cast(ti.ceil(mx - hx), ti.i32), 0)
+                    px1 = ti.min(ti.cast(ti.floor(mx + hx), ti.i32) + 1, self.width)
+                    py0 = ti.max(ti.cast(ti.ceil(my - hy), ti.i32), 0)
+                    py1 = ti.min(ti.cast(ti.floor(my + hy), ti.i32) + 1, self.height)
+                    self.g_pbox[i] = ti.math.ivec4(px0, px1, py0, py1)
+                    x0, x1, y0, y1 = 0, 0, 0, 0
+                    if px0 < px1 and py0 < py1:
+                        x0, x1 = px0 // TILE, (px1 - 1) // TILE + 1
+                        y0, y1 = py0 // TILE, (py1 - 1) // TILE + 1
                     if x0 < x1 and y0 < y1:
                         self.g_box[i] = ti.math.ivec4(x0, x1, y0, y1)
                         self.g_depth[i] = tz
@@ -226,14 +240,16 @@ class GaussianRenderer(RasterTarget):
                             self.g_db[i] = ti.math.vec3(0.0)
                         self.g_pn[i] = a1.cross(a2)
                         self.g_cc[i] = t
-                    # the view direction in the rest frame: turned back by the rotation of F
-                    fu = u[i] / r
-                    fv = v[i] / r
-                    m = ti.Matrix.cols([fu, fv, nn])
-                    b = ti.Matrix.cols([self.rest_t1[i], self.rest_t2[i], self.rest_n[i]])
-                    rot, _ = ti.polar_decompose(m @ b.transpose())
+                    # the view direction in the rest frame: turned back by the rotation of the
+                    # disk's frame (F t1, F t2 orthonormalised: exact for a rigid motion, and
+                    # within the strain of the rotation of F otherwise; the export uses the polar)
+                    e1 = u[i].normalized()
+                    e3 = u[i].cross(v[i]).normalized()
+                    e2 = e3.cross(e1)
                     d = (c[i] - self.cam_vec[0]).normalized()
-                    self.g_color[i] = _sh_color(self.sh, i, self.degree[None], rot.transpose() @ d)
+                    local = ti.math.vec3(d.dot(e1), d.dot(e2), d.dot(e3))
+                    rest_d = local[0] * self.rest_t1[i] + local[1] * self.rest_t2[i] + local[2] * self.rest_n[i]
+                    self.g_color[i] = _sh_color(self.sh, i, self.degree[None], rest_d)
 
     @ti.kernel
     def _count(self, m: ti.i32) -> ti.i32:
@@ -267,59 +283,84 @@ class GaussianRenderer(RasterTarget):
                     self.tile_cnt[t] += 1
 
     @ti.func
-    def _alpha(self, i: ti.i32, px: ti.i32, py: ti.i32) -> ti.f32:
+    def _alpha_2d(self, i: ti.i32, px: ti.i32, py: ti.i32, op: ti.f32) -> ti.f32:
+        """A 2D Gaussian at a pixel: where the pixel ray meets its plane, with the
+        2DGS screen-space floor exp(-|x - c|^2)."""
         d = self.g_mean[i] - ti.math.vec2(ti.cast(px, ti.f32), ti.cast(py, ti.f32))
-        power = 0.0
-        if self.drawn[i] == 2:
-            rho = 2.0 * d.norm_sqr()  # the screen-space floor: exp(-|d|^2)
-            ray = self._pixel_dir_cam(px, py)
-            pn = self.g_pn[i]
-            den = ray.dot(pn)
-            if den != 0.0:
-                off = (self.g_cc[i].dot(pn) / den) * ray - self.g_cc[i]
-                s, tt = off.dot(self.g_da[i]), off.dot(self.g_db[i])
-                rho = ti.min(rho, s * s + tt * tt)
-            power = -0.5 * rho
-        else:
-            q = self.g_conic[i]
-            power = -0.5 * (q[0] * d[0] * d[0] + q[2] * d[1] * d[1]) - q[1] * d[0] * d[1]
-        alpha = 0.0
-        if power <= 0.0:
-            alpha = ti.min(ALPHA_MAX, self.opacity[i] * ti.exp(power))
-        return alpha
+        rho = 2.0 * d.norm_sqr()
+        ray = self._pixel_dir_cam(px, py)
+        pn = self.g_pn[i]
+        den = ray.dot(pn)
+        if den != 0.0:
+            off = (self.g_cc[i].dot(pn) / den) * ray - self.g_cc[i]
+            s, tt = off.dot(self.g_da[i]), off.dot(self.g_db[i])
+            rho = ti.min(rho, s * s + tt * tt)
+        return ti.min(ALPHA_MAX, op * ti.exp(-0.5 * rho))
 
     @ti.kernel
     def _composite(self, lst: ti.template()):
+        """One thread per tile; the tile's Gaussians in depth order, each over the
+        pixels of its box only, each pixel front to back until it is done (its
+        transmittance would fall under T_MIN, or the background is nearer)."""
         ti.loop_config(block_dim=1)
         for t in range(self.ntx * self.nty):
             tx0 = (t % self.ntx) * TILE
             ty0 = (t // self.ntx) * TILE
+            tx1 = ti.min(tx0 + TILE, self.width)
+            ty1 = ti.min(ty0 + TILE, self.height)
+            for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
+                self.px_trans[px, py] = 1.0
+                self.px_col[px, py] = ti.math.vec3(0.0)
+                self.px_near[px, py] = ti.math.inf
+                self.px_done[px, py] = 0
+                self.ids[px, py] = -1  # the Gaussian that takes the transmittance below 1/2
+            left = (tx1 - tx0) * (ty1 - ty0)  # pixels not done yet
             k0 = self.tile_start[t]
-            k1 = k0 + self.tile_cnt[t]
-            for px, py in ti.ndrange((tx0, ti.min(tx0 + TILE, self.width)), (ty0, ti.min(ty0 + TILE, self.height))):
-                trans = 1.0
-                col = ti.math.vec3(0.0)
+            for k in range(k0, k0 + self.tile_cnt[t]):
+                if left == 0:
+                    break
+                i = lst[k]
+                b = self.g_pbox[i]
+                zi = self.g_depth[i]
+                q = self.g_conic[i]          # loaded once per Gaussian, not per pixel
+                mean = self.g_mean[i]
+                op = self.opacity[i]
+                colr = self.g_color[i]
+                flat = self.drawn[i] == 2
+                for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
+                    dx = mean[0] - ti.cast(px, ti.f32)
+                    for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
+                        if self.px_done[px, py] == 0:
+                            if zi > self.bg_depth[px, py]:  # sorted: every later one is behind it too
+                                self.px_done[px, py] = 1
+                                left -= 1
+                            else:
+                                alpha = 0.0
+                                if flat:
+                                    alpha = self._alpha_2d(i, px, py, op)
+                                else:
+                                    dy = mean[1] - ti.cast(py, ti.f32)
+                                    power = -0.5 * (q[0] * dx * dx + q[2] * dy * dy) - q[1] * dx * dy
+                                    if power >= CUT_POWER:
+                                        alpha = ti.min(ALPHA_MAX, op * ti.exp(power))
+                                if alpha >= ALPHA_MIN:
+                                    trans = self.px_trans[px, py]
+                                    test = trans * (1.0 - alpha)
+                                    if test < T_MIN:
+                                        self.px_done[px, py] = 1
+                                        left -= 1
+                                    else:
+                                        self.px_col[px, py] += trans * alpha * colr
+                                        if trans >= 0.5 and test < 0.5:
+                                            self.ids[px, py] = i
+                                        self.px_trans[px, py] = test
+                                        self.px_near[px, py] = ti.min(self.px_near[px, py], zi)
+            for px, py in ti.ndrange((tx0, tx1), (ty0, ty1)):
                 behind = self.bg_depth[px, py]
-                nearest = ti.math.inf
-                first = -1  # the Gaussian that takes the transmittance below 1/2 (the pixel's id)
-                for k in range(k0, k1):
-                    i = lst[k]
-                    if self.g_depth[i] > behind:  # the list is sorted: every later one is behind too
-                        break
-                    alpha = self._alpha(i, px, py)
-                    if alpha >= ALPHA_MIN:
-                        test = trans * (1.0 - alpha)
-                        if test < T_MIN:
-                            break
-                        col += trans * alpha * self.g_color[i]
-                        if trans >= 0.5 and test < 0.5:
-                            first = i
-                        trans = test
-                        nearest = ti.min(nearest, self.g_depth[i])
-                self.image[px, py] = ti.math.clamp(col + trans * self.bg_color[px, py], 0.0, 1.0)
-                self.ids[px, py] = first
-                self.depth_out[px, py] = ti.select(nearest < behind, nearest, behind)
-
+                self.image[px, py] = ti.math.clamp(self.px_col[px, py] + self.px_trans[px, py] * self.bg_color[px, py],
+                                                   0.0, 1.0)
+                near = self.px_near[px, py]
+                self.depth_out[px, py] = ti.select(near < behind, near, behind)
 
 
 @ti.kernel
