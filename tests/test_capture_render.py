@@ -148,3 +148,26 @@ def test_turned_capture_equals_the_counter_turned_camera(renderer):
     still = C.GaussianRest(rest.rel_scales, rest.logit_opacity, C.rotate_sh(rest.sh, rot.T), two_d=False)
     wrong = draw(renderer, splats, still, back)
     assert np.abs(wrong.astype(float) - plain).mean() > 2.0
+
+
+def test_shipped_capture_scene_draws_its_gaussians_over_the_opaque_pass():
+    """capture_press: its capture is drawn by the Gaussian rasteriser (its file's colours,
+    the probe and floor from the opaque pass behind and in front), not by the opaque one."""
+    from taichi_splat import scene
+    from taichi_splat.pipeline import SceneRenderer, state_gaussians
+    built = scene.build(scene.load_scene_dict(scene.find_scene("capture_press")), resolution=(80, 60))
+    r = SceneRenderer(built)
+    assert r.gaussians is not None and int(r.gaussians.drawn.to_numpy().sum()) == built.sim.num_splats
+    img = r.render().astype(float)
+    ids = r.gaussians.ids_numpy()
+    covered = ids >= 0
+    assert 0.1 < covered.mean() < 0.6
+    assert np.all(r.splats.ids_numpy()[covered] < 0)  # the opaque pass drew none of the capture
+    cap = C.read_capture(scene.find_scene("capture_press").with_name("capture_blob.ply"))
+    seen, own = img[covered].mean(0), cap.colors.mean(0)  # its own colours (their hue: the lit side faces us)
+    assert np.abs(seen / seen.sum() - own / own.sum()).max() < 0.03
+    # written back before any step: the file's Gaussians, moved onto the ground
+    out = state_gaussians(built.sim)
+    shift = out.positions.mean(0) - cap.positions.mean(0)
+    assert np.abs(out.positions - cap.positions - shift).max() < 1e-5
+    assert np.abs(out.log_scales - cap.log_scales).max() < 1e-5 and np.abs(out.f_dc - cap.f_dc).max() < 1e-5
