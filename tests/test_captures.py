@@ -208,6 +208,9 @@ def test_gaussian_file_as_mesh_points_to_splats(tmp_path):
     r = run_cli("simulate", str(tmp_path / "s.toml"), "--steps", "0")
     assert r.returncode == 2
     assert "cap.ply" in r.stderr and "is a Gaussian-splat capture, not a mesh" in r.stderr and "splats =" in r.stderr
+    (tmp_path / "s.toml").write_text('[[objects]]\nsplats = "gone.ply"\n')
+    r = run_cli("simulate", str(tmp_path / "s.toml"), "--steps", "0")
+    assert r.returncode == 2 and "s.toml: objects[0]:" in r.stderr and "gone.ply: no such Gaussian-splat file" in r.stderr
 
 
 def test_options_opacity_crop_component_and_up():

@@ -107,7 +107,7 @@ BAD_SCENES = [
     ("[[objects]]\nshape = 'sphere'\ncount = 'many'\n", "objects[0].count = 'many' is invalid; allowed: an integer"),
     ("[[objects]]\nshape = 'sphere'\n[objects.material]\nalpha = nan\n", "objects[0].material.alpha = nan"),
     ("[[objects]]\nshape = 'sphere'\ncount = 900000000\n", "objects[0].count"),
-    ("[[objects]]\nshape = 'sphere'\nmesh = 'a.obj'\n", "exactly one of 'shape' and 'mesh'"),
+    ("[[objects]]\nshape = 'sphere'\nmesh = 'a.obj'\n", "exactly one of 'shape', 'mesh' and 'splats'"),
     ("[[objects]]\nmesh = 'missing.obj'\n", "missing.obj: no such mesh file"),
     ("[scene]\nname = 'x'\n", "missing required key 'objects'"),
     ("[render]\nresolution = [10, 10]\n[[objects]]\nshape = 'sphere'\n", "render.resolution"),
