@@ -126,7 +126,7 @@ class Capture:
     quaternions: np.ndarray      # (N, 4) w, x, y, z, normalised
     logit_opacity: np.ndarray    # (N,)
     f_dc: np.ndarray             # (N, 3)
-    f_rest: np.ndarray           # (N, 3 (K - 1)) by channel: red 0..K-2, green, blue
+    f_rest: np.ndarray           # (N, 3 (K - 1)) by channel: red 0..K-2, green, blue (float32 when read)
     normals: np.ndarray | None = None  # (N, 3) nx ny nz as stored (None: absent)
     source: str = "<capture>"
     layout: str = "3dgs"         # 3dgs | 2dgs | supersplat (read); what a writer writes: 3dgs | 2dgs
@@ -206,13 +206,18 @@ def read_capture(path: str | os.PathLike) -> Capture:
     if all(vertex.dtype.fields[c][0] == np.dtype("<f4") for c in names):  # the usual all-float32 file: one
         table = vertex.view("<f4").reshape(len(vertex), len(names))       # (n, properties) view, a gather per group
         index = {c: j for j, c in enumerate(names)}
-        col = lambda cs: table[:, [index[c] for c in cs]].astype(np.float64)  # noqa: E731
+
+        def col(cs, t=np.float64):
+            idx = [index[c] for c in cs]
+            if idx == list(range(idx[0], idx[0] + len(idx))):  # consecutive (as writers store them): a slice,
+                return table[:, idx[0]:idx[0] + len(idx)].astype(t)  # ten times faster than a fancy gather
+            return table[:, idx].astype(t)
     else:
-        col = lambda cs: np.stack([vertex[c].astype(np.float64) for c in cs], axis=1)  # noqa: E731
+        col = lambda cs, t=np.float64: np.stack([vertex[c].astype(t) for c in cs], axis=1)  # noqa: E731
     cap = Capture(positions=col(["x", "y", "z"]), log_scales=col([f"scale_{i}" for i in range(n_scales)]),
                   quaternions=col([f"rot_{i}" for i in range(4)]), logit_opacity=col(["opacity"])[:, 0],
                   f_dc=col(["f_dc_0", "f_dc_1", "f_dc_2"]),
-                  f_rest=col(rest) if rest else np.zeros((len(vertex), 0)),
+                  f_rest=col(rest, np.float32) if rest else np.zeros((len(vertex), 0), np.float32),  # as stored
                   normals=col(["nx", "ny", "nz"]) if "nx" in names else None, source=str(path), layout=layout)
     _check_finite(cap, path)
     cap.quaternions = _normalised_quaternions(cap.quaternions, path)
@@ -606,7 +611,7 @@ def capture_splats(cap: Capture, options: ImportOptions | None = None):
     splats = Splats(pos, normal, t1, t2, radius, colors=colors)
     if n > 1:  # the median distance to the nearest other centre (of up to 20k of them)
         probe = pos if n <= 20_000 else pos[np.random.default_rng(0).choice(n, 20_000, replace=False)]
-        dist, _ = cKDTree(pos).query(probe, k=2)
+        dist, _ = cKDTree(pos, balanced_tree=False, compact_nodes=False).query(probe, k=2)
         splats.spacing = float(np.median(dist[:, 1]))
     else:
         splats.spacing = float(radius[0])
