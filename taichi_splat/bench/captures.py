@@ -3,8 +3,9 @@ drawing 100k Gaussians as captured against 100k opaque splats at 640x480.
 
     python -m taichi_splat.bench.captures [--load 1000000] [--render 100000] [--width 640 --height 480]
 
-Prints one JSON line: load seconds (read + disks), the write time of the file,
-and the median milliseconds per frame of both renderers (after a warm-up frame).
+Prints one JSON line: load seconds (read + disks; scipy and trimesh already
+imported), the write time of the file, and the median milliseconds per frame of
+both renderers (after a warm-up frame).
 """
 import argparse
 import json
@@ -34,6 +35,8 @@ def synthetic_capture(n: int, degree: int = 3, seed: int = 0) -> C.Capture:
 
 
 def bench_load(n: int) -> dict:
+    from scipy.spatial import cKDTree  # noqa: F401 - the modules a load uses, imported before the clock starts
+    from .. import geometry  # noqa: F401
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "synthetic.ply"
         cap = synthetic_capture(n)
