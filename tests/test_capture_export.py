@@ -95,10 +95,16 @@ friction = 0.8
 
 
 def test_elastic_press_changes_covariances_as_the_frames_say(tmp_path):
+    """(And in the same simulation, to compile it once: a sampled sphere exported as 2DGS, and a
+    physical capture cut in two.)"""
     from taichi_splat import scene
     from taichi_splat.pipeline import simulate_export, state_gaussians
     cap = anisotropic_capture(n=500, degree=1, seed=2)
     C.write_capture(tmp_path / "cap.ply", cap)
+    from taichi_splat import geometry
+    mesh, label = geometry.load_mesh("sphere", size=0.3)
+    ball = geometry.sample_splats(mesh, count=300, seed=0, label=label)
+    C.write_capture(tmp_path / "ball.ply", C.mesh_gaussians(ball, sh_degree=1))
     (tmp_path / "s.toml").write_text("""
 [scene]
 substeps = 4
@@ -115,21 +121,44 @@ count = 300
 clusters = 4
 position = [1.5, 0.3, 0.0]
 color = [0.2, 0.6, 0.9]
+[[objects]]
+name = "cut rubber"
+splats = "ball.ply"
+position = [-1.5, 0.6, 0.0]
+clusters = 8
+[objects.material]
+preset = "silicone"
+[[tools.cuts]]
+time = 0.05
+point = [-1.5, 0.6, 0.0]
+normal = [1.0, 0.0, 0.0]
+radius = 0.5
 [[tools.probes]]
 radius = 0.3
 keyframes = [[0.0, 0.0, 1.3, 0.0], [0.4, 0.0, 0.75, 0.0]]
 """)
     built = scene.build(scene.load_scene_dict(tmp_path / "s.toml"))
-    res = simulate_export(built, 12, str(tmp_path / "out"), every=12, quiet=True, fmt="2dgs")
     sim = built.sim
+    pieces0 = sim.n_pieces
+    res = simulate_export(built, 12, str(tmp_path / "out"), every=12, quiet=True, fmt="2dgs")
     n = len(cap)
+    # the third object, a capture of a physical material (a shell), was cut in two by the disk cut
+    # along its plane, and fell onto the ground, not through it
+    assert sim.model.bodies[2].material.physical() and sim.n_pieces >= pieces0 + 1
+    lo = int(sim.model.splat_start[2])
+    x = sim.positions()[lo:]
+    piece = np.asarray(sim.state.splat_pieces())[lo:]
+    side = sim.model.host_rest_position[lo:, 0] < -1.5  # the side of the plane each splat started on
+    assert not set(piece[side]) & set(piece[~side])
+    assert -0.02 < x[:, 1].min() < 0.6 - 0.3 - 0.05
     # the 2DGS export holds both objects: the sphere's disks as flat Gaussians of its colour,
     # which read back as its disks (at rest, step 0)
     flat = C.read_capture(res["files"][-1])
     assert flat.layout == "2dgs" and len(flat) == sim.num_splats
-    assert np.allclose(flat.colors[n:], [0.2, 0.6, 0.9], atol=1e-5)
+    sphere = slice(n, lo)
+    assert np.allclose(flat.colors[sphere], [0.2, 0.6, 0.9], atol=1e-5)
     disks, _, _ = C.load_capture_splats(res["files"][0])
-    assert np.allclose(disks.radii[n:], sim.model.host_radius[n:], rtol=1e-4)
+    assert np.allclose(disks.radii[sphere], sim.model.host_radius[sphere], rtol=1e-4)
     out = state_gaussians(sim)
     C.write_capture(tmp_path / "pressed.ply", out)
     out = C.read_capture(tmp_path / "pressed.ply").subset(slice(0, n))

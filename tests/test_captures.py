@@ -265,9 +265,9 @@ def test_scene_object_and_cli_import(tmp_path):
     (tmp_path / "s.toml").write_text('[render]\nresolution = [64, 48]\n[[objects]]\nsplats = "cap.ply"\n'
                                      'size = 0.3\nposition = [0, 0.6, 0]\nclusters = 4\n'
                                      '[objects.capture]\nmin_opacity = 0.5\n')
-    r = run_cli("simulate", str(tmp_path / "s.toml"), "--steps", "2")
+    r = run_cli("simulate", str(tmp_path / "s.toml"), "--steps", "0")
     assert r.returncode == 0, r.stderr
-    assert "Gaussians (SH degree 1) as disks" in r.stderr and "below min_opacity" in r.stderr
+    assert '"splats": ' in r.stdout and "Gaussians (SH degree 1) as disks" in r.stderr and "below min_opacity" in r.stderr
     r = run_cli("splat", str(tmp_path / "cap.ply"), "-o", str(tmp_path / "disks.ply"))
     assert r.returncode == 0, r.stderr
     from taichi_splat.geometry import read_splats_ply
