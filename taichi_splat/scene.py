@@ -433,6 +433,9 @@ def _captured(path: str, size: float | None, scale: float, recentre: bool, min_o
     splats, gaussians, report = load_capture_splats(path, ImportOptions(
         min_opacity=min_opacity, crop_min=crop_min, crop_max=crop_max, largest_component=largest_component, up=up))
     warnings.warn(report.line())
+    if len(splats) > MAX_TOTAL_SPLATS:
+        raise InputError(f"{path}: {len(splats)} Gaussians are kept, above the limit of {MAX_TOTAL_SPLATS} splats; "
+                         "raise [objects.capture] min_opacity or give a crop box")
     lo, hi = splats.positions.min(0), splats.positions.max(0)
     matrix = np.eye(4)
     if recentre:
