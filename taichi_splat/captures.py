@@ -186,8 +186,8 @@ def read_capture(path: str | os.PathLike) -> Capture:
     names = vertex.dtype.names or ()
     layout = gaussian_layout(names)
     if layout is None:
-        hint = (" (a taichi_splat splat PLY: give it as a scene's splat file? it is read by "
-                "geometry.read_splats_ply)" if "radius" in names else "")
+        hint = (" (it is a taichi_splat splat PLY, e.g. from `simulate --export`; write Gaussians with "
+                "--format 3dgs)" if "radius" in names else "")
         raise InputError(f"{path}: not a Gaussian-splat PLY: its vertex element has no f_dc_0/scale_0/rot_0 or "
                          f"packed_position property{hint}")
     if layout == "supersplat":
