@@ -37,6 +37,12 @@ class SceneRenderer:
         m = sim.model
         is_points = np.array([b.primitive == "points" for b in m.bodies])[m.host_object]
         self.point_ids = np.flatnonzero(is_points)
+        self.gaussians = capture_renderer(sim, w, h, shading)
+        if self.gaussians is not None:  # the opaque pass draws the rest, from axes without the captures'
+            import taichi as ti
+            self._masked = tuple(ti.Vector.field(3, ti.f32, shape=m.n) for _ in range(2))
+            self._hidden = ti.field(ti.i32, shape=m.n)
+            self._hidden.from_numpy((self.gaussians.drawn.to_numpy()[:m.n] != 0).astype(np.int32))
         self.points = None
         if len(self.point_ids):
             self.points = PointRenderer(w, h, len(self.point_ids), point_size=1, shading=shading)
@@ -51,8 +57,19 @@ class SceneRenderer:
         fields = self.sim.render_fields()
         tools = self.tools()
         self.splats.set_tools(tools)
-        self.splats.render(self.camera, *fields, **self.sim.shading_fields())
-        image = self.splats.to_numpy()
+        front = self.splats
+        if self.gaussians is None:
+            self.splats.render(self.camera, *fields, **self.sim.shading_fields())
+            image = self.splats.to_numpy()
+        else:
+            from .render.gaussians import masked_axes
+            pos, au, av, nrm, n = fields[0], fields[1], fields[2], fields[3], fields[-1]
+            masked_axes(au, av, self._hidden, *self._masked, n)
+            self.splats.render(self.camera, pos, *self._masked, *fields[3:], **self.sim.shading_fields())
+            self.gaussians.render(self.camera, pos, au, av, nrm, background=self.splats.to_numpy(),
+                                  background_depth=self.splats.depth_numpy())
+            image = self.gaussians.to_numpy()
+            front = self.gaussians
         if self.points is None:
             return image
         ids = self.point_ids
@@ -62,9 +79,33 @@ class SceneRenderer:
         self.points.set_tools(tools)  # both draw them: each image is right where its objects are nearer
         self.points.render(self.camera, x, n, col)
         pimg = self.points.to_numpy()
-        nearer = self.points.depth_numpy() < self.splats.depth_numpy()
+        nearer = self.points.depth_numpy() < front.depth_numpy()
         image[nearer] = pimg[nearer]
         return image
+
+
+def capture_renderer(sim, width: int, height: int, shading):
+    """A GaussianRenderer for the scene's captures drawn as captured (None: there are none)."""
+    m = sim.model
+    bodies = [(o, b) for o, b in enumerate(m.bodies) if b.gaussians is not None and b.look == "captured"]
+    if not bodies:
+        return None
+    from .render.gaussians import GaussianRenderer
+    k = max(b.gaussians.sh.shape[1] for _, b in bodies)
+    rel = np.zeros((m.n, 3))
+    opacity = np.zeros(m.n)
+    sh = np.zeros((m.n, k, 3), np.float32)
+    drawn = np.zeros(m.n, np.int32)
+    for o, b in bodies:
+        lo, hi = m.splat_start[o], m.splat_start[o + 1]
+        g = b.gaussians
+        rel[lo:hi], opacity[lo:hi] = g.rel_scales, g.opacity
+        sh[lo:hi, :g.sh.shape[1]] = g.sh
+        drawn[lo:hi] = 2 if g.two_d else 1
+    renderer = GaussianRenderer(width, height, m.n)
+    renderer.shading = shading
+    renderer.set_gaussians(m.host_tangent_u, m.host_tangent_v, m.host_normal, m.host_radius, rel, opacity, sh, drawn)
+    return renderer
 
 
 def hide_point_primitives(sim, ids) -> None:
@@ -112,9 +153,15 @@ def health_guard(built: BuiltScene) -> HealthGuard:
     return HealthGuard(built.sim, max_speed=sc["max_speed"], policy=sc["on_divergence"])
 
 
+EXPORT_FORMATS = ("splats", "3dgs", "2dgs")
+
+
 def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every: int = 1,
-                    quiet: bool = False) -> dict:
-    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically)."""
+                    quiet: bool = False, fmt: str = "splats") -> dict:
+    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically):
+    the project's splat layout, or standard 3DGS / 2DGS Gaussians (export_state_gaussians)."""
+    if fmt not in EXPORT_FORMATS:
+        raise InputError(f"--format {fmt!r}: allowed: {', '.join(EXPORT_FORMATS)}")
     if steps < 0:
         raise InputError(f"--steps must be >= 0, got {steps}")
     if every < 1:
@@ -133,7 +180,10 @@ def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every
             progress.update()
         if export_dir and step % every == 0:
             path = Path(export_dir) / f"step_{step:06d}.ply"
-            export_state_ply(sim, path)
+            if fmt == "splats":
+                export_state_ply(sim, path)
+            else:
+                export_state_gaussians(sim, path, two_d=fmt == "2dgs")
             written.append(str(path))
     progress.finish()
     return {"steps": steps, "resets": guard.resets, "files": written, "pieces": sim.n_pieces, "splats": m.n}
@@ -149,6 +199,43 @@ def export_state_ply(sim, path) -> None:
                              colors=m.color.to_numpy(), cluster_ids=own_clusters(sim))
     geometry.write_splats_ply(path, splats, extra={"object": m.host_object.astype(np.int32),
                                                    "piece": np.asarray(s.splat_pieces(), np.int32)})
+
+
+def state_gaussians(sim, two_d: bool = False):
+    """Every object's Gaussians now (captures.Capture, 3DGS or 2DGS): a capture's own
+    (covariance F Sigma F^T of each disk's local deformation, SH turned by its
+    rotation), a sampled object's disks as flat Gaussians of its colour."""
+    from . import captures
+    m = sim.model
+    frames = sim.frames()
+    x = sim.state.position.to_numpy()
+    turn = None  # rigid objects: F is the splat's rotation (the drawn frames also follow contact's nudges)
+    rests = []
+    for o, body in enumerate(m.bodies):
+        lo, hi = m.splat_start[o], m.splat_start[o + 1]
+        rest = body.gaussians if body.gaussians is not None else captures.disk_gaussians(m.host_color[lo:hi])
+        rests.append(captures.with_layout(rest, two_d))
+    degree = max(captures.sh_degree_of(r.sh.shape[1]) for r in rests)
+    parts = []
+    for o, rest in enumerate(rests):
+        lo, hi = m.splat_start[o], m.splat_start[o + 1]
+        sl = slice(lo, hi)
+        t1, t2, n0, r = m.host_tangent_u[sl], m.host_tangent_v[sl], m.host_normal[sl], m.host_radius[sl]
+        u, v, n = frames["axis_u"][sl], frames["axis_v"][sl], frames["normal"][sl]
+        if m.bodies[o].material.mode == "rigid":
+            if turn is None:
+                turn = captures.quaternion_matrices(sim.state.rotation.to_numpy().astype(np.float64))
+            rot = turn[sl]
+            u, v, n = (np.einsum("nij,nj->ni", rot, a) for a in (t1 * r[:, None], t2 * r[:, None], n0))
+        parts.append(captures.gaussians_from_frames(x[sl], u, v, n, t1, t2, n0, r,
+                                                    captures.with_sh_degree(rest, degree)))
+    return captures.concatenate(parts)
+
+
+def export_state_gaussians(sim, path, two_d: bool = False) -> None:
+    """One standard 3DGS (2DGS) PLY of the whole state (state_gaussians), written atomically."""
+    from . import captures
+    captures.write_capture(path, state_gaussians(sim, two_d))
 
 
 def own_clusters(sim) -> np.ndarray:
