@@ -1,6 +1,6 @@
 """The scene format reference, generated from scene.SCHEMA (the one place defaults live):
 `taichi-splat scenes --reference > docs/scene-format.md`; a test fails when the committed file is stale."""
-from .scene import SCHEMA
+from .scene_schema import SCHEMA
 
 INTRO = """# Scene format
 
