@@ -197,6 +197,7 @@ class Body:
     overlap: float = 2.0                   # cluster overlap (the elastic clusters use it too)
     interior_pinned: np.ndarray | None = None  # (M,) bool: interior samples held with the pins (physical materials)
     interior_mass: float = 0.0             # mass of one interior sample (solid_masses)
+    mesh: object = None                    # the source trimesh, placed as the splats are (skinning.py); None: none
 
     @classmethod
     def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 2.0, seed: int = 0,

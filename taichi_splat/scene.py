@@ -393,7 +393,7 @@ def _sampled(source: str, size: float | None, scale: float, count: int | None, s
     splats = geometry.sample_splats(mesh, count=None if spacing else count, spacing=spacing,
                                     coverage=coverage, seed=seed, label=label)
     splats = geometry.with_interior(splats, mesh, interior, seed)
-    return splats, float(mesh.area), not mesh.is_watertight
+    return splats, float(mesh.area), not mesh.is_watertight, mesh
 
 
 def build_bodies(config: dict):
@@ -407,7 +407,7 @@ def build_bodies(config: dict):
         preset = mat.pop("preset")
         material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
         try:
-            splats, area, open_surface = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
+            splats, area, open_surface, mesh = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
                                     obj["coverage"], seed, obj["recentre"],
                                     material.interior if material.physical() else 0.0)
         except InputError as exc:  # name the scene file and the object too
@@ -426,11 +426,12 @@ def build_bodies(config: dict):
             placed = splats.transformed(transform)
             ground, lowest = config["environment"]["ground"], float(placed.positions[:, 1].min())
             if obj["above_ground"] is not None:
-                placed = placed.transformed(_translation([0.0, ground + obj["above_ground"] - lowest, 0.0]))
+                transform = _translation([0.0, ground + obj["above_ground"] - lowest, 0.0]) @ transform
             elif config["environment"]["ground_enabled"] and lowest < ground and not _has_pins(obj["pin"]):
                 # Placed partly under the ground (e.g. a recentred mesh at the default
                 # position): the ground would fling it into the air; rest it on the ground.
-                placed = placed.transformed(_translation([0.0, ground - lowest, 0.0]))
+                transform = _translation([0.0, ground - lowest, 0.0]) @ transform
+            placed = splats.transformed(transform)
             placed.colors = np.tile(np.asarray(obj["color"], np.float32), (len(placed), 1))
             if clustering_cache is None:
                 body = Body.from_splats(placed, k, overlap=obj["overlap"], seed=seed, area=area)
@@ -444,6 +445,7 @@ def build_bodies(config: dict):
             body.color, body.interior_color = obj["color"], obj["interior_color"]
             body.velocity = obj["velocity"]
             body.open_surface = open_surface
+            body.mesh = mesh.copy().apply_transform(transform)  # placed as its splats are (skinning.py)
             body.pinned = _pinned(obj["pin"], placed.positions, config["source"], f"objects[{i}].pin")
             if placed.interior is not None and len(placed.interior):  # a region pin holds the inside too
                 body.interior_pinned = _pinned(dict(obj["pin"], indices=None), placed.interior, config["source"],
