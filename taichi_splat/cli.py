@@ -79,6 +79,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scene", help="scene file or shipped scene name")
     s.add_argument("--steps", type=_nonnegative_int, required=True, help="frames to simulate")
     s.add_argument("--export", help="directory for step_NNNNNN.ply files")
+    s.add_argument("--export-mesh", metavar="OUT",
+                   help="the deformed source meshes: OUT.usd/.usda/.usdc, one USD stage (needs usd-core: "
+                        "pip install \"taichi-splat[usd]\"), or a folder for step_NNNNNN.obj files")
+    s.add_argument("--skinning", choices=["splats", "linear", "rotation"], default="splats",
+                   help="how mesh vertices follow (docs/meshes.md; default splats)")
     s.add_argument("--every", type=_positive_int, default=1, help="export every k-th step (default 1)")
     s.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"])
     s.add_argument("--quiet", action="store_true")
@@ -274,13 +279,25 @@ def cmd_simulate(args):
     from . import scene
     from .pipeline import simulate_export
     from .sink import check_output_dir
+    from .sink import check_output_file
     config = _config(args)
     if args.export:
         check_output_dir(args.export, "--export")
+    if args.export_mesh:
+        from .mesh_export import is_usd_path, mesh_writer_problem, require_usd
+        if is_usd_path(args.export_mesh):
+            require_usd("--export-mesh")
+            check_output_file(args.export_mesh, "--export-mesh")
+        else:
+            problem = mesh_writer_problem(args.export_mesh)
+            if problem:
+                raise InputError(problem)
+            check_output_dir(args.export_mesh, "--export-mesh")
     built = scene.build(config, arch=args.arch)
-    print(json.dumps({k: v for k, v in simulate_export(built, args.steps, args.export, args.every,
-                                                       quiet=args.quiet).items() if k != "files"}),
-          file=args.result)
+    result = simulate_export(built, args.steps, args.export, args.every, quiet=args.quiet,
+                             mesh_out=args.export_mesh, skinning=args.skinning)
+    result["mesh_files"] = len(result["mesh_files"])
+    print(json.dumps({k: v for k, v in result.items() if k != "files"}), file=args.result)
 
 
 def cmd_splat(args):

@@ -113,8 +113,11 @@ def health_guard(built: BuiltScene) -> HealthGuard:
 
 
 def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every: int = 1,
-                    quiet: bool = False) -> dict:
-    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically)."""
+                    quiet: bool = False, mesh_out: str | None = None, skinning: str = "splats") -> dict:
+    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically)
+    into `export_dir`, and/or the skinned source meshes (skinning.py) into
+    `mesh_out`: one USD stage (.usd/.usda/.usdc, complete or absent) or one OBJ per
+    step in a folder (mesh_export.py)."""
     if steps < 0:
         raise InputError(f"--steps must be >= 0, got {steps}")
     if every < 1:
@@ -123,20 +126,36 @@ def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every
     m = sim.model
     if export_dir:
         Path(export_dir).mkdir(parents=True, exist_ok=True)
+    meshes = writer = None
+    if mesh_out:
+        from .mesh_export import mesh_writer
+        from .skinning import Skinning
+        meshes = Skinning(sim, mode=skinning)
+        writer = mesh_writer(mesh_out, built.fps)
     progress = Progress(steps, label="steps", quiet=quiet)
     guard = health_guard(built)
     written = []
-    for step in range(steps + 1):
-        if step > 0:
-            sim.step(1)
-            guard.check(step)
-            progress.update()
-        if export_dir and step % every == 0:
-            path = Path(export_dir) / f"step_{step:06d}.ply"
-            export_state_ply(sim, path)
-            written.append(str(path))
+    try:
+        for step in range(steps + 1):
+            if step > 0:
+                sim.step(1)
+                guard.check(step)
+                progress.update()
+            if step % every == 0:
+                if export_dir:
+                    path = Path(export_dir) / f"step_{step:06d}.ply"
+                    export_state_ply(sim, path)
+                    written.append(str(path))
+                if writer is not None:
+                    writer.write(step, meshes.pieces())
+    except BaseException:
+        if writer is not None and hasattr(writer, "abort"):
+            writer.abort()  # no partial stage is left
+        raise
+    mesh_files = writer.close() if writer is not None else []
     progress.finish()
-    return {"steps": steps, "resets": guard.resets, "files": written, "pieces": sim.n_pieces, "splats": m.n}
+    return {"steps": steps, "resets": guard.resets, "files": written, "mesh_files": mesh_files,
+            "pieces": sim.n_pieces, "splats": m.n}
 
 
 def export_state_ply(sim, path) -> None:
