@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resolution", type=_resolution, help="WxH, e.g. 640x480")
     r.add_argument("--frames", type=_positive_int, help="number of frames (default: duration x fps)")
     r.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"], help="Taichi arch (default: the scene's)")
+    r.add_argument("--draw", choices=["splats", "mesh"], default="splats",
+                   help="draw the splats (default) or the skinned source meshes (docs/meshes.md)")
     r.add_argument("--quiet", action="store_true", help="no progress display")
 
     v = sub.add_parser("view", help="interactive GGUI viewer (needs Vulkan)")
@@ -250,7 +252,7 @@ def cmd_render(args):
     print(f"scene {built.config['source']}: {built.sim.num_splats} splats, {built.sim.model.k} clusters, "
           f"{built.frames} frames at {built.resolution[0]}x{built.resolution[1]}", file=sys.stderr)
     result = render_scene(built, output=output, frames_dir=args.frames_dir, quiet=args.quiet,
-                          write_mp4=not args.no_mp4, verbose=args.debug)
+                          write_mp4=not args.no_mp4, verbose=args.debug, draw=args.draw)
     result["seconds"] = round(time.perf_counter() - t0, 2)
     print(json.dumps(result), file=args.result)
 

@@ -14,10 +14,12 @@ class SceneRenderer:
     """Draws a built scene's current state: splat objects with the splat
     rasteriser, point objects (the baseline) with the point renderer, composited
     by depth; with `draw_tools` (default: the scene's render.draw_tools) the
-    probes, grab handle, blades and obstacles too (render/overlays.py)."""
+    probes, grab handle, blades and obstacles too (render/overlays.py). With
+    draw = "mesh" the objects' skinned source meshes (skinning.py) are drawn
+    instead of the splats (render/mesh.py), with the same camera, floor and tools."""
 
     def __init__(self, built: BuiltScene, resolution=None, supersample: int | None = None,
-                 draw_tools: bool | None = None):
+                 draw_tools: bool | None = None, draw: str = "splats", skinning: str = "splats"):
         from .render import PointRenderer, Shading, SplatRenderer
         cfg = built.config
         w, h = resolution or built.resolution
@@ -33,6 +35,18 @@ class SceneRenderer:
         self.draw_tools = bool(cfg["render"]["draw_tools"] if draw_tools is None else draw_tools)
         self.bounds = built.bounds  # the objects' rest box: where planes are drawn
         ss = supersample or cfg["render"]["supersample"]
+        if draw not in ("splats", "mesh"):
+            raise InputError(f"draw {draw!r}: allowed: splats, mesh")
+        self.mesh = None
+        if draw == "mesh":
+            from .render.mesh import MeshRenderer
+            from .skinning import Skinning
+            self.skinning = Skinning(sim, mode=skinning)
+            faces = sum(len(self.skinning.meshes[o][1]) for o in self.skinning.objects)
+            self.mesh = MeshRenderer(w, h, 3 * faces, faces, supersample=ss, shading=shading)
+            self.splats = self.mesh  # what the viewer and callers read the image from
+            self.points = None
+            return
         self.splats = SplatRenderer(w, h, sim.num_splats, supersample=ss, shading=shading)
         m = sim.model
         is_points = np.array([b.primitive == "points" for b in m.bodies])[m.host_object]
@@ -48,6 +62,8 @@ class SceneRenderer:
         return simulation_tools(self.sim, bounds=self.bounds) if self.draw_tools else []
 
     def render(self) -> np.ndarray:
+        if self.mesh is not None:
+            return self.render_mesh()
         fields = self.sim.render_fields()
         tools = self.tools()
         self.splats.set_tools(tools)
@@ -67,6 +83,22 @@ class SceneRenderer:
         return image
 
 
+    def render_mesh(self) -> np.ndarray:
+        """The skinned meshes of all pieces, one triangle list."""
+        pieces = self.skinning.pieces()
+        bodies = self.sim.model.bodies
+        starts = np.cumsum([0] + [len(p.vertices) for p in pieces])
+        cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros((0,) + shape)  # noqa: E731
+        vertices = cat([p.vertices for p in pieces], (3,))
+        normals = cat([p.normals for p in pieces], (3,))
+        faces = cat([p.faces + s for p, s in zip(pieces, starts)], (3,)).astype(np.int32)
+        colors = cat([np.tile(bodies[p.object].color, (len(p.faces), 1)) for p in pieces], (3,))
+        inside = cat([np.tile(bodies[p.object].interior_color, (len(p.faces), 1)) for p in pieces], (3,))
+        self.mesh.set_tools(self.tools())
+        self.mesh.render(self.camera, vertices, normals, faces, colors, inside)
+        return self.mesh.to_numpy()
+
+
 def hide_point_primitives(sim, ids) -> None:
     """Point primitives have no extent: zero their splat axes so the splat
     rasteriser skips them (the point renderer draws them)."""
@@ -77,9 +109,10 @@ def hide_point_primitives(sim, ids) -> None:
 
 
 def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: str | None = None,
-                 quiet: bool = False, write_mp4: bool = True, verbose: bool = False) -> dict:
+                 quiet: bool = False, write_mp4: bool = True, verbose: bool = False, draw: str = "splats") -> dict:
     """Simulate and render every frame; MP4 (atomic: complete or absent) and/or PNGs.
-    `verbose` passes ffmpeg's own messages through."""
+    `verbose` passes ffmpeg's own messages through; `draw`: "splats" or "mesh"
+    (the skinned source meshes)."""
     out_path = output or built.output
     if write_mp4 and out_path and not str(out_path).lower().endswith(".mp4"):
         raise InputError(f"render output {out_path!r}: must be an .mp4 path (use --frames-dir for PNG frames)")
@@ -91,7 +124,7 @@ def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: st
         sinks.append(PngSequenceSink(frames_dir))
     if not sinks:
         raise InputError("render: nothing to write (give an MP4 path or a frames directory)")
-    renderer = SceneRenderer(built)
+    renderer = SceneRenderer(built, draw=draw)
     guard = health_guard(built)
     sink = MultiSink(*sinks)
     progress = Progress(built.frames, label="frames", quiet=quiet)
