@@ -1,33 +1,43 @@
-"""The deformed source mesh: every input-mesh vertex follows the clusters around it.
+"""The deformed source mesh: every input-mesh vertex follows the splats around it.
 
-Linear blend skinning as NVIDIA FleX skins a render mesh to its shape-matching
-clusters (flexExtSoft.cpp, CreateSkinning; METHOD.md section 10): each vertex is
-bound to its `influences` (4) nearest cluster rest centres with weights
-1 / ((d / s)^(2 falloff) + 1e-4), normalised (falloff 2; d in units of the
-object's splat spacing s, so that the weights do not depend on the unit of
-length), and drawn at
+Two ways, chosen by measurement (docs/meshes.md):
 
-    x = sum_c w_c (t_c + A_c (x_rest - c_c)),
+- "splats" (the default): each vertex is bound at rest to its `influences` (4)
+  nearest splats i and drawn at x = sum_i w_i (x_i + R (x_rest - x0_i)), the
+  splats' current positions plus its rest offsets from them turned by R, the
+  blend sum_c w_c R_c of its 4 nearest clusters' rotations. It follows a dent
+  or a bulge as the splats do (0.02-0.08 of a spacing rms from the deformed
+  splat surface where cluster skinning is 0.07-0.6).
+- "linear" / "rotation": linear blend skinning as NVIDIA FleX skins a render
+  mesh to its shape-matching clusters (flexExtSoft.cpp, CreateSkinning;
+  METHOD.md section 10): x = sum_c w_c (t_c + A_c (x_rest - c_c)) over the 4
+  nearest cluster rest centres, t_c and c_c the cluster's current and rest
+  centres of mass, A_c its least-squares linear map A_c = (A_pq + R_c M_c)
+  (A_qq + M_c)^-1 (regularised by the splats' disk moments M_c, as the solver's
+  goals are, so a flat cluster turns its normal direction rigidly) or its
+  rotation R_c.
 
-t_c and c_c the cluster's current and rest centres of mass, A_c a map fitted
-to the cluster's splats each frame: its rotation ("rotation") or its
-least-squares linear map ("linear", the default), regularised as the solver's
-goals are by the splats' disk moments M_c: A_c = (A_pq + R_c M_c)(A_qq + M_c)^-1,
-so that a flat cluster turns its normal direction rigidly. The fit is to where
-the splats are, not to the goal they are pulled to, so the mesh follows stretch,
-bend and plastic flow the splats show. At rest A_c = I (the input mesh comes
-back); under a rigid motion A_c = R (the moved mesh).
+Weights are FleX's, 1 / ((d / s)^(2 falloff) + 1e-4) normalised, falloff 2, d in
+units of the object's splat spacing s (free of the unit of length). The cluster
+maps are fitted each frame to where the splats are (not to the goals they are
+pulled to), so at rest the input mesh comes back and under a rigid motion the
+moved mesh, exactly. Normals are recomputed from the deformed triangles.
 
 Pieces: each triangle belongs to the piece of the splat nearest its centroid
 at rest; a vertex used by triangles of several pieces is duplicated, one copy
-per piece, each bound to its own piece's clusters only. After a cut or a tear
-the binding is rebuilt, so no triangle spans two pieces.
+per piece, each bound to its own piece's splats and clusters only. A piece is
+the simulation's (clusters that share splats), split further where neighbour
+splats have torn apart (a link stretched TEAR_STRETCH-fold: a cluster may still
+hold splats on both sides of a tear). After a cut or a tear the binding is
+rebuilt, so no triangle spans two pieces.
 """
 import dataclasses
 
 import numpy as np
 import taichi as ti
 import trimesh
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from .errors import InputError
@@ -38,6 +48,8 @@ INFLUENCES = 4
 FALLOFF = 2.0
 MODES = ("splats", "linear", "rotation")
 ROTATION_ITERATIONS = 20  # warm-started from the last frame's rotation (stops when converged)
+LINK_RADIUS = 1.6   # splats closer than this many spacings at rest are linked neighbours
+TEAR_STRETCH = 3.0  # a link stretched past this factor is torn: the mesh parts there
 
 
 @dataclasses.dataclass
@@ -100,6 +112,19 @@ class Skinning:
         self.centre = ti.Vector.field(3, ti.f32, k)        # t_c
         self.linear = ti.Matrix.field(3, 3, ti.f32, k)     # A_c
         self._key = None
+        # Neighbour links between the splats of each object: a cluster may hold splats
+        # on both sides of a tear (the simulation counts one piece), but a link
+        # stretched TEAR_STRETCH-fold is torn, and the mesh parts along it.
+        pairs = []
+        for o in self.objects:
+            ids = np.flatnonzero(m.host_object == o)
+            found = cKDTree(m.host_rest_position[ids]).query_pairs(LINK_RADIUS * self.scale[o], output_type="ndarray")
+            pairs.append(ids[found.reshape(-1, 2)])
+        self.links = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
+        self.link_rest = np.linalg.norm(m.host_rest_position[self.links[:, 0]] - m.host_rest_position[self.links[:, 1]],
+                                        axis=1)
+        self.link_alive = np.ones(len(self.links), bool)
+        self._initial_memberships = sim.state.host_mem_splat.copy(), sim.state.host_mem_cluster.copy()
         self.quat.from_numpy(np.tile(np.array([1.0, 0.0, 0.0, 0.0], np.float32), (k, 1)))
         self._rebind()
 
@@ -126,7 +151,19 @@ class Skinning:
                                rest["moment"].astype(np.float32))
         live_cluster = rest["mass"] > 0
         has_cluster = np.bincount(mem_splat, minlength=m.n) > 0
-        splat_label, cluster_label = st.host_splat_piece, st.host_cluster_piece
+        cluster_label = st.host_cluster_piece
+        if self._key is not None and self._key is not mem_splat and all(
+                np.array_equal(a, b) for a, b in zip((mem_splat, mem_cluster), self._initial_memberships)):
+            self.link_alive[:] = True  # memberships uploaded intact again (a reset): nothing is torn
+        # A splat's mesh piece: its simulation piece, split along torn links.
+        alive = self.links[self.link_alive]
+        graph = coo_matrix((np.ones(len(alive)), (alive[:, 0], alive[:, 1])), shape=(m.n, m.n))
+        _, component = connected_components(graph, directed=False)
+        _, splat_label = np.unique(st.host_splat_piece.astype(np.int64) * (m.n + 1) + component, return_inverse=True)
+        sim_label = st.host_splat_piece
+        # Clusters across a tear (members in two mesh pieces) turn nothing: their fit is not a motion.
+        pairs = np.unique(np.stack([mem_cluster, splat_label[mem_splat]], 1), axis=0)
+        whole = np.bincount(pairs[:, 0], minlength=k) == 1
         pieces, copy_rest, copy_index, copy_weight, copy_splat, copy_splat_weight = [], [], [], [], [], []
         start = 0
         for o in self.objects:
@@ -142,12 +179,14 @@ class Skinning:
             for p, label in enumerate(labels[np.argsort(first)]):
                 fsel = np.flatnonzero(face_label == label)
                 used, local = np.unique(faces[fsel], return_inverse=True)
-                own = clusters[cluster_label[clusters] == label]
+                mine = splats[splat_label[splats] == label]
+                own = clusters[cluster_label[clusters] == sim_label[mine[0]]]
+                if whole[own].any():
+                    own = own[whole[own]]
                 if not len(own):  # the piece's splats lost their clusters: hold it by the object's
                     own = clusters
                 full_idx, full_w = self._bind(verts[used], rest["cm"][own], own, self.scale[o])
                 if self.mode == "splats":
-                    mine = splats[splat_label[splats] == label]
                     s_idx, s_w = self._bind(verts[used], m.host_rest_position[mine], mine, self.scale[o])
                     copy_splat.append(s_idx)
                     copy_splat_weight.append(s_w)
@@ -254,9 +293,17 @@ class Skinning:
 
     def update(self) -> np.ndarray:
         """Skin every vertex copy to the current state; their positions (float64)."""
-        if self._topology_changed():
+        if len(self.links):
+            x = self.position.to_numpy()
+            stretch = np.linalg.norm(x[self.links[:, 0]] - x[self.links[:, 1]], axis=1) > TEAR_STRETCH * self.link_rest
+            torn = stretch & self.link_alive
+        if self._topology_changed() or (len(self.links) and torn.any()):
+            if len(self.links):
+                self.link_alive &= ~torn
             self._rebind()
-        self.fit_clusters(int(self.mode != "rotation"))
+        # "splats": the offsets from the splats are short, so their clusters' rotations
+        # turn them (a torn cluster's linear map would stretch them across the tear).
+        self.fit_clusters(int(self.mode == "linear"))
         if self.mode == "splats":
             if self.n_copies:
                 self.follow_splats(self.n_copies, self.copy_rest, self.copy_index, self.copy_weight,

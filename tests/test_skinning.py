@@ -98,3 +98,26 @@ def test_cut_splits_the_mesh_into_pieces_with_no_triangle_across_the_gap():
         assert np.all(xs > 0.1) or np.all(xs < -0.1)  # each piece on its own side
     d = splat_surface_distance(sim, pieces)
     assert np.sqrt(np.mean(d ** 2)) < 0.25
+
+
+def test_splats_torn_apart_inside_one_piece_part_the_mesh():
+    """Half the splats moved 0.5 away while every cluster still holds them (the
+    simulation's one piece, as a cluster left across a tear keeps it): the mesh
+    parts where neighbour splats tore apart, and no triangle spans the gap."""
+    sim = _built([_ball()], gravity=(0, 0, 0), ground=False).sim
+    sk = Skinning(sim)
+    x = sim.model.host_rest_position.copy()
+    centre = x.mean(axis=0)
+    x[x[:, 0] > centre[0], 0] += 0.5
+    sim.state.position.from_numpy(x.astype(np.float32))
+    pieces = sk.pieces()
+    assert sim.n_pieces == 1 and len(pieces) >= 2
+    big = sorted(pieces, key=lambda p: -len(p.faces))[:2]
+    assert sum(len(p.faces) for p in big) > 0.95 * len(sim.model.bodies[0].mesh.faces)
+    edges = sim.model.bodies[0].mesh.edges_unique_length.max()
+    spacing = sim.model.bodies[0].splats.spacing
+    for p in pieces:
+        tri = p.vertices[p.faces]
+        longest = np.linalg.norm(tri - np.roll(tri, 1, axis=1), axis=2).max()
+        print(f"piece of {len(p.faces)} faces: longest edge {longest:.4f} (mesh {edges:.4f}, spacing {spacing:.4f})")
+        assert longest < 1.2 * edges  # the gap is 0.5, 20 of the longest edge
