@@ -48,8 +48,9 @@ INFLUENCES = 4
 FALLOFF = 2.0
 MODES = ("splats", "linear", "rotation")
 ROTATION_ITERATIONS = 20  # warm-started from the last frame's rotation (stops when converged)
-LINK_RADIUS = 1.6   # splats closer than this many spacings at rest are linked neighbours
+LINKS = 8           # each splat is linked to its 8 nearest splats at rest
 TEAR_STRETCH = 3.0  # a link stretched past this factor is torn: the mesh parts there
+MIN_PIECE_SPLATS = 10  # a torn-off group of fewer splats (a stray splat, debris) holds no part of the mesh
 
 
 @dataclasses.dataclass
@@ -118,8 +119,11 @@ class Skinning:
         pairs = []
         for o in self.objects:
             ids = np.flatnonzero(m.host_object == o)
-            found = cKDTree(m.host_rest_position[ids]).query_pairs(LINK_RADIUS * self.scale[o], output_type="ndarray")
-            pairs.append(ids[found.reshape(-1, 2)])
+            nk = min(LINKS + 1, len(ids))
+            _, near = cKDTree(m.host_rest_position[ids]).query(m.host_rest_position[ids], k=nk)
+            near = near.reshape(len(ids), nk)
+            found = np.stack([np.repeat(np.arange(len(ids)), nk - 1), near[:, 1:].reshape(-1)], 1)
+            pairs.append(ids[np.unique(np.sort(found, axis=1), axis=0)])
         self.links = np.concatenate(pairs) if pairs else np.zeros((0, 2), np.int64)
         self.link_rest = np.linalg.norm(m.host_rest_position[self.links[:, 0]] - m.host_rest_position[self.links[:, 1]],
                                         axis=1)
@@ -161,14 +165,18 @@ class Skinning:
         _, component = connected_components(graph, directed=False)
         _, splat_label = np.unique(st.host_splat_piece.astype(np.int64) * (m.n + 1) + component, return_inverse=True)
         sim_label = st.host_splat_piece
+        sizes = np.bincount(splat_label[has_cluster], minlength=int(splat_label.max()) + 1)
         # Clusters across a tear (members in two mesh pieces) turn nothing: their fit is not a motion.
-        pairs = np.unique(np.stack([mem_cluster, splat_label[mem_splat]], 1), axis=0)
+        counted = sizes[splat_label[mem_splat]] >= MIN_PIECE_SPLATS
+        pairs = np.unique(np.stack([mem_cluster[counted], splat_label[mem_splat[counted]]], 1), axis=0)
         whole = np.bincount(pairs[:, 0], minlength=k) == 1
         pieces, copy_rest, copy_index, copy_weight, copy_splat, copy_splat_weight = [], [], [], [], [], []
         start = 0
         for o in self.objects:
             verts, faces = self.meshes[o]
             splats = np.flatnonzero((m.host_object == o) & has_cluster)
+            big = splats[sizes[splat_label[splats]] >= MIN_PIECE_SPLATS]
+            splats = big if len(big) else splats
             clusters = np.flatnonzero((m.host_cluster_object == o) & live_cluster)
             if not len(splats) or not len(clusters):
                 continue  # nothing holds this object any more
