@@ -1,5 +1,4 @@
 """Skinned meshes out: a USD stage (usd-core) and a folder of OBJ files."""
-import json
 import sys
 
 import numpy as np
@@ -44,10 +43,9 @@ def test_obj_folder_and_usd_stage_hold_the_same_moving_meshes(tmp_path):
     assert names == [f"step_{s:06d}.obj" for s in (0, 2, 4, 6)]  # every 2nd step, no partial files left
     frames = {s: _obj_pieces(objs / f"step_{s:06d}.obj") for s in (0, 2, 4, 6)}
     assert len(frames[0]) == 1 and len(frames[6]) == 2  # one mesh, then two pieces after the cut
-    usd = tmp_path / "out" / "liver.usda"
-    res = run_cli("simulate", str(path), "--steps", "6", "--every", "2", "--export-mesh", str(usd), "--quiet")
-    assert res.returncode == 0, res.stderr
-    assert json.loads(res.stdout)["mesh_files"] == 1
+    usd = tmp_path / "out" / "liver.usda"  # the same run again (deterministic), into one USD stage
+    r = simulate_export(scene.build(scene.load_scene_dict(path)), 6, None, every=2, quiet=True, mesh_out=str(usd))
+    assert r["mesh_files"] == [str(usd)]
     assert sorted(p.name for p in usd.parent.iterdir()) == ["liver.usda"]  # renamed when complete
     stage = Usd.Stage.Open(str(usd))
     assert stage.GetTimeCodesPerSecond() == 10 and stage.GetFramesPerSecond() == 10
@@ -82,3 +80,13 @@ def test_usd_without_usd_core_says_how_to_install_it(monkeypatch):
 def test_a_mesh_file_name_that_is_not_usd_is_refused(tmp_path):
     res = run_cli("simulate", str(_scene_file(tmp_path)), "--steps", "1", "--export-mesh", str(tmp_path / "a.obj"))
     assert res.returncode == 2 and "a.obj" in res.stderr and "folder" in res.stderr
+
+
+def test_cli_without_usd_core_exits_2_before_any_work(tmp_path):
+    import subprocess
+    code = ("import sys; sys.modules['pxr'] = None; from taichi_splat.cli import main; "
+            f"sys.exit(main(['simulate', {str(_scene_file(tmp_path))!r}, '--steps', '1', "
+            f"'--export-mesh', {str(tmp_path / 'out.usd')!r}]))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and 'pip install "taichi-splat[usd]"' in res.stderr
+    assert not (tmp_path / "out.usd").exists()
