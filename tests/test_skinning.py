@@ -1,6 +1,5 @@
 """The deformed source mesh (skinning.py): rest, rigid motion, a press, a cut."""
 import numpy as np
-import pytest
 import trimesh
 from scipy.spatial import cKDTree
 
@@ -20,28 +19,29 @@ def _ball(**kw):
     return dict({"shape": "blob", "size": 0.3, "position": [0.0, 0.5, 0.0], "count": 800, "clusters": 16}, **kw)
 
 
-@pytest.mark.parametrize("mode", ["splats", "linear"])
-def test_rest_mesh_is_the_input_mesh_and_a_rigid_motion_moves_it_rigidly(mode):
+def test_rest_mesh_is_the_input_mesh_and_a_rigid_motion_moves_it_rigidly():
     """At rest the skinned mesh is the input mesh; the splats turned 70 degrees and
     moved, it is the input mesh moved the same way (the skinning reads the splats'
-    positions alone)."""
+    positions alone), in the default mode and in FleX's cluster skinning."""
     sim = _built([_ball()], gravity=(0, 0, 0), ground=False).sim
     mesh = sim.model.bodies[0].mesh
-    sk = Skinning(sim, mode=mode)
-    (piece,) = sk.pieces()
-    assert len(piece.faces) == len(mesh.faces)
-    assert np.abs(piece.vertices - mesh.vertices[piece.source_vertices]).max() < 1e-6
-    assert np.array_equal(piece.source_vertices[piece.faces], mesh.faces[piece.source_faces])
-    assert np.abs(piece.normals - mesh.vertex_normals[piece.source_vertices]).max() < 1e-4
+    skins = [Skinning(sim, mode=mode) for mode in ("splats", "linear")]
+    for sk in skins:
+        (piece,) = sk.pieces()
+        assert len(piece.faces) == len(mesh.faces)
+        assert np.abs(piece.vertices - mesh.vertices[piece.source_vertices]).max() < 1e-6
+        assert np.array_equal(piece.source_vertices[piece.faces], mesh.faces[piece.source_faces])
+        assert np.abs(piece.normals - mesh.vertex_normals[piece.source_vertices]).max() < 1e-4
     matrix = trimesh.transformations.rotation_matrix(np.radians(70.0), [0.3, 1.0, 0.2], [0.1, 0.4, 0.0])
     matrix[:3, 3] += [0.4, -0.2, 0.7]
     x = trimesh.transform_points(sim.model.host_rest_position, matrix)
     sim.state.position.from_numpy(x.astype(np.float32))
-    (piece,) = sk.pieces()
-    moved = trimesh.transform_points(mesh.vertices[piece.source_vertices], matrix)
-    assert np.abs(piece.vertices - moved).max() < 1e-5
-    turned = mesh.vertex_normals[piece.source_vertices] @ matrix[:3, :3].T
-    assert np.abs(piece.normals - turned).max() < 1e-4
+    for sk in skins:
+        (piece,) = sk.pieces()
+        moved = trimesh.transform_points(mesh.vertices[piece.source_vertices], matrix)
+        assert np.abs(piece.vertices - moved).max() < 1e-5
+        turned = mesh.vertex_normals[piece.source_vertices] @ matrix[:3, :3].T
+        assert np.abs(piece.normals - turned).max() < 1e-4
 
 
 def test_pressed_mesh_stays_on_the_splat_surface():
