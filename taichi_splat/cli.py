@@ -67,6 +67,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--resolution", type=_resolution, help="WxH, e.g. 640x480")
     r.add_argument("--frames", type=_positive_int, help="number of frames (default: duration x fps)")
     r.add_argument("--arch", choices=["cpu", "cuda", "vulkan", "gpu"], help="Taichi arch (default: the scene's)")
+    r.add_argument("--draw", choices=["splats", "mesh"], default="splats",
+                   help="draw the splats (default) or the skinned source meshes (docs/meshes.md)")
     r.add_argument("--quiet", action="store_true", help="no progress display")
 
     v = sub.add_parser("view", help="interactive GGUI viewer (needs Vulkan)")
@@ -79,6 +81,11 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("scene", help="scene file or shipped scene name")
     s.add_argument("--steps", type=_nonnegative_int, required=True, help="frames to simulate")
     s.add_argument("--export", help="directory for step_NNNNNN.ply files")
+    s.add_argument("--export-mesh", metavar="OUT",
+                   help="the deformed source meshes: OUT.usd/.usda/.usdc, one USD stage (needs usd-core: "
+                        "pip install \"taichi-splat[usd]\"), or a folder for step_NNNNNN.obj files")
+    s.add_argument("--skinning", choices=["splats", "linear", "rotation"], default="splats",
+                   help="how mesh vertices follow (docs/meshes.md; default splats)")
     s.add_argument("--every", type=_positive_int, default=1, help="export every k-th step (default 1)")
     s.add_argument("--format", choices=["splats", "3dgs", "2dgs"], default="splats",
                    help="export layout: the project's splat PLY (default), or standard 3DGS / 2DGS Gaussians "
@@ -263,7 +270,7 @@ def cmd_render(args):
     print(f"scene {built.config['source']}: {built.sim.num_splats} splats, {built.sim.model.k} clusters, "
           f"{built.frames} frames at {built.resolution[0]}x{built.resolution[1]}", file=sys.stderr)
     result = render_scene(built, output=output, frames_dir=args.frames_dir, quiet=args.quiet,
-                          write_mp4=not args.no_mp4, verbose=args.debug)
+                          write_mp4=not args.no_mp4, verbose=args.debug, draw=args.draw)
     result["seconds"] = round(time.perf_counter() - t0, 2)
     print(json.dumps(result), file=args.result)
 
@@ -292,13 +299,25 @@ def cmd_simulate(args):
     from . import scene
     from .pipeline import simulate_export
     from .sink import check_output_dir
+    from .sink import check_output_file
     config = _config(args)
     if args.export:
         check_output_dir(args.export, "--export")
+    if args.export_mesh:
+        from .mesh_export import is_usd_path, mesh_writer_problem, require_usd
+        if is_usd_path(args.export_mesh):
+            require_usd("--export-mesh")
+            check_output_file(args.export_mesh, "--export-mesh")
+        else:
+            problem = mesh_writer_problem(args.export_mesh)
+            if problem:
+                raise InputError(problem)
+            check_output_dir(args.export_mesh, "--export-mesh")
     built = scene.build(config, arch=args.arch)
-    print(json.dumps({k: v for k, v in simulate_export(built, args.steps, args.export, args.every,
-                                                       quiet=args.quiet, fmt=args.format).items() if k != "files"}),
-          file=args.result)
+    result = simulate_export(built, args.steps, args.export, args.every, quiet=args.quiet, fmt=args.format,
+                             mesh_out=args.export_mesh, skinning=args.skinning)
+    result["mesh_files"] = len(result["mesh_files"])
+    print(json.dumps({k: v for k, v in result.items() if k != "files"}), file=args.result)
 
 
 def cmd_splat(args):

@@ -199,6 +199,7 @@ class Body:
     interior_mass: float = 0.0             # mass of one interior sample (solid_masses)
     gaussians: object | None = None        # captures.GaussianRest of a Gaussian-splat capture (None: sampled)
     look: str = "surface"                  # captured: drawn as Gaussians; surface: opaque surface splatting
+    mesh: object = None                    # the source trimesh, placed as the splats are (skinning.py); None: none
 
     @classmethod
     def from_splats(cls, splats: Splats, clusters: int, *, overlap: float = 2.0, seed: int = 0,

@@ -14,10 +14,12 @@ class SceneRenderer:
     """Draws a built scene's current state: splat objects with the splat
     rasteriser, point objects (the baseline) with the point renderer, composited
     by depth; with `draw_tools` (default: the scene's render.draw_tools) the
-    probes, grab handle, blades and obstacles too (render/overlays.py)."""
+    probes, grab handle, blades and obstacles too (render/overlays.py). With
+    draw = "mesh" the objects' skinned source meshes (skinning.py) are drawn
+    instead of the splats (render/mesh.py), with the same camera, floor and tools."""
 
     def __init__(self, built: BuiltScene, resolution=None, supersample: int | None = None,
-                 draw_tools: bool | None = None):
+                 draw_tools: bool | None = None, draw: str = "splats", skinning: str = "splats"):
         from .render import PointRenderer, Shading, SplatRenderer
         cfg = built.config
         w, h = resolution or built.resolution
@@ -33,6 +35,18 @@ class SceneRenderer:
         self.draw_tools = bool(cfg["render"]["draw_tools"] if draw_tools is None else draw_tools)
         self.bounds = built.bounds  # the objects' rest box: where planes are drawn
         ss = supersample or cfg["render"]["supersample"]
+        if draw not in ("splats", "mesh"):
+            raise InputError(f"draw {draw!r}: allowed: splats, mesh")
+        self.mesh = None
+        if draw == "mesh":
+            from .render.mesh import MeshRenderer
+            from .skinning import Skinning
+            self.skinning = Skinning(sim, mode=skinning)
+            faces = sum(len(self.skinning.meshes[o][1]) for o in self.skinning.objects)
+            self.mesh = MeshRenderer(w, h, 3 * faces, faces, supersample=ss, shading=shading)
+            self.splats = self.mesh  # what the viewer and callers read the image from
+            self.points = None
+            return
         self.splats = SplatRenderer(w, h, sim.num_splats, supersample=ss, shading=shading)
         m = sim.model
         is_points = np.array([b.primitive == "points" for b in m.bodies])[m.host_object]
@@ -54,6 +68,8 @@ class SceneRenderer:
         return simulation_tools(self.sim, bounds=self.bounds) if self.draw_tools else []
 
     def render(self) -> np.ndarray:
+        if self.mesh is not None:
+            return self.render_mesh()
         fields = self.sim.render_fields()
         tools = self.tools()
         self.splats.set_tools(tools)
@@ -82,6 +98,22 @@ class SceneRenderer:
         nearer = self.points.depth_numpy() < front.depth_numpy()
         image[nearer] = pimg[nearer]
         return image
+
+
+    def render_mesh(self) -> np.ndarray:
+        """The skinned meshes of all pieces, one triangle list."""
+        pieces = self.skinning.pieces()
+        bodies = self.sim.model.bodies
+        starts = np.cumsum([0] + [len(p.vertices) for p in pieces])
+        cat = lambda parts, shape: np.concatenate(parts) if parts else np.zeros((0,) + shape)  # noqa: E731
+        vertices = cat([p.vertices for p in pieces], (3,))
+        normals = cat([p.normals for p in pieces], (3,))
+        faces = cat([p.faces + s for p, s in zip(pieces, starts)], (3,)).astype(np.int32)
+        colors = cat([np.tile(bodies[p.object].color, (len(p.faces), 1)) for p in pieces], (3,))
+        inside = cat([np.tile(bodies[p.object].interior_color, (len(p.faces), 1)) for p in pieces], (3,))
+        self.mesh.set_tools(self.tools())
+        self.mesh.render(self.camera, vertices, normals, faces, colors, inside)
+        return self.mesh.to_numpy()
 
 
 def capture_renderer(sim, width: int, height: int, shading):
@@ -118,9 +150,10 @@ def hide_point_primitives(sim, ids) -> None:
 
 
 def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: str | None = None,
-                 quiet: bool = False, write_mp4: bool = True, verbose: bool = False) -> dict:
+                 quiet: bool = False, write_mp4: bool = True, verbose: bool = False, draw: str = "splats") -> dict:
     """Simulate and render every frame; MP4 (atomic: complete or absent) and/or PNGs.
-    `verbose` passes ffmpeg's own messages through."""
+    `verbose` passes ffmpeg's own messages through; `draw`: "splats" or "mesh"
+    (the skinned source meshes)."""
     out_path = output or built.output
     if write_mp4 and out_path and not str(out_path).lower().endswith(".mp4"):
         raise InputError(f"render output {out_path!r}: must be an .mp4 path (use --frames-dir for PNG frames)")
@@ -132,7 +165,7 @@ def render_scene(built: BuiltScene, *, output: str | None = None, frames_dir: st
         sinks.append(PngSequenceSink(frames_dir))
     if not sinks:
         raise InputError("render: nothing to write (give an MP4 path or a frames directory)")
-    renderer = SceneRenderer(built)
+    renderer = SceneRenderer(built, draw=draw)
     guard = health_guard(built)
     sink = MultiSink(*sinks)
     progress = Progress(built.frames, label="frames", quiet=quiet)
@@ -157,9 +190,13 @@ EXPORT_FORMATS = ("splats", "3dgs", "2dgs")
 
 
 def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every: int = 1,
-                    quiet: bool = False, fmt: str = "splats") -> dict:
-    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically):
-    the project's splat layout, or standard 3DGS / 2DGS Gaussians (export_state_gaussians)."""
+                    quiet: bool = False, fmt: str = "splats", mesh_out: str | None = None,
+                    skinning: str = "splats") -> dict:
+    """Run `steps` frames; every `every`-th writes all splats as one PLY (atomically)
+    into `export_dir` (the project's splat layout, or standard 3DGS / 2DGS Gaussians:
+    export_state_gaussians), and/or the skinned source meshes (skinning.py) into
+    `mesh_out`: one USD stage (.usd/.usda/.usdc, complete or absent) or one OBJ per
+    step in a folder (mesh_export.py)."""
     if fmt not in EXPORT_FORMATS:
         raise InputError(f"--format {fmt!r}: allowed: {', '.join(EXPORT_FORMATS)}")
     if steps < 0:
@@ -170,23 +207,39 @@ def simulate_export(built: BuiltScene, steps: int, export_dir: str | None, every
     m = sim.model
     if export_dir:
         Path(export_dir).mkdir(parents=True, exist_ok=True)
+    meshes = writer = None
+    if mesh_out:
+        from .mesh_export import mesh_writer
+        from .skinning import Skinning
+        meshes = Skinning(sim, mode=skinning)
+        writer = mesh_writer(mesh_out, built.fps)
     progress = Progress(steps, label="steps", quiet=quiet)
     guard = health_guard(built)
     written = []
-    for step in range(steps + 1):
-        if step > 0:
-            sim.step(1)
-            guard.check(step)
-            progress.update()
-        if export_dir and step % every == 0:
-            path = Path(export_dir) / f"step_{step:06d}.ply"
-            if fmt == "splats":
-                export_state_ply(sim, path)
-            else:
-                export_state_gaussians(sim, path, two_d=fmt == "2dgs")
-            written.append(str(path))
+    try:
+        for step in range(steps + 1):
+            if step > 0:
+                sim.step(1)
+                guard.check(step)
+                progress.update()
+            if step % every == 0:
+                if export_dir:
+                    path = Path(export_dir) / f"step_{step:06d}.ply"
+                    if fmt == "splats":
+                        export_state_ply(sim, path)
+                    else:
+                        export_state_gaussians(sim, path, two_d=fmt == "2dgs")
+                    written.append(str(path))
+                if writer is not None:
+                    writer.write(step, meshes.pieces())
+    except BaseException:
+        if writer is not None and hasattr(writer, "abort"):
+            writer.abort()  # no partial stage is left
+        raise
+    mesh_files = writer.close() if writer is not None else []
     progress.finish()
-    return {"steps": steps, "resets": guard.resets, "files": written, "pieces": sim.n_pieces, "splats": m.n}
+    return {"steps": steps, "resets": guard.resets, "files": written, "mesh_files": mesh_files,
+            "pieces": sim.n_pieces, "splats": m.n}
 
 
 def export_state_ply(sim, path) -> None:

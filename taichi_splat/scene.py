@@ -225,7 +225,7 @@ def _sampled(source: str, size: float | None, scale: float, count: int | None, s
     splats = geometry.sample_splats(mesh, count=None if spacing else count, spacing=spacing,
                                     coverage=coverage, seed=seed, label=label)
     splats = geometry.with_interior(splats, mesh, interior, seed)
-    return splats, float(mesh.area), not mesh.is_watertight
+    return splats, float(mesh.area), not mesh.is_watertight, mesh
 
 
 @functools.lru_cache(maxsize=8)
@@ -267,6 +267,7 @@ def build_bodies(config: dict):
         material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
         gaussians = None
         try:
+            mesh = None  # a capture has none
             if obj["splats"] is not None:
                 cap = obj["capture"]
                 splats, gaussians, area = _captured(obj["splats"], obj["size"], obj["scale"], obj["recentre"],
@@ -274,9 +275,9 @@ def build_bodies(config: dict):
                                                     cap["largest_component"], cap["up"])
                 open_surface = True  # a shell of Gaussians: where it is seen from inside, the inside colour
             else:
-                splats, area, open_surface = _sampled(source, obj["size"], obj["scale"], obj["count"], obj["spacing"],
-                                                      obj["coverage"], seed, obj["recentre"],
-                                                      material.interior if material.physical() else 0.0)
+                splats, area, open_surface, mesh = _sampled(source, obj["size"], obj["scale"], obj["count"],
+                                                            obj["spacing"], obj["coverage"], seed, obj["recentre"],
+                                                            material.interior if material.physical() else 0.0)
         except InputError as exc:  # name the scene file and the object too
             raise InputError(f"{config['source']}: objects[{i}]: {exc}") from None
         k = obj["clusters"] or int(np.clip(round(len(splats) / obj["splats_per_cluster"]), 1, max(1, len(splats) // 4)))
@@ -293,11 +294,12 @@ def build_bodies(config: dict):
             placed = splats.transformed(transform)
             ground, lowest = config["environment"]["ground"], float(placed.positions[:, 1].min())
             if obj["above_ground"] is not None:
-                placed = placed.transformed(_translation([0.0, ground + obj["above_ground"] - lowest, 0.0]))
+                transform = _translation([0.0, ground + obj["above_ground"] - lowest, 0.0]) @ transform
             elif config["environment"]["ground_enabled"] and lowest < ground and not _has_pins(obj["pin"]):
                 # Placed partly under the ground (e.g. a recentred mesh at the default
                 # position): the ground would fling it into the air; rest it on the ground.
-                placed = placed.transformed(_translation([0.0, ground - lowest, 0.0]))
+                transform = _translation([0.0, ground - lowest, 0.0]) @ transform
+            placed = splats.transformed(transform)
             if gaussians is None:
                 placed.colors = np.tile(np.asarray(obj["color"], np.float32), (len(placed), 1))
             if clustering_cache is None:
@@ -315,6 +317,8 @@ def build_bodies(config: dict):
             if gaussians is not None:  # a capture: its Gaussians turn with the placement
                 body.gaussians = gaussians.turned(euler_matrix(obj["rotation"])[:3, :3])
                 body.look = obj["capture"]["look"]
+            if mesh is not None:
+                body.mesh = mesh.copy().apply_transform(transform)  # placed as its splats are (skinning.py)
             body.pinned = _pinned(obj["pin"], placed.positions, config["source"], f"objects[{i}].pin")
             if placed.interior is not None and len(placed.interior):  # a region pin holds the inside too
                 body.interior_pinned = _pinned(dict(obj["pin"], indices=None), placed.interior, config["source"],
