@@ -141,3 +141,17 @@ def test_clusters_for_area():
     assert c.clusters_for_area(10.0, 5.0, 1000) == 50
     assert c.clusters_for_area(10.0, 500.0, 1000) == 250
     assert c.clusters_for_area(0.001, 1.0, 1000) == 1
+
+
+def test_default_is_one_cluster_per_80_splats():
+    """A scene object without `clusters` gets round(splats / 80) clusters (the README's
+    `splats_per_cluster` default, 80); `splats_per_cluster` and `clusters` override it.
+    No simulation is built: sampling and K-means only."""
+    from taichi_splat import scene
+    objects = [{"shape": "sphere", "count": 800},
+               {"shape": "sphere", "count": 800, "splats_per_cluster": 40},
+               {"shape": "sphere", "count": 800, "clusters": 7}]
+    bodies = scene.build_bodies(scene.parse_scene({"objects": objects}))
+    n = [len(b.splats) for b in bodies]
+    assert [b.clustering.k for b in bodies] == [round(n[0] / 80), round(n[1] / 40), 7], n
+    assert bodies[0].clustering.k == 10  # 799 splats
