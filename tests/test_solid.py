@@ -191,3 +191,21 @@ def test_a_lifting_probe_does_not_carry_the_object():
     sim.step(75)
     x = sim.positions()
     assert x[:, 1].min() < 0.01 and x[:, 1].mean() < rest_cm + 0.02, (x[:, 1].min(), x[:, 1].mean(), rest_cm)
+
+
+def test_default_camera_frames_an_initial_velocity_and_a_grabbers_path():
+    """One ball slides off with its initial velocity (2 m/s for 2 s: to x ~ 4), another
+    is dragged by a grabber to x = -3, y = 1.5: the default camera keeps where each
+    starts and where each ends in view. Nothing is stepped: the framing is set up front."""
+    runtime.ensure_init()
+    config = scene.parse_scene({"render": {"duration": 2.0},
+                                "objects": [{"shape": "sphere", "size": 0.2, "count": 300, "velocity": [2.0, 0.0, 0.0]},
+                                            {"shape": "sphere", "size": 0.2, "count": 300, "position": [0.0, 0.0, 1.0]}],
+                                "tools": {"grabbers": [{"point": [0.0, 0.2, 1.0], "radius": 0.1,
+                                                        "keyframes": [[0.0, 0.0, 0.2, 1.0], [2.0, -3.0, 1.5, 1.0]]}]}})
+    built = scene.build(config)
+    w, h = built.resolution
+    ends = np.array([[0.0, 0.2, 0.0], [4.0, 0.2, 0.0], [4.2, 0.0, 0.0],      # the slide
+                     [0.0, 0.2, 1.0], [-3.0, 1.5, 1.0], [-3.2, 1.7, 1.0]])   # the drag
+    u, v, depth = built.camera.project(ends, w, h)
+    assert np.all(depth > 0) and np.all((u >= 0) & (u < w) & (v >= 0) & (v < h)), (u, v)
