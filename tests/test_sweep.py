@@ -17,8 +17,9 @@ from conftest import CLI_WITH_CTRL_C, ROOT, run_cli, tiny_scene
 
 pytestmark = pytest.mark.slow
 
-# 2 x 3 jobs; max_speed 1e-6 makes the health guard stop the job at its first step.
-SETS = ["--set", "scene.seed=0:2", "--set", "scene.max_speed=1000,0.000001,50"]
+# 2 x 2 jobs (a product, not a zip: 4 rows, not 2); max_speed 1e-6 makes the health
+# guard stop the job at its first step. Each job builds and compiles a simulation.
+SETS = ["--set", "scene.seed=0:2", "--set", "scene.max_speed=1000,0.000001"]
 FRAMES = ["--frames", "3"]
 
 
@@ -44,12 +45,12 @@ def test_a_sweep_writes_a_folder_and_a_row_per_job_and_records_failures(first_sw
     out, res = first_sweep
     assert res.returncode == 1, res.stderr  # some jobs failed
     rows = manifest(out)
-    assert len(rows) == 6
+    assert len(rows) == 4
     assert sorted((r["values"]["scene.seed"], r["values"]["scene.max_speed"]) for r in rows) == \
-        sorted((s, v) for s in (0, 1) for v in (1000, 1e-6, 50))
+        sorted((s, v) for s in (0, 1) for v in (1000, 1e-6))
     done = [r for r in rows if r["status"] == "done"]
     failed = [r for r in rows if r["status"] == "failed"]
-    assert len(done) == 4 and len(failed) == 2
+    assert len(done) == 2 and len(failed) == 2
     assert all(r["values"]["scene.max_speed"] == 1e-6 for r in failed)
     assert all("diverged at step 1" in r["error"] and "above the limit" in r["error"] for r in failed)
     for r in done:
@@ -59,7 +60,7 @@ def test_a_sweep_writes_a_folder_and_a_row_per_job_and_records_failures(first_sw
     assert not [r for r in failed if (out / r["job"]).exists()]
     assert not list(out.glob(".*partial"))
     summary = run_cli("sweep", "--summary", str(out))
-    assert summary.returncode == 0 and "4 done, 2 failed" in summary.stdout
+    assert summary.returncode == 0 and "2 done, 2 failed" in summary.stdout
 
 
 def test_a_rerun_runs_only_what_is_missing(first_sweep, scene_file):
@@ -72,7 +73,7 @@ def test_a_rerun_runs_only_what_is_missing(first_sweep, scene_file):
     shutil.rmtree(out / removed)
     res = run_cli(*args)
     result = json.loads(res.stdout)
-    assert result["ran"] == 3 and result["skipped"] == 3  # the deleted job and the two failed ones
+    assert result["ran"] == 3 and result["skipped"] == 1  # the deleted job and the two failed ones
     after = {r["job"]: r for r in manifest(out)}
     assert after[removed]["status"] == "done" and (out / removed).is_dir()
     assert all(after[j] == before[j] for j in done[1:])  # untouched
@@ -121,6 +122,13 @@ def test_ctrl_c_leaves_a_valid_manifest_and_the_next_run_completes_it(scene_file
     assert [r["status"] for r in manifest(out)] == ["done"] * 3
 
 
+# Ray's part is where the jobs run, not what they compute: two of the pool's jobs (one
+# done, one failed) on a one-CPU head, no dashboard, show that Ray gives the pool's rows
+# and byte-identical outputs, and records a failure. (The six jobs on two CPUs took
+# ~270 s: each Ray worker starts and compiles on its own.)
+RAY_SETS = ["--set", "scene.seed=0", "--set", "scene.max_speed=1000,0.000001"]
+
+
 def test_ray_gives_the_pool_results(first_sweep, scene_file, tmp_path):
     pytest.importorskip("ray")
     out_pool, _ = first_sweep
@@ -128,21 +136,22 @@ def test_ray_gives_the_pool_results(first_sweep, scene_file, tmp_path):
     import secrets  # Ray >= 2.61 authenticates every cluster by a token: the same one for head and client
     env = {**os.environ, "RAY_USAGE_STATS_ENABLED": "0", "RAY_AUTH_TOKEN": secrets.token_hex(16)}
     ray = [sys.executable, "-m", "ray.scripts.scripts"]
-    started = subprocess.run(ray + ["start", "--head", "--num-cpus=2", "--node-ip-address=127.0.0.1",
+    started = subprocess.run(ray + ["start", "--head", "--num-cpus=1", "--node-ip-address=127.0.0.1",
                                     f"--port={port}", "--include-dashboard=false", "--disable-usage-stats"],
                              capture_output=True, text=True, env=env, timeout=180)
     assert started.returncode == 0, started.stderr
     try:
         out = tmp_path / "ray"
-        res = run_cli("sweep", str(scene_file), *SETS, *FRAMES, "--simulate-only", "--out", str(out),
+        res = run_cli("sweep", str(scene_file), *RAY_SETS, *FRAMES, "--simulate-only", "--out", str(out),
                       "--ray", f"127.0.0.1:{port}", env=env, timeout=600)
-        assert res.returncode == 1, res.stderr
+        assert res.returncode == 1, res.stderr  # the failed job
     finally:
         subprocess.run(ray + ["stop", "--force"], capture_output=True, env=env, timeout=120)
     keep = ("job", "values", "status", "error", "frames", "splats", "pieces", "max_speed", "shape_error", "outputs")
     pool_rows = {r["job"]: {k: r.get(k) for k in keep} for r in manifest(out_pool)}
     ray_rows = {r["job"]: {k: r.get(k) for k in keep} for r in manifest(out)}
-    assert ray_rows == pool_rows
+    assert len(ray_rows) == 2 and sorted(r["status"] for r in ray_rows.values()) == ["done", "failed"]
+    assert ray_rows == {job: pool_rows[job] for job in ray_rows}
     for r in ray_rows.values():
         for p in r["outputs"]:
             assert (out / p).read_bytes() == (out_pool / p).read_bytes(), p

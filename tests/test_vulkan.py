@@ -36,10 +36,15 @@ needs_vulkan = pytest.mark.skipif("not vulkan_available()", reason="no Vulkan de
 
 @needs_vulkan
 def test_solver_tests_pass_on_vulkan():
-    """Momentum, the NumPy comparison in point mode, the elastic press and a cut, run on arch vulkan."""
+    """The NumPy comparison of one substep in every mode, momentum over 960 substeps,
+    fracture and a plane cut, run on arch vulkan. Lavapipe took 2.4 s per step (4
+    substeps) of the 5000-splat free flight (2-core VM, loaded): the elastic press
+    (300 steps of 6000 splats, about half of this test's ~480 s) is left to the CPU
+    run; probe, ground contact and elastic return run on Vulkan in the surgery and
+    elastic_drop frames below, compared with the CPU's frame by frame."""
     env = {**os.environ, "TAICHI_SPLAT_ARCH": "vulkan"}
     res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "tests/test_solver.py",
-                          "-k", "numpy_reference or momentum_conserved or elastic_returns or cut_plane"],
+                          "-k", "numpy_reference or momentum_conserved or fracture_splits or cut_plane"],
                          capture_output=True, text=True, cwd=ROOT, env=env, timeout=1200)
     assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-2000:]
     assert re.search(r"\b4 passed", res.stdout), res.stdout[-1000:]
