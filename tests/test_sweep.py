@@ -101,7 +101,9 @@ def test_values_and_keys():
 
 def test_ctrl_c_leaves_a_valid_manifest_and_the_next_run_completes_it(scene_file, tmp_path):
     out = tmp_path / "out"
-    args = ["sweep", str(scene_file), "--set", "scene.seed=0:3", *FRAMES, "--simulate-only", "--out", str(out),
+    # Two jobs: the manifest appears when the first is done, the Ctrl-C comes during the
+    # second (it takes seconds to build and compile; the poll is every 0.2 s).
+    args = ["sweep", str(scene_file), "--set", "scene.seed=0:2", *FRAMES, "--simulate-only", "--out", str(out),
             "--workers", "1"]
     proc = subprocess.Popen(CLI_WITH_CTRL_C + args, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
@@ -119,7 +121,7 @@ def test_ctrl_c_leaves_a_valid_manifest_and_the_next_run_completes_it(scene_file
                                                                           if r["status"] == "done")
     res = run_cli(*args)
     assert res.returncode == 0, res.stderr
-    assert [r["status"] for r in manifest(out)] == ["done"] * 3
+    assert [r["status"] for r in manifest(out)] == ["done"] * 2
 
 
 # Ray's part is where the jobs run, not what they compute: two of the pool's jobs (one
