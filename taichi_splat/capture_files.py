@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 
 from .capture_math import C0, sh_degree_of
+from .geometry.splat_io import write_ply_atomic
 from .errors import InputError
 
 _PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
@@ -307,13 +308,4 @@ def write_capture(path: str | os.PathLike, cap: Capture, extra: dict[str, np.nda
     header += [f"property {'float' if t == '<f4' else 'int'} {c}" for c, (t, _) in
                ((c, (dtype.fields[c][0].str, 0)) for c in dtype.names)]
     header.append("end_header")
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.partial")
-    try:
-        with open(tmp, "wb") as fh:
-            fh.write(("\n".join(header) + "\n").encode("ascii"))
-            fh.write(data.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
+    write_ply_atomic(path, header, data)

@@ -46,9 +46,16 @@ def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, n
               f"element vertex {len(splats)}"]
     header += [f"property {_PLY_TYPES[t]} {name}" for name, t in fields]
     header.append("end_header")
+    write_ply_atomic(path, header, data)
+
+
+def write_ply_atomic(path: str | os.PathLike, header: list[str], data: np.ndarray) -> None:
+    """A binary little-endian PLY of `header` lines (without the final newline) and the
+    structured array `data`, complete under its final name or absent (also on Ctrl-C
+    mid-write): written to a temporary name, then renamed."""
     path = Path(path)
     tmp = path.with_name(f".{path.name}.partial")
-    try:  # complete under its final name, or absent (also on Ctrl-C mid-write)
+    try:
         with open(tmp, "wb") as fh:
             fh.write(("\n".join(header) + "\n").encode("ascii"))
             fh.write(data.tobytes())
