@@ -31,3 +31,28 @@ def test_parallel_dart_throwing_equals_sequential(seed, per_point):
     sequential = sequential_dart_throw(points, priority, spacing, alive=alive)
     assert 50 < len(sequential) < len(points)  # a case where many darts conflict
     np.testing.assert_array_equal(parallel, sequential)
+
+
+@pytest.mark.parametrize("overlap,max_m", [(0.0, 6), (0.5, 6), (2.0, 6), (2.0, 3), (5.0, 8)])
+def test_overlap_rule_against_a_brute_force_count(overlap, max_m):
+    """A splat joins its own cluster and every cluster whose centre is within (1 + overlap) times its
+    distance to its own centre, nearest first, at most max_memberships in all: checked against every
+    (splat, cluster) distance."""
+    from taichi_splat.clustering import overlapping_memberships
+    rng = np.random.default_rng(3)
+    points = rng.normal(size=(1500, 3))
+    centres = points[rng.choice(len(points), 40, replace=False)] + rng.normal(scale=0.05, size=(40, 3))
+    d = np.linalg.norm(points[:, None, :] - centres[None, :, :], axis=2)  # (N, K), every pair
+    assignment = d.argmin(1)
+    offsets, members = overlapping_memberships(points, centres, assignment, overlap, max_memberships=max_m)
+    got = [set() for _ in points]
+    for k in range(len(centres)):
+        for i in members[offsets[k]:offsets[k + 1]]:
+            got[i].add(k)
+    for i in range(len(points)):
+        d_own = d[i, assignment[i]]
+        near = [k for k in np.argsort(d[i], kind="stable") if k != assignment[i] and d[i, k] <= (1 + overlap) * d_own]
+        expected = {int(assignment[i]), *map(int, near[:max_m - 1])}
+        assert got[i] == expected, (i, got[i], expected)
+    per_splat = np.bincount(members, minlength=len(points))
+    assert per_splat.max() <= max_m and (overlap == 0.0) == (per_splat.max() == 1)
