@@ -263,7 +263,7 @@ def build_bodies(config: dict):
         seed = seed0 if obj["seed"] is None else obj["seed"]
         source = obj["shape"] or obj["mesh"]
         mat = dict(obj["material"])
-        preset = mat.pop("preset")
+        mat.pop("preset")  # already applied by _resolved_material
         material = Material(**{("yield_" if key == "yield" else key): value for key, value in mat.items()})
         gaussians = None
         try:

@@ -145,7 +145,6 @@ class Skinning:
         k = m.k
         rest = cluster_rest_data(m.host_rest_position, m.host_mass, m.host_moment, mem_splat, mem_cluster, k,
                                  moments_on=np.ones(k, bool), centred=np.ones(k, bool))
-        count = len(mem_splat)
         cap = m.membership_capacity
         pad = lambda a, shape=(): np.concatenate([a, np.zeros((cap - len(a),) + shape, a.dtype)])  # noqa: E731
         self._load_memberships(pad(mem_splat.astype(np.int32)), pad(rest["q"].astype(np.float32), (3,)),

@@ -23,12 +23,10 @@ class SplatIntegration:
             self.integrate_goal_splat(i, o, h, gravity, fracture_on)
 
     @ti.func
-    def integrate_elastic_splat(self, i, o, h):
-        """A splat of a physical object: the elastic solve's position (its damping,
-        drag and gravity included), then contact."""
-        x = self.state.position[i]
-        free = ti.cast(self.elastic.iterate[self.splat_sample[i]], ti.f32)
-        v = (free - x) / h
+    def move_through_contact(self, i, o, free, v, x, h):
+        """Hand splat i's unconstrained move (from x to `free`, velocity v) to contact
+        (a grabbed splat's offset turns with its clusters: splat_turn) and store the
+        result; returns the new position and velocity."""
         turn = ti.Matrix.identity(ti.f32, 3)
         if self.env.grabbed[i]:
             turn = self.splat_turn(i, o)
@@ -36,6 +34,15 @@ class SplatIntegration:
         self.state.contact[i] = held
         self.state.velocity[i] = v_new
         self.state.position[i] = x_new
+        return x_new, v_new
+
+    @ti.func
+    def integrate_elastic_splat(self, i, o, h):
+        """A splat of a physical object: the elastic solve's position (its damping,
+        drag and gravity included), then contact."""
+        x = self.state.position[i]
+        free = ti.cast(self.elastic.iterate[self.splat_sample[i]], ti.f32)
+        self.move_through_contact(i, o, free, (free - x) / h, x, h)
 
     @ti.func
     def integrate_goal_splat(self, i, o, h, gravity, fracture_on):
@@ -103,14 +110,7 @@ class SplatIntegration:
                 self.piece_plastic_flow(i, p, o, offset, rest, h)
         v += self.model.obj_pull[o] * disp / h + h * gravity
         v *= 1.0 - self.model.obj_drag[o]
-        free = x + h * v
-        turn = ti.Matrix.identity(ti.f32, 3)
-        if self.env.grabbed[i]:
-            turn = self.splat_turn(i, o)
-        x, v, held = self.env.contact_splat(i, o, free, v, x, h, turn)
-        self.state.contact[i] = held
-        self.state.velocity[i] = v
-        self.state.position[i] = x
+        x, v = self.move_through_contact(i, o, x + h * v, v, x, h)
         if ti.static(self.model.splat_moments):
             if self.model.obj_moments[o] == SPLAT_MOMENTS and not self.model.obj_points[o]:
                 frame, deformed = self.deformation_gradient(i, o)
