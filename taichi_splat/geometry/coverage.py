@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from .splats import Splats, tangent_frames
+from .features import mesh_features
 from .fit import MAX_RADIUS, _Fit, _ROW_OFFSET, _SplatSet, _dart_throw, _surface_normals
 
 
@@ -45,6 +46,68 @@ def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
     best_dist = np.sqrt(inplane_sq[rows, best])
     has_candidate = np.isfinite(cost[rows, best])
     return covered, best_idx, best_dist, has_candidate
+
+
+# Coverage along view rays (what a camera sees, not only the projection along each
+# disk's normal): a disk tilted off the surface (smooth normals on a coarse mesh,
+# curvature, a crease) can cover a point along its normal and still leave a gap for
+# an oblique ray. Each test point also gets a random view direction within
+# acos(VIEW_COS) = 84 degrees of its face normal, cosine-weighted (as pixels are); the
+# ray through the point must hit a disk the renderer draws. The renderer culls a closed
+# surface's back faces past asin(0.5) (render/splat_binning.py RIM_COS2); VIEW_CULL_COS
+# keeps a margin for perspective. Views past the smooth normals' outline
+# (VIEW_SMOOTH_COS) are not asked for: there the splats' smooth surface has turned away.
+VIEW_COS = 0.1
+VIEW_CULL_COS = -0.45
+VIEW_SMOOTH_COS = -0.3
+VIEW_MISS = 2e-4     # fraction of view rays left uncovered that ends the rounds (normal test: 5e-4)
+VIEW_ROUNDS = 8      # or after this many rounds: the last slivers are closed by VIEW_MARGIN
+VIEW_MARGIN = 1.05   # on every radius at the end, within its bound (see _cover)
+VIEWS_PER_POINT = 1
+
+
+def view_directions(normals: np.ndarray, seed: int, per_point: int = VIEWS_PER_POINT,
+                    view_cos: float = VIEW_COS) -> np.ndarray:
+    """(P, per_point, 3) random unit directions within acos(view_cos) of each normal,
+    cosine-weighted (as many as the pixels a camera from there would see of the
+    surface; deterministic in `seed`)."""
+    rng = np.random.default_rng(seed)
+    shape = (len(normals), per_point)
+    z = np.sqrt(rng.uniform(view_cos * view_cos, 1.0, shape))
+    phi = rng.uniform(0.0, 2.0 * np.pi, shape)
+    t1, t2 = tangent_frames(normals)
+    s = np.sqrt(1.0 - z * z)
+    return ((s * np.cos(phi))[..., None] * t1[:, None] + (s * np.sin(phi))[..., None] * t2[:, None]
+            + z[..., None] * normals[:, None])
+
+
+def _ray_covering(splats, idx: np.ndarray, points: np.ndarray, normals: np.ndarray, views: np.ndarray,
+                  plane_tol: float = 0.5, normal_cos: float = 0.3, limit: np.ndarray | None = None):
+    """As _covering, along view rays: per test point and view (P, V), whether the line
+    through the point along the view hits a drawn disk among its neighbours `idx`
+    (P, k) (not a culled back face, near the point) within its radius; and the facing
+    disk that ray hits nearest its centre, with that distance (the radius it must grow
+    to; within `limit`, if given)."""
+    c, n = splats.positions[idx], splats.normals[idx]                    # (P, k, 3)
+    height = np.einsum("pkd,pkd->pk", c - points[:, None, :], n)[:, None]  # disk plane over the point
+    along = np.einsum("pvd,pkd->pvk", views, n)                           # (P, V, k)
+    ok = np.abs(along) > 1e-6
+    t = height / np.where(ok, along, 1.0)
+    hit = points[:, None, None, :] + t[..., None] * views[:, :, None, :]
+    off = hit - c[:, None]
+    dist_sq = np.einsum("pvkd,pvkd->pvk", off, off)
+    radius = splats.radii[idx][:, None]
+    reach = np.maximum(radius, np.sqrt(dist_sq))
+    near = ok & (along > VIEW_CULL_COS) & (np.abs(height) <= plane_tol * reach) & (np.abs(t) <= 2.0 * reach)
+    covered = np.any(near & (dist_sq <= radius**2), axis=2)
+    candidate = near & (np.einsum("pkd,pd->pk", n, normals) > normal_cos)[:, None]
+    if limit is not None:
+        candidate &= dist_sq <= limit[idx][:, None] ** 2
+    cost = np.where(candidate, dist_sq, np.inf)
+    best = np.argmin(cost, axis=2)
+    best_cost = np.take_along_axis(cost, best[..., None], axis=2)[..., 0]
+    best_idx = np.take_along_axis(np.broadcast_to(idx[:, None], cost.shape), best[..., None], axis=2)[..., 0]
+    return covered, best_idx, np.sqrt(best_cost), np.isfinite(best_cost)
 
 
 def coverage_fraction(splats: Splats, mesh: trimesh.Trimesh, n_samples: int = 200_000, seed: int = 12345) -> float:
@@ -84,18 +147,35 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
     nearest splat grows a little. Returns the covered fraction measured."""
     n_test = int(np.clip(10 * len(state.positions), 50_000, 300_000))
     goal = min(1.0, target + 0.5 * (1 - target))  # a margin, so other samples also meet the target
+    view_goal = 1.0 - VIEW_MISS if target < 1.0 else 1.0
+    features = insert["fit"].features if insert is not None else mesh_features(mesh)
     measured = float("nan")
     for round_ in range(max_rounds):
         tree = cKDTree(state.positions)
         points, faces = trimesh.sample.sample_surface(mesh, n_test, seed=seed + 1000 + round_)
-        covered, best_idx, best_dist, has_candidate = _covering(state, tree, points, mesh.face_normals[faces],
-                                                                limit=state.limit)
+        face_n = mesh.face_normals[faces]
+        covered, best_idx, best_dist, has_candidate = _covering(state, tree, points, face_n, limit=state.limit)
+        views = view_directions(face_n, seed + 5000 + round_)
+        _, idx = tree.query(points, k=min(8, len(state.positions)), workers=-1)
+        seen, view_idx, view_dist, view_candidate = _ray_covering(state, idx.reshape(len(points), -1), points,
+                                                                  face_n, views, limit=state.limit)
+        # only views that see the smooth surface too (on a coarse mesh the face may face
+        # the camera where the smooth normals no longer do: that is past the outline the
+        # splats draw)
+        smooth = _surface_normals(mesh, points, faces, features)
+        seen |= np.einsum("pvd,pd->pv", views, smooth) < VIEW_SMOOTH_COS
         measured = float(covered.mean())
-        if measured >= goal:
+        if measured >= goal and (round_ + 1 >= VIEW_ROUNDS or 1.0 - (~seen & view_candidate).mean() >= view_goal):
             break
         miss = ~covered & has_candidate
         np.maximum.at(state.radii, best_idx[miss],
                       np.minimum(best_dist[miss] * growth, state.limit[best_idx[miss]]))
+        # covered along the normal but not along the view ray: the disk that ray would
+        # hit nearest its centre grows to it (points the ray test cannot fix are left:
+        # a new splat at the point covers it along the normal already)
+        unseen = covered[:, None] & ~seen & view_candidate
+        np.maximum.at(state.radii, view_idx[unseen],
+                      np.minimum(view_dist[unseen] * growth, state.limit[view_idx[unseen]]))
         stuck = ~covered & ~has_candidate
         if not stuck.any():
             continue
@@ -109,6 +189,11 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
         points, normals = surface_test_points(mesh, n_test, seed + 99_991)
         covered, *_ = _covering(state, cKDTree(state.positions), points, normals)
         measured = float(covered.mean())
+    # The gaps left for oblique rays are slivers a few percent of a radius wide
+    # (measured: every ray still missed on the shared liver lies within 1.16 r of a
+    # disk, most within 1.03 r), too thin for random test points to find them all:
+    # close them at once with a margin on every radius, within its bound.
+    np.minimum(state.radii * VIEW_MARGIN, state.limit, out=state.radii)
     return measured
 
 

@@ -8,7 +8,7 @@ from .constants import TILE
 
 FRONT = 1  # splat flags: the splat faces the eye
 OPEN = 2  # it lies on an open surface (a cut, a tear, an open mesh): its back shows the interior colour
-RIM_COS2 = 0.2**2  # closed surfaces: back faces facing away by more than asin(0.2) = 11.5 degrees are culled
+RIM_COS2 = 0.5**2  # closed surfaces: back faces facing away by more than asin(0.5) = 30 degrees are culled
 
 
 class SplatBinning:
