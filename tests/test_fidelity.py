@@ -197,6 +197,56 @@ def test_silhouette_iou_at_8000_splats(name):
                               f"ray-cast silhouette, {m['missed']} missed, of {m['ref_pixels']})")
 
 
+# ---------------------------------------------------------------------------- oblique rays (#23)
+# Five views (the default framing and four around) of a mesh at rest; the splats' holes
+# counted inside the mesh's own ray-cast silhouette shrunk by one pixel (its rim pixels
+# may fall either way). Before the coverage test along view rays (2026-12-18):
+# liver 8000 [4, 4, 0, 3, 0], bunny 8000 [10, 6, 17, 15, 7], 80-face icosphere
+# 2000 [34, 57, 40, 54, 33] and 8000 [49, 68, 53, 66, 53].
+_AROUND = ((1, 0.2, 0), (-0.3, 0.8, 0.6), (0.7, -0.5, -0.6), (-1, 0.3, -0.4))
+
+
+def _views(mesh):
+    lo, hi = mesh.bounds
+    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    cams = [F.framing_camera(mesh, W, H)]
+    for d in _AROUND:
+        d = np.asarray(d, float) / np.linalg.norm(d)
+        cams.append(Camera(position=tuple(centre + 1.6 * size * d), target=tuple(centre), fov_y=40.0))
+    return cams
+
+
+def _holes_per_view(name, count):
+    from scipy.ndimage import binary_erosion
+
+    mesh, splats = F.object_mesh(name), F.object_splats(name, count)
+    out = []
+    for cam in _views(mesh):
+        inside = binary_erosion(F.reference_render(mesh, cam, W, H).mask)
+        out.append(int((inside & ~F.render_splats(splats, cam, W, H)[1]).sum()))
+    return out
+
+
+@pytest.fixture(scope="module")
+def coarse_icosphere(tmp_path_factory):
+    path = tmp_path_factory.mktemp("coarse") / "ico80.obj"
+    trimesh.creation.icosphere(subdivisions=1, radius=0.5).export(path)  # 80 faces, 23 degrees between them
+    return str(path)
+
+
+@pytest.mark.parametrize("count, bound", [(2000, 12), (8000, 45)])  # measured 8 and 33 (sum of five views)
+def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_icosphere, count, bound):
+    holes = _holes_per_view(coarse_icosphere, count)
+    assert sum(holes) <= bound, holes
+
+
+@needs_meshes
+@pytest.mark.parametrize("name, bound", [("liver", 3), ("bunny", 20)])  # measured 1 and 13 (sum of five views)
+def test_shared_meshes_show_no_cracks_from_any_side(name, bound):
+    holes = _holes_per_view(name, 8000)
+    assert sum(holes) <= bound, holes
+
+
 @functools.lru_cache(maxsize=None)
 def _scene(name, until_torn=False):
     out = []

@@ -60,10 +60,14 @@ def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
 VIEW_COS = 0.1
 VIEW_CULL_COS = -0.45
 VIEW_SMOOTH_COS = -0.3
-VIEW_MISS = 2e-4     # fraction of view rays left uncovered that ends the rounds (normal test: 5e-4)
-VIEW_ROUNDS = 8      # or after this many rounds: the last slivers are closed by VIEW_MARGIN
+VIEW_MISS = 2e-4     # fraction of view rays left to grow to that ends the rounds (normal test: 5e-4)
+VIEW_ROUNDS = 8      # or after this many rounds in all: the last slivers are closed by VIEW_MARGIN
 VIEW_MARGIN = 1.05   # on every radius at the end, within its bound (see _cover)
+VIEW_LIMIT_SHARE = 0.9  # the view test grows a disk to at most this share of its bound (at the bound a
+                        # disk may reach a little past an edge: the bound is a fit)
 VIEWS_PER_POINT = 1
+VIEW_REACH = 1.25    # a disk grows for a view ray within this x its radius (slivers), not to rays that
+                     # graze it far off (they would make it overhang the outline)
 
 
 def view_directions(normals: np.ndarray, seed: int, per_point: int = VIEWS_PER_POINT,
@@ -147,7 +151,7 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
     nearest splat grows a little. Returns the covered fraction measured."""
     n_test = int(np.clip(10 * len(state.positions), 50_000, 300_000))
     goal = min(1.0, target + 0.5 * (1 - target))  # a margin, so other samples also meet the target
-    view_goal = 1.0 - VIEW_MISS if target < 1.0 else 1.0
+    view_miss = VIEW_MISS if target < 1.0 else 0.0
     features = insert["fit"].features if insert is not None else mesh_features(mesh)
     measured = float("nan")
     for round_ in range(max_rounds):
@@ -155,27 +159,20 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
         points, faces = trimesh.sample.sample_surface(mesh, n_test, seed=seed + 1000 + round_)
         face_n = mesh.face_normals[faces]
         covered, best_idx, best_dist, has_candidate = _covering(state, tree, points, face_n, limit=state.limit)
-        views = view_directions(face_n, seed + 5000 + round_)
-        _, idx = tree.query(points, k=min(8, len(state.positions)), workers=-1)
-        seen, view_idx, view_dist, view_candidate = _ray_covering(state, idx.reshape(len(points), -1), points,
-                                                                  face_n, views, limit=state.limit)
-        # only views that see the smooth surface too (on a coarse mesh the face may face
-        # the camera where the smooth normals no longer do: that is past the outline the
-        # splats draw)
-        smooth = _surface_normals(mesh, points, faces, features)
-        seen |= np.einsum("pvd,pd->pv", views, smooth) < VIEW_SMOOTH_COS
         measured = float(covered.mean())
-        if measured >= goal and (round_ + 1 >= VIEW_ROUNDS or 1.0 - (~seen & view_candidate).mean() >= view_goal):
+        # The view rays: the disk a missed ray would hit nearest its centre grows to it,
+        # if near (slivers); rays grazing a disk far off are left (growing to them would
+        # overhang the outline), and get no new splats.
+        unseen, view_idx, view_dist = _unseen_views(state, tree, mesh, points, faces, features, seed + 5000 + round_)
+        if measured >= goal and (round_ + 1 >= VIEW_ROUNDS or unseen.mean() <= view_miss):
             break
+        grow_to = np.minimum(view_dist[unseen] * growth, VIEW_LIMIT_SHARE * state.limit[view_idx[unseen]])
+        np.maximum.at(state.radii, view_idx[unseen], _short_of_features(state, view_idx[unseen], grow_to, insert))
+        if measured >= goal:
+            continue
         miss = ~covered & has_candidate
         np.maximum.at(state.radii, best_idx[miss],
                       np.minimum(best_dist[miss] * growth, state.limit[best_idx[miss]]))
-        # covered along the normal but not along the view ray: the disk that ray would
-        # hit nearest its centre grows to it (points the ray test cannot fix are left:
-        # a new splat at the point covers it along the normal already)
-        unseen = covered[:, None] & ~seen & view_candidate
-        np.maximum.at(state.radii, view_idx[unseen],
-                      np.minimum(view_dist[unseen] * growth, state.limit[view_idx[unseen]]))
         stuck = ~covered & ~has_candidate
         if not stuck.any():
             continue
@@ -193,8 +190,36 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
     # (measured: every ray still missed on the shared liver lies within 1.16 r of a
     # disk, most within 1.03 r), too thin for random test points to find them all:
     # close them at once with a margin on every radius, within its bound.
-    np.minimum(state.radii * VIEW_MARGIN, state.limit, out=state.radii)
+    every = np.arange(len(state.radii))
+    grown = np.minimum(state.radii * VIEW_MARGIN, VIEW_LIMIT_SHARE * state.limit)
+    np.maximum(state.radii, _short_of_features(state, every, grown, insert), out=state.radii)
     return measured
+
+
+def _short_of_features(state: _SplatSet, which: np.ndarray, radii: np.ndarray, insert: dict | None) -> np.ndarray:
+    """`radii` for splats `which`, but their current radius where the larger disk would
+    reach a feature edge: the rows along a crease or border are sized to reach just
+    past it (the outline), and the view test must not push them farther."""
+    if insert is None or not insert["fit"].features.n_features or len(which) == 0:
+        return radii
+    dist = insert["fit"].feature_distance(state.positions[which], upper=float(radii.max()))
+    return np.where(dist > radii, radii, state.radii[which])
+
+
+def _unseen_views(state: _SplatSet, tree: cKDTree, mesh, points, faces, features, seed: int):
+    """The view test of _cover on its test points: per (point, view), whether the ray is
+    missed by every drawn disk while a facing one near enough could grow to it (within
+    VIEW_REACH x its radius); that disk and the radius it needs."""
+    face_n = mesh.face_normals[faces]
+    views = view_directions(face_n, seed)
+    _, idx = tree.query(points, k=min(8, len(state.positions)), workers=-1)
+    seen, view_idx, view_dist, candidate = _ray_covering(state, idx.reshape(len(points), -1), points, face_n,
+                                                         views, limit=state.limit)
+    # only views that see the splats' smooth surface too: on a coarse mesh a face may
+    # face the camera where the smooth normals have turned away (past their outline)
+    seen |= np.einsum("pvd,pd->pv", views, _surface_normals(mesh, points, faces, features)) < VIEW_SMOOTH_COS
+    unseen = ~seen & candidate & (view_dist <= VIEW_REACH * state.radii[view_idx])
+    return unseen, view_idx, view_dist
 
 
 def _pair_covers(pos, nrm, radius, points, normals, plane_tol: float = 0.5, normal_cos: float = 0.3):
