@@ -115,6 +115,39 @@ def test_box_reference_is_flat_shaded():
     assert len(np.unique(np.round(n, 6), axis=0)) == 3  # three faces visible
 
 
+def test_box_keeps_sharp_edges_in_our_render():
+    """Our Phong-splatting normal gradients leave out neighbours across a crease
+    (render.frames._CREASE_COS): the luminance jump across each of the three visible
+    edges of a box, between the pixels 1 and 2 px either side, is the ray-cast
+    reference's to 15 %. Measured 0.94-1.01 of it (160x120, 1200 splats); fitted across
+    the creases the jump 1 px out is 0.76, 0.28 and -0.58 of it (the far face's
+    shading bleeds over the edge by a splat radius), so the bound is 2.5x what is
+    measured and far inside the failure."""
+    from scipy import ndimage
+
+    w, h = 160, 120
+    box = F.object_mesh("box")
+    cam = F.framing_camera(box, w, h)
+    ref = F.reference_render(box, cam, w, h)
+    img, mask = F.render_splats(F.object_splats("box", 1200), cam, w, h, interior=F.SHADING_INTERIOR)
+    ours, theirs = img.astype(float).mean(2), ref.rgb.astype(float).mean(2)
+    _, face = np.unique(np.round(ref.normal[ref.mask], 6), axis=0, return_inverse=True)
+    labels = np.full((h, w), -1)
+    labels[ref.mask] = face.ravel()
+    assert labels.max() == 2  # three faces in view, each pair sharing an edge
+    inside = ndimage.binary_erosion(ref.mask & mask, iterations=3)  # away from the silhouette
+    to_face = [ndimage.distance_transform_edt(labels != f) for f in range(3)]
+    jumps = {}
+    for a, b in ((0, 1), (0, 2), (1, 2)):
+        for d in (1, 2):
+            on_a = (labels == a) & (np.abs(to_face[b] - d) < 0.5) & inside  # face a, d px from face b
+            on_b = (labels == b) & (np.abs(to_face[a] - d) < 0.5) & inside
+            assert on_a.sum() >= 5 and on_b.sum() >= 5
+            jumps[f"{a}|{b} {d} px"] = round(float((ours[on_a].mean() - ours[on_b].mean())
+                                                   / (theirs[on_a].mean() - theirs[on_b].mean())), 3)
+    assert all(abs(r - 1.0) <= 0.15 for r in jumps.values()), str(jumps)
+
+
 def test_renderer_and_reference_agree_on_a_dense_sphere():
     """A cross-check of the conventions (rows, pixel centres, lights, background,
     uint8 rounding): 20k splats are close to the analytic sphere."""
