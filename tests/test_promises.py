@@ -1,6 +1,6 @@
 """Behaviours the README and docs/ promise that no other file's subject holds (#27):
-what becomes of splats a cut leaves in no cluster (the `orphans` policies). Each
-builds one tiny scene (conftest)."""
+what becomes of splats a cut leaves in no cluster (the `orphans` policies), and the
+torn-neighbour rule of the drawn frames. Each builds one tiny scene (conftest)."""
 import tomllib
 
 import numpy as np
@@ -8,6 +8,7 @@ import numpy as np
 from conftest import tiny_scene
 from taichi_splat import scene
 from taichi_splat.metrics import best_rigid_fit
+from taichi_splat.solver.constants import SPLAT_ROTATION_ITERATIONS
 
 # A vertical cut at t = 0 through the middle of the tiny sphere resting on the ground:
 # the splats beside the plane whose clusters all lie across it are left in none.
@@ -74,3 +75,41 @@ def test_orphans_policies_do_what_they_say():
             moved = np.linalg.norm(x[orphans] - cut_at[orphans], axis=1)
             assert moved.max() <= 1.01 * (fps - 1) * substeps * h * h * 9.81, moved
 
+
+def test_a_neighbour_5x_farther_than_at_rest_shapes_no_drawn_frame():
+    """solver/constants.py FRAME_REACH2: a splat's drawn frame (the axes the renderer
+    gets) stretches towards a neighbour pulled 4.5x its rest distance away (4.9x along
+    it, so that the disks still meet), but a neighbour pulled 6x away counts as torn:
+    the frame stays as it was (to 4e-8 here)."""
+    data = tomllib.loads(tiny_scene())
+    data["scene"]["gravity"] = [0.0, 0.0, 0.0]
+    data["environment"] = {"ground_enabled": False}
+    sim = scene.build(scene.parse_scene(data)).sim
+    sim.step(1)  # a match at rest: the goals the frames are formed from
+    rest, x = sim.model.host_rest_position, sim.positions()
+    i = int(np.argmax(rest[:, 1]))  # the top splat
+    j = int(sim.model.host_shading_neighbours[i][0])  # its nearest neighbour
+    normals = sim.model.rest_normal.to_numpy()
+    assert j >= 0 and normals[i] @ normals[j] > 0.9  # not across a crease: only the reach decides
+    towards = (rest[j] - rest[i]) / np.linalg.norm(rest[j] - rest[i])
+
+    def drawn(pull):
+        """Splat i's drawn axes and normal with neighbour j `pull` times as far as at rest."""
+        y = x.copy()
+        y[j] = x[i] + pull * (rest[j] - rest[i])
+        sim.state.position.from_numpy(y.astype(np.float32))
+        sim.solver.form_frames(SPLAT_ROTATION_ITERATIONS)  # from the same match, with j moved
+        _, u, v, nrm, *_ = sim.render_fields()
+        return u.to_numpy()[i].astype(np.float64), v.to_numpy()[i].astype(np.float64), nrm.to_numpy()[i]
+
+    def reach(frame):
+        """The disk's extent towards j."""
+        return np.hypot(frame[0] @ towards, frame[1] @ towards)
+
+    at_rest = drawn(1.0)
+    radius = np.linalg.norm(at_rest[0])
+    shaped = drawn(4.5)
+    assert reach(shaped) > 3.0 * reach(at_rest), (reach(shaped), reach(at_rest))
+    torn = drawn(6.0)
+    for a, b in zip(torn, at_rest):
+        assert np.abs(a - b).max() <= 1e-6 * max(radius, 1.0), (torn, at_rest)
