@@ -36,17 +36,57 @@ def test_default_material_holds_its_shape(name):
         assert e["rms"] <= 0.01 and e["max"] <= 0.05, (name, case, e)
 
 
+def wobble_period(sags, fps: float, window: float = 0.8) -> float:
+    """Period of the settling wobble in a sag trace (one value a frame from the start):
+    a damped cosine c + exp(-z t) (a cos wt + b sin wt) fitted by least squares to the
+    first `window` s, from the best of a grid of periods and decay rates (linear in c, a
+    and b), so that 24 frames/s, 3.4 samples a period of the sphere's 0.14 s, gives it."""
+    from scipy.optimize import least_squares
+
+    t = np.arange(1, len(sags) + 1) / fps
+    keep = t <= window + 1e-9
+    t, s = t[keep], np.asarray(sags, np.float64)[keep]
+    w, z = (a.ravel()[:, None] for a in np.meshgrid(2.0 * np.pi / np.geomspace(2.2 / fps, window, 100),
+                                                     np.linspace(0.0, 40.0, 21)))
+    e = np.exp(-z * t)  # (grid, samples)
+    basis = np.stack([np.ones_like(e), e * np.cos(w * t), e * np.sin(w * t)], -1)
+    bt = basis.transpose(0, 2, 1)
+    coef = np.linalg.solve(bt @ basis, (bt @ s)[..., None])  # (grid, 3, 1)
+    k = int(np.argmin((((basis @ coef)[..., 0] - s) ** 2).sum(1)))
+    model = lambda p: p[0] + np.exp(-p[3] * t) * (p[1] * np.cos(p[4] * t) + p[2] * np.sin(p[4] * t))  # noqa: E731
+    fit = least_squares(lambda p: model(p) - s, [*coef[k, :, 0], z[k, 0], w[k, 0]])
+    return float(2.0 * np.pi / abs(fit.x[4]))
+
+
 @pytest.mark.parametrize("name", ["sphere", pytest.param("liver", marks=needs_meshes)])
 def test_same_material_at_any_resolution_and_step(name):
-    """rms within 0.5 % of the size between 4000 and 16000 splats, 4 and 16
-    substeps, 24 and 60 frames/s; each within the bounds above."""
+    """4000 and 16000 splats, 4 and 16 substeps, 24 and 60 frames/s: each within the
+    bounds above and the same material as the default variant (4000, 4, 30): shape error
+    (rms) within 20 % of its, sag within 12 %, resting and after the drop, and the
+    sphere's wobble (settling on the ground) of the same period to 5 %.
+    Measured (2026-12-18): rms 0.0758-0.0835 % (sphere) and 0.122-0.129 % (liver),
+    within 9.2 % of the default's; sag 1.19-1.27 % and 1.98-2.11 %, within 6.2 %; the
+    sphere's period 0.1375-0.1400 s, within 1.3 %. The bounds are about twice what is
+    measured, the period's four times (it is fitted to 3.4-8.6 samples a period). A
+    variant 1.5x softer (alpha 0.34), which the former 0.5 % bound on the rms passed,
+    is off by 52 % in rms, 34 % in sag and 17 % in period. The bounce is not compared
+    (it depends on the substep: docs/limits.md), nor the liver's wobble: it rolls onto
+    another face in its first second, a slow swing of its sag that no damped cosine fits."""
     base = errors(name, 4000)
     others = [errors(name, 16000), errors(name, 4000, substeps=16), errors(name, 4000, fps=24.0),
               errors(name, 4000, fps=60.0)]
+    fps = [30.0, 30.0, 24.0, 60.0]
     for other in others:
         for case in ("rest", "drop"):
-            assert other[case]["rms"] <= 0.01 and other[case]["max"] <= 0.05, (name, case, other[case])
-            assert abs(other[case]["rms"] - base[case]["rms"]) <= 0.005, (name, case, other[case], base[case])
+            o, b = other[case], base[case]
+            assert o["rms"] <= 0.01 and o["max"] <= 0.05, (name, case, o["rms"], o["max"])
+            assert abs(o["rms"] - b["rms"]) <= 0.20 * b["rms"], (name, case, o["rms"], b["rms"])
+            assert abs(o["sag"] - b["sag"]) <= 0.12 * b["sag"], (name, case, o["sag"], b["sag"])
+    if name == "sphere":
+        period = wobble_period(base["rest"]["sags"], 30.0)
+        for other, f in zip(others, fps):
+            p = wobble_period(other["rest"]["sags"], f)
+            assert abs(p - period) <= 0.05 * period, (f, p, period)
 
 
 @pytest.mark.parametrize("name", ALL)

@@ -47,8 +47,17 @@ def build_object(source: str, count: int, material: dict | None = None, size: fl
     return scene.build(config).sim
 
 
+def sag_of(rest: np.ndarray, x: np.ndarray) -> float:
+    """Loss of height of `x` against the rest shape in the same pose (best rigid fit),
+    so that tipping over is not sag; a fraction of the posed height."""
+    r, _ = best_rigid_fit(rest, x)
+    return 1.0 - float(np.ptp(x[:, 1])) / float(np.ptp(rest @ r[1]))  # posed heights: R rest + t
+
+
 def run(sim, drop: float, substeps: int, fps: float, seconds: float = SECONDS) -> dict:
-    """Reset, lift by `drop`, simulate `seconds`; shape error and wall time."""
+    """Reset, lift by `drop`, simulate `seconds`; shape error, sag at the end (and, as
+    `sags`, after every frame when resting: its wobble settling; empty after a drop),
+    bounce and wall time."""
     sim.reset()
     sim.dt, sim.substeps = 1.0 / fps, substeps
     rest = sim.model.host_rest_position
@@ -60,26 +69,25 @@ def run(sim, drop: float, substeps: int, fps: float, seconds: float = SECONDS) -
     frames = int(round(seconds * fps))
     ground = float(rest[:, 1].min())
     height = float(np.ptp(rest[:, 1]))   # scale of "touching the ground"
-    touched, bounce, wall = False, 0.0, 0.0
+    touched, bounce, wall, sags = False, 0.0, 0.0, []
     for _ in range(frames):
         start = time.perf_counter()
         sim.step(1)
         wall += time.perf_counter() - start
-        lowest = float(sim.state.position.to_numpy()[:, 1].min()) - ground
+        now = sim.state.position.to_numpy()
+        lowest = float(now[:, 1].min()) - ground
         if lowest < 1e-3 * height:
             touched = True
         elif touched:
             bounce = max(bounce, lowest)
+        if not drop:
+            sags.append(sag_of(rest, now))
     x = sim.positions()
     error = shape_error(rest, x)
     if not np.all(np.isfinite(x)):
         error = {"rms": float("inf"), "max": float("inf")}
-    # sag: loss of height against the rest shape in the same pose (best rigid fit), so that
-    # tipping over is not sag; bounce: highest rebound of the lowest point, over the drop
-    r, t = best_rigid_fit(rest, x)
-    posed = rest @ r.T + t
-    sag = 1.0 - float(np.ptp(x[:, 1])) / float(np.ptp(posed[:, 1]))
-    return {**error, "sag": sag, "bounce": bounce / drop if drop else 0.0,
+    # bounce: highest rebound of the lowest point, over the drop
+    return {**error, "sag": sag_of(rest, x), "sags": sags, "bounce": bounce / drop if drop else 0.0,
             "wall_per_second": wall / seconds}
 
 
