@@ -357,7 +357,8 @@ class Environment:
             v = (target - x_prev) / h
             x = target
             held = HELD_BY_ATTACHMENT
-        if self.dropped[i]:
+        if self.dropped[i]:  # stays where it was cut: neither moved nor moving
+            x = x_prev
             v = zero
         return x, v, held
 

@@ -22,10 +22,10 @@ normal = [1.0, 0.0, 0.0]
 def test_orphans_policies_do_what_they_say():
     """`orphans` (docs/scene-format.md: splats cut from every cluster). free: they stay
     in no cluster and move on their own (here they fall to the ground, up to 0.52 down);
-    drop: in no cluster, they stop where they were cut (but for a slow creep, below);
+    drop: in no cluster, they stop where they were cut;
     reattach (the default): each joins the nearest cluster on its side of the cut and
     moves with that half (within 0.3 mm of where the half's rigid motion carries it
-    after 1 s; the other policies leave them 8-60 cm off). One simulation, reset
+    after 1 s; the other policies leave them 4-60 cm off). One simulation, reset
     between the policies (the scene key sets `sim.orphans`)."""
     fps, substeps = 30, 4
     text = tiny_scene(substeps=substeps, fps=fps, extra=MID_CUT)
@@ -63,17 +63,16 @@ def test_orphans_policies_do_what_they_say():
             assert carried.max() < 0.005, carried  # moves with its half: 0.04-0.25 mm here
         else:
             assert (count[orphans] == 0).all()
-            assert carried.min() > 0.05, carried  # not carried along: 8-60 cm off
+            assert carried.min() > 0.02, carried  # not carried along: 4-60 cm off (reattached: < 0.3 mm)
         if policy == "free":
             assert x[orphans, 1].max() < 1e-3, x[orphans, 1]  # fallen to the ground
         if policy == "drop":
             assert not sim.state.velocities()[orphans].any()
-            # Where they were cut, but for a creep: a dropped splat's velocity is zeroed
-            # after each substep's move, so it still sinks h^2 g a substep (h g per second
-            # of time: 7.9 cm over the 29 frames here, against 47-52 cm falling free).
-            h = 1.0 / (fps * substeps)
+            # Where they were cut: not moved since (before the fix a dropped splat's velocity
+            # was zeroed after each substep's move, so it still sank h^2 g a substep: 7.9 cm
+            # over the 29 frames here)
             moved = np.linalg.norm(x[orphans] - cut_at[orphans], axis=1)
-            assert moved.max() <= 1.01 * (fps - 1) * substeps * h * h * 9.81, moved
+            assert moved.max() <= 1e-6, moved
 
 
 def test_a_neighbour_5x_farther_than_at_rest_shapes_no_drawn_frame():
