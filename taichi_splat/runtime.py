@@ -49,6 +49,47 @@ def cpu_threads() -> int:
     return CPU_THREADS_PER_CORE * cores
 
 
+# Taichi 1.7 turns every kernel into IR again in each process (its offline cache
+# stores the compiled code, keyed by that IR), and for every AST node it formats a
+# source excerpt (file, line, the code wrapped to 80 columns with a ^^^ marker) that
+# the IR keeps as debug info and compile errors show. Formatting them was about a
+# quarter of the CPU time of building and stepping a small scene (8.2 s -> 6.2 s of
+# user time, 2026-12-18): the same (function, node position, source lines) gets the
+# same excerpt every time a kernel is instantiated again, so it is made once and kept.
+# The text is the one Taichi makes (the key holds everything it reads), so the IR,
+# the offline cache's keys and the error messages are unchanged.
+def _remember_source_excerpts() -> None:
+    try:
+        from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
+    except ImportError:  # another Taichi layout: leave it as it is
+        return
+    make = ASTTransformerContext.get_pos_info
+    if getattr(make, "_taichi_splat_memo", False):
+        return
+    memo: dict = {}
+
+    def get_pos_info(self, node):
+        try:
+            key = (self.file, self.lineno_offset, self.func.func.__name__, self.indent, type(node),
+                   node.lineno, node.end_lineno, node.col_offset, node.end_col_offset,
+                   getattr(node.body[0], "lineno", None) if isinstance(getattr(node, "body", None), list) and node.body
+                   else None,
+                   tuple(self.src[node.lineno - 1:node.end_lineno]))
+        except Exception:  # anything unexpected: Taichi's own way
+            return make(self, node)
+        text = memo.get(key)
+        if text is None:
+            text = memo[key] = make(self, node)
+        return text
+
+    get_pos_info._taichi_splat_memo = True
+    get_pos_info.__wrapped__ = make
+    ASTTransformerContext.get_pos_info = get_pos_info
+
+
+_remember_source_excerpts()
+
+
 def init(arch: str | None = None, *, debug: bool = False) -> str:
     """Initialise Taichi on `arch` once; later calls with the same arch are no-ops.
 

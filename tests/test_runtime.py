@@ -54,3 +54,41 @@ def test_results_do_not_depend_on_the_number_of_threads():
         assert int(used) == threads
         out[threads] = digest
     assert out[1] == out[5]
+
+
+def test_remembered_source_excerpts_are_taichi_own(monkeypatch):
+    """runtime keeps Taichi's per-node source excerpts (a compile-time saving): each
+    one it hands out, new or remembered, is the text Taichi itself makes."""
+    import taichi as ti
+    from taichi.lang.ast.ast_transformer_utils import ASTTransformerContext
+    runtime.ensure_init()
+    remembered = ASTTransformerContext.get_pos_info
+    assert remembered._taichi_splat_memo
+    compared = []
+
+    def checked(self, node):
+        text = remembered(self, node)
+        assert text == remembered.__wrapped__(self, node)
+        compared.append(text)
+        return text
+
+    monkeypatch.setattr(ASTTransformerContext, "get_pos_info", checked)
+
+    @ti.func
+    def twice(v):
+        return (v
+                + v)
+
+    @ti.kernel
+    def fill(f: ti.template()):
+        for i in f:
+            if i % 2 == 0:
+                f[i] = twice(float(i))
+            else:
+                f[i] = -1.0
+
+    for _ in range(2):  # a second field: the kernel is made again, its excerpts remembered
+        f = ti.field(ti.f32, 8)
+        fill(f)
+        assert f.to_numpy().tolist() == [0.0, -1.0, 4.0, -1.0, 8.0, -1.0, 12.0, -1.0]
+    assert len(compared) > 20 and len(set(compared)) < len(compared)
