@@ -1,4 +1,5 @@
 """Shared test helpers."""
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -6,6 +7,31 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
+
+# Taichi's offline cache (~/.cache/taichi/ticache, shared by the workers and every
+# subprocess) keeps at most 100 MB by default and drops a quarter of it, least
+# recently used first, whenever a process ends above that: the suite's kernels
+# fill it, so kernels compiled early were compiled again later. The suite's
+# processes keep up to 1 GiB (a setting of Taichi's; the package is unchanged).
+os.environ.setdefault("TI_OFFLINE_CACHE_MAX_SIZE_OF_FILES", str(1 << 30))
+
+# The two workers (`-n 2 --dist loadfile`) take whole files from one queue. xdist
+# orders it by the number of tests per file, which put the longest files (few,
+# slow tests) last, with one worker busy long after the other had finished. These
+# files go first, longest first, measured on 2 cores (2026-12-18); the rest follow
+# in their usual order.
+LONGEST_FIRST = ["test_vulkan.py", "test_sweep.py", "test_scenes_cli.py", "test_solid.py", "test_reliability.py",
+                 "test_solver.py", "test_bench.py", "test_elastic.py", "test_runtime.py", "test_moments.py"]
+
+
+def pytest_configure(config):
+    if hasattr(config.option, "loadscopereorder"):
+        config.option.loadscopereorder = False   # keep the order below
+
+
+def pytest_collection_modifyitems(config, items):
+    rank = {name: i for i, name in enumerate(LONGEST_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path.name, len(rank)))  # stable: the rest keep their order
 
 
 def tiny_scene(substeps: int = 2, fps: int = 10, duration: float = 0.5, extra: str = "") -> str:
