@@ -87,7 +87,55 @@ def _remember_source_excerpts() -> None:
     ASTTransformerContext.get_pos_info = get_pos_info
 
 
+# Taichi also reads each kernel's and function's source again (inspect: the module
+# search, the file's tokens) every time it is made again: kept per function and
+# file version (size and modification time, the test by which Python's line cache
+# reads a file again), the lines are those inspect gives.
+def _remember_sources() -> None:
+    try:
+        from taichi.lang import kernel_impl
+    except ImportError:
+        return
+    read_file, read_lines = kernel_impl.getsourcefile, kernel_impl.getsourcelines
+    if getattr(read_lines, "_taichi_splat_memo", False):
+        return
+    memo: dict = {}
+
+    def version(obj, which):
+        code = getattr(obj, "__code__", None)
+        if code is None:
+            return None
+        try:
+            st = os.stat(code.co_filename)
+        except (OSError, TypeError, ValueError):
+            return None
+        return which, code, st.st_size, st.st_mtime_ns
+
+    def getsourcefile(obj):
+        key = version(obj, "file")
+        if key is None:
+            return read_file(obj)
+        if key not in memo:
+            memo[key] = read_file(obj)
+        return memo[key]
+
+    def getsourcelines(obj):
+        key = version(obj, "lines")
+        if key is None:
+            return read_lines(obj)
+        if key not in memo:
+            lines, start = read_lines(obj)
+            memo[key] = (tuple(lines), start)
+        lines, start = memo[key]
+        return list(lines), start
+
+    getsourcelines._taichi_splat_memo = True
+    getsourcefile.__wrapped__, getsourcelines.__wrapped__ = read_file, read_lines
+    kernel_impl.getsourcefile, kernel_impl.getsourcelines = getsourcefile, getsourcelines
+
+
 _remember_source_excerpts()
+_remember_sources()
 
 
 def init(arch: str | None = None, *, debug: bool = False) -> str:

@@ -92,3 +92,9 @@ def test_remembered_source_excerpts_are_taichi_own(monkeypatch):
         fill(f)
         assert f.to_numpy().tolist() == [0.0, -1.0, 4.0, -1.0, 8.0, -1.0, 12.0, -1.0]
     assert len(compared) > 20 and len(set(compared)) < len(compared)
+    # ...and the sources it keeps are those inspect reads
+    from taichi.lang import kernel_impl
+    for _ in range(2):
+        assert kernel_impl.getsourcelines(test_cpu_threads_default_and_setting) == \
+            kernel_impl.getsourcelines.__wrapped__(test_cpu_threads_default_and_setting)
+        assert kernel_impl.getsourcefile(fill.func) == kernel_impl.getsourcefile.__wrapped__(fill.func)
