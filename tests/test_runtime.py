@@ -97,4 +97,4 @@ def test_remembered_source_excerpts_are_taichi_own(monkeypatch):
     for _ in range(2):
         assert kernel_impl.getsourcelines(test_cpu_threads_default_and_setting) == \
             kernel_impl.getsourcelines.__wrapped__(test_cpu_threads_default_and_setting)
-        assert kernel_impl.getsourcefile(fill.func) == kernel_impl.getsourcefile.__wrapped__(fill.func)
+        assert kernel_impl.getsourcefile(checked) == kernel_impl.getsourcefile.__wrapped__(checked)
