@@ -69,10 +69,14 @@ def run_cli(*args, cwd=None, timeout=600, **kw):
 
 @pytest.fixture(autouse=True, scope="module")
 def _room_for_fields():
-    """After a test module, start Taichi afresh when its field trees near the
-    backend's limit (runtime.SNODE_TREE_LIMIT): the suite builds hundreds of
-    simulations in one process."""
+    """After a test module that made fields, start Taichi afresh. The suite builds
+    hundreds of simulations in one process, and the backend holds at most
+    runtime.SNODE_TREE_LIMIT field trees (one module makes up to ~210). And Taichi's
+    offline cache keys a kernel by its fields' ids, which count the fields made
+    before in the process: each module starting from none, its kernels get the same
+    keys whichever modules its worker ran before, and load from the cache on the
+    next run instead of being compiled again."""
     yield
     from taichi_splat import runtime
-    if runtime.snode_trees() > runtime.SNODE_TREE_LIMIT // 3:  # one module makes up to ~210
+    if runtime.snode_trees() > 0:
         runtime.restart()
