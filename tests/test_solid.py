@@ -23,6 +23,21 @@ def sim_of(name, count, preset=None):
     return build_object(name, count, {"preset": preset} if preset else None)
 
 
+runtime.on_restart(sim_of.cache_clear)   # a simulation of before a restart is unusable: built again
+
+
+def fresh_taichi():
+    """Taichi started afresh before a build that no other test shares. Its offline
+    cache keys a kernel by its fields' ids, which count every field made before in
+    the process; started afresh, the same scene (here: at another scale, mode or
+    primitive) gets the same ids and loads its kernels instead of compiling them
+    (a 2000-splat capsule: 14.6 s -> 6.5 s of CPU time)."""
+    if runtime.current_arch() is None:
+        runtime.ensure_init()
+    else:
+        runtime.restart()
+
+
 @functools.lru_cache(maxsize=None)
 def errors(name, count, preset=None, substeps=4, fps=30.0):
     sim = sim_of(name, count, preset)
@@ -63,7 +78,7 @@ def test_rigid_mode_is_rigid(name):
 def test_free_spin_keeps_angular_momentum(mode, primitive):
     """A free sphere spun at 5 rad/s (no gravity, no ground, default damping) keeps
     >= 99 % of its angular momentum over 1 s."""
-    runtime.ensure_init()
+    fresh_taichi()
     config = scene.parse_scene({"scene": {"gravity": [0, 0, 0]}, "environment": {"ground_enabled": False},
                                 "objects": [{"shape": "sphere", "size": 0.3, "count": 2000, "primitive": primitive,
                                              "material": {"mode": mode}}]})
@@ -86,6 +101,7 @@ def _scaled_run(s, mode, pinned):
     else:       # dropped onto the ground
         obj.update(above_ground=0.1 * s)
     config = scene.parse_scene({"scene": {"gravity": [0.0, -9.81 * s, 0.0]}, "objects": [obj]})
+    fresh_taichi()
     sim = scene.build(config).sim
     sim.step(30)
     return sim.positions() / s
