@@ -23,7 +23,8 @@ def surface_test_points(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[np.nd
 def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
               k: int = 8, plane_tol: float = 0.5, normal_cos: float = 0.3, limit: np.ndarray | None = None):
     """Per test point: covered?, and the nearest splat that could cover it with its
-    in-plane distance (within `limit`, the largest radius of each splat, if given)."""
+    in-plane distance (within `limit`, the largest radius of each splat, if given);
+    and the k neighbours looked at (P, k)."""
     k = min(k, len(splats.positions))
     _, idx = tree.query(points, k=k, workers=-1)
     idx = idx.reshape(len(points), k)
@@ -45,7 +46,7 @@ def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
     best_idx = idx[rows, best]
     best_dist = np.sqrt(inplane_sq[rows, best])
     has_candidate = np.isfinite(cost[rows, best])
-    return covered, best_idx, best_dist, has_candidate
+    return covered, best_idx, best_dist, has_candidate, idx
 
 
 # Coverage along view rays (what a camera sees, not only the projection along each
@@ -158,12 +159,12 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
         tree = cKDTree(state.positions)
         points, faces = trimesh.sample.sample_surface(mesh, n_test, seed=seed + 1000 + round_)
         face_n = mesh.face_normals[faces]
-        covered, best_idx, best_dist, has_candidate = _covering(state, tree, points, face_n, limit=state.limit)
+        covered, best_idx, best_dist, has_candidate, near = _covering(state, tree, points, face_n, limit=state.limit)
         measured = float(covered.mean())
         # The view rays: the disk a missed ray would hit nearest its centre grows to it,
         # if near (slivers); rays grazing a disk far off are left (growing to them would
         # overhang the outline), and get no new splats.
-        unseen, view_idx, view_dist = _unseen_views(state, tree, mesh, points, faces, features, seed + 5000 + round_)
+        unseen, view_idx, view_dist = _unseen_views(state, near, mesh, points, faces, features, seed + 5000 + round_)
         if measured >= goal and (round_ + 1 >= VIEW_ROUNDS or unseen.mean() <= view_miss):
             break
         grow_to = np.minimum(view_dist[unseen] * growth, VIEW_LIMIT_SHARE * state.limit[view_idx[unseen]])
@@ -206,19 +207,19 @@ def _short_of_features(state: _SplatSet, which: np.ndarray, radii: np.ndarray, i
     return np.where(dist > radii, radii, state.radii[which])
 
 
-def _unseen_views(state: _SplatSet, tree: cKDTree, mesh, points, faces, features, seed: int):
-    """The view test of _cover on its test points: per (point, view), whether the ray is
-    missed by every drawn disk while a facing one near enough could grow to it (within
-    VIEW_REACH x its radius); that disk and the radius it needs."""
+def _unseen_views(state: _SplatSet, near: np.ndarray, mesh, points, faces, features, seed: int):
+    """The view test of _cover on its test points, among their neighbours `near` (P, k):
+    per (point, view), whether the ray is missed by every drawn disk while a facing one
+    could grow to it (within VIEW_REACH x its radius); that disk and the radius it needs."""
     face_n = mesh.face_normals[faces]
     views = view_directions(face_n, seed)
-    _, idx = tree.query(points, k=min(8, len(state.positions)), workers=-1)
-    seen, view_idx, view_dist, candidate = _ray_covering(state, idx.reshape(len(points), -1), points, face_n,
-                                                         views, limit=state.limit)
+    seen, view_idx, view_dist, candidate = _ray_covering(state, near, points, face_n, views, limit=state.limit)
+    unseen = ~seen & candidate & (view_dist <= VIEW_REACH * state.radii[view_idx])
     # only views that see the splats' smooth surface too: on a coarse mesh a face may
     # face the camera where the smooth normals have turned away (past their outline)
-    seen |= np.einsum("pvd,pd->pv", views, _surface_normals(mesh, points, faces, features)) < VIEW_SMOOTH_COS
-    unseen = ~seen & candidate & (view_dist <= VIEW_REACH * state.radii[view_idx])
+    p, v = np.nonzero(unseen)
+    smooth = _surface_normals(mesh, points[p], faces[p], features)
+    unseen[p, v] = np.einsum("nd,nd->n", views[p, v], smooth) >= VIEW_SMOOTH_COS
     return unseen, view_idx, view_dist
 
 
@@ -263,7 +264,7 @@ def _insert_splats(state: _SplatSet, mesh, points, faces, seed: int, *, fit: _Fi
             p[sel], f[sel], n[sel], limit[sel] = q[sel], qf[sel], qn[ok], ql[ok]
         t1, t2 = tangent_frames(n)
         new = _SplatSet(p, f, n, t1, t2, np.minimum(limit, spacing), limit)
-        covered, best_idx, best_dist, reach = _covering(new, cKDTree(p), points, normals, limit=limit)
+        covered, best_idx, best_dist, reach, _ = _covering(new, cKDTree(p), points, normals, limit=limit)
         grow = ~covered & reach
         np.maximum.at(new.radii, best_idx[grow], np.minimum(best_dist[grow] * growth, limit[best_idx[grow]]))
         state.append(**dataclasses.asdict(new))
