@@ -169,6 +169,9 @@ class Skinning:
         counted = sizes[splat_label[mem_splat]] >= MIN_PIECE_SPLATS
         pairs = np.unique(np.stack([mem_cluster[counted], splat_label[mem_splat[counted]]], 1), axis=0)
         whole = np.bincount(pairs[:, 0], minlength=k) == 1
+        cluster_mesh_piece = np.full(k, -1, np.int64)  # a whole cluster's mesh piece (-1: none, or several)
+        single = whole[pairs[:, 0]]
+        cluster_mesh_piece[pairs[single, 0]] = pairs[single, 1]
         pieces, copy_rest, copy_index, copy_weight, copy_splat, copy_splat_weight = [], [], [], [], [], []
         start = 0
         for o in self.objects:
@@ -188,7 +191,9 @@ class Skinning:
                 used, local = np.unique(faces[fsel], return_inverse=True)
                 mine = splats[splat_label[splats] == label]
                 own = clusters[cluster_label[clusters] == sim_label[mine[0]]]
-                if whole[own].any():
+                if (cluster_mesh_piece[own] == label).any():  # the piece's own whole clusters (not
+                    own = own[cluster_mesh_piece[own] == label]  # those across the tear, nor the other side's)
+                elif whole[own].any():
                     own = own[whole[own]]
                 if not len(own):  # the piece's splats lost their clusters: hold it by the object's
                     own = clusters
