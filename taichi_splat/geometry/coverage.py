@@ -49,17 +49,22 @@ def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
     return covered, best_idx, best_dist, has_candidate, idx
 
 
+# How far past edge-on a closed surface's back faces are still drawn (sin of the angle):
+# on a coarse mesh a splat's smooth normal leans up to half the angle between faces, so
+# at the outline the near face's splats face away although the face does not. The
+# renderer culls by it (render/splat_binning.py); the view test below sizes disks for it.
+RIM_COS = 0.5
+
 # Coverage along view rays (what a camera sees, not only the projection along each
 # disk's normal): a disk tilted off the surface (smooth normals on a coarse mesh,
 # curvature, a crease) can cover a point along its normal and still leave a gap for
 # an oblique ray. Each test point also gets a random view direction within
 # acos(VIEW_COS) = 84 degrees of its face normal, cosine-weighted (as pixels are); the
-# ray through the point must hit a disk the renderer draws. The renderer culls a closed
-# surface's back faces past asin(0.5) (render/splat_binning.py RIM_COS2); VIEW_CULL_COS
-# keeps a margin for perspective. Views past the smooth normals' outline
+# ray through the point must hit a disk the renderer draws (not culled: VIEW_CULL_COS,
+# RIM_COS with a margin for perspective). Views past the smooth normals' outline
 # (VIEW_SMOOTH_COS) are not asked for: there the splats' smooth surface has turned away.
 VIEW_COS = 0.1
-VIEW_CULL_COS = -0.45
+VIEW_CULL_COS = -(RIM_COS - 0.05)
 VIEW_SMOOTH_COS = -0.3
 VIEW_MISS = 2e-4     # fraction of view rays left to grow to that ends the rounds (normal test: 5e-4)
 VIEW_ROUNDS = 8      # or after this many rounds in all: the last slivers are closed by VIEW_MARGIN

@@ -4,11 +4,12 @@ of its projected ellipse, the ray-splat intersection, and the per-tile splat lis
 A mixin of `SplatRenderer` (splats.py): its methods use the fields `SplatRenderer` allocates."""
 import taichi as ti
 
+from ..geometry.coverage import RIM_COS
 from .constants import TILE
 
 FRONT = 1  # splat flags: the splat faces the eye
 OPEN = 2  # it lies on an open surface (a cut, a tear, an open mesh): its back shows the interior colour
-RIM_COS2 = 0.5**2  # closed surfaces: back faces facing away by more than asin(0.5) = 30 degrees are culled
+RIM_COS2 = RIM_COS**2  # closed surfaces: back faces facing away by more than asin(RIM_COS) = 30 degrees are culled
 
 
 class SplatBinning:
