@@ -233,20 +233,14 @@ def test_silhouette_iou_at_8000_splats(name):
 # ---------------------------------------------------------------------------- oblique rays (#23)
 # Five views (the default framing and four around) of a mesh at rest; the splats' holes
 # counted inside the mesh's own ray-cast silhouette shrunk by one pixel (its rim pixels
-# may fall either way). Before the coverage test along view rays (2026-12-18):
-# liver 8000 [4, 4, 0, 3, 0], bunny 8000 [10, 6, 17, 15, 7], 80-face icosphere
-# 2000 [34, 57, 40, 54, 33] and 8000 [49, 68, 53, 66, 53].
+# may fall either way). Measured (sum of the five): 80-face icosphere 2000 / 8000 splats
+# 7 / 32, liver 1, bunny 9; with the view-ray test and the final margin switched off
+# (geometry/coverage.py) 66 / 100, 2 and 23.
 _AROUND = ((1, 0.2, 0), (-0.3, 0.8, 0.6), (0.7, -0.5, -0.6), (-1, 0.3, -0.4))
 
 
 def _views(mesh):
-    lo, hi = mesh.bounds
-    centre, size = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
-    cams = [F.framing_camera(mesh, W, H)]
-    for d in _AROUND:
-        d = np.asarray(d, float) / np.linalg.norm(d)
-        cams.append(Camera(position=tuple(centre + 1.6 * size * d), target=tuple(centre), fov_y=40.0))
-    return cams
+    return [F.framing_camera(mesh, W, H)] + [Camera.framing(*mesh.bounds, direction=d, aspect=W / H) for d in _AROUND]
 
 
 def _holes_per_view(name, count):
@@ -267,14 +261,14 @@ def coarse_icosphere(tmp_path_factory):
     return str(path)
 
 
-@pytest.mark.parametrize("count, bound", [(2000, 12), (8000, 45)])  # measured 8 and 33 (sum of five views)
+@pytest.mark.parametrize("count, bound", [(2000, 12), (8000, 45)])  # measured 7 and 32 (sum of five views)
 def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_icosphere, count, bound):
     holes = _holes_per_view(coarse_icosphere, count)
     assert sum(holes) <= bound, holes
 
 
 @needs_meshes
-@pytest.mark.parametrize("name, bound", [("liver", 3), ("bunny", 20)])  # measured 1 and 13 (sum of five views)
+@pytest.mark.parametrize("name, bound", [("liver", 3), ("bunny", 15)])  # measured 1 and 9 (sum of five views)
 def test_shared_meshes_show_no_cracks_from_any_side(name, bound):
     holes = _holes_per_view(name, 8000)
     assert sum(holes) <= bound, holes
