@@ -167,7 +167,10 @@ FREE_MATERIALS = [
     ("quadratic_plastic", Material(mode="quadratic", damping=0.0, plastic=True, yield_=0.02, creep=5.0)),
     ("linear_points", Material(mode="linear", damping=0.0, moments=False)),
 ]
-FREE_STEPS = 240
+# 960 substeps; a quarter on arch vulkan, where test_vulkan runs the momentum test on Mesa's
+# software lavapipe (~0.35 s a step here: 89 of the Vulkan run's 148 s at 240 steps). The
+# momentum bound scales with the substeps taken.
+FREE_STEPS = 60 if runtime.default_arch() == "vulkan" else 240
 
 
 @pytest.fixture(scope="module")

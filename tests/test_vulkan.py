@@ -36,11 +36,11 @@ needs_vulkan = pytest.mark.skipif("not vulkan_available()", reason="no Vulkan de
 
 @needs_vulkan
 def test_solver_tests_pass_on_vulkan():
-    """The NumPy comparison of one substep in every mode, momentum over 960 substeps,
-    fracture and a plane cut, run on arch vulkan. Lavapipe took 2.4 s per step (4
-    substeps) of the 5000-splat free flight (2-core VM, loaded): the elastic press
-    (300 steps of 6000 splats, about half of this test's ~480 s) is left to the CPU
-    run; probe, ground contact and elastic return run on Vulkan in the surgery and
+    """The NumPy comparison of one substep in every mode, momentum over 240 substeps
+    (test_solver's FREE_STEPS on vulkan; 960 on the CPU), fracture and a plane cut, run
+    on arch vulkan. Lavapipe took 0.35 s per step (4 substeps) of the 5000-splat free
+    flight alone on the 2-core VM, 2.4 s beside the rest of the suite: the elastic press
+    (300 steps of 6000 splats) is left to the CPU run; probe, ground contact and elastic return run on Vulkan in the surgery and
     elastic_drop frames below, compared with the CPU's frame by frame."""
     env = {**os.environ, "TAICHI_SPLAT_ARCH": "vulkan"}
     res = subprocess.run([sys.executable, "-m", "pytest", "-q", "-x", "-p", "no:cacheprovider", "tests/test_solver.py",
