@@ -234,8 +234,11 @@ def test_silhouette_iou_at_8000_splats(name):
 # Five views (the default framing and four around) of a mesh at rest; the splats' holes
 # counted inside the mesh's own ray-cast silhouette shrunk by one pixel (its rim pixels
 # may fall either way). Measured (sum of the five): 80-face icosphere 2000 / 8000 splats
-# 7 / 32, liver 1, bunny 9; with the view-ray test and the final margin switched off
-# (geometry/coverage.py) 66 / 100, 2 and 23.
+# 1 / 1, 8-sided cylinder (creases at its caps) 9 / 4, liver 1, bunny 10. With the
+# disks in the smooth normals' planes instead of their faces' (geometry/fit.py
+# FACET_PLANE pushed out of reach) the icosphere had 7 / 32 and the cylinder 125 / 177;
+# with the view-ray test and the final margin off too (geometry/coverage.py) the
+# icosphere had 66 / 100, the liver 2 and the bunny 23.
 _AROUND = ((1, 0.2, 0), (-0.3, 0.8, 0.6), (0.7, -0.5, -0.6), (-1, 0.3, -0.4))
 
 
@@ -255,15 +258,19 @@ def _holes_per_view(name, count):
 
 
 @pytest.fixture(scope="module")
-def coarse_icosphere(tmp_path_factory):
-    path = tmp_path_factory.mktemp("coarse") / "ico80.obj"
-    trimesh.creation.icosphere(subdivisions=1, radius=0.5).export(path)  # 80 faces, 23 degrees between them
-    return str(path)
+def coarse_meshes(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("coarse")
+    meshes = {"icosphere": trimesh.creation.icosphere(subdivisions=1, radius=0.5),  # 80 faces, 23 degrees apart
+              "cylinder": trimesh.creation.cylinder(radius=0.3, height=1.0, sections=8)}  # 45 degrees; creases
+    for name, mesh in meshes.items():
+        mesh.export(folder / f"{name}.obj")
+    return {name: str(folder / f"{name}.obj") for name in meshes}
 
 
-@pytest.mark.parametrize("count, bound", [(2000, 12), (8000, 45)])  # measured 7 and 32 (sum of five views)
-def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_icosphere, count, bound):
-    holes = _holes_per_view(coarse_icosphere, count)
+@pytest.mark.parametrize("name, count, bound", [("icosphere", 2000, 3), ("icosphere", 8000, 3),
+                                                ("cylinder", 2000, 14), ("cylinder", 8000, 8)])
+def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_meshes, name, count, bound):
+    holes = _holes_per_view(coarse_meshes[name], count)  # measured 1, 1, 9, 4 (sum of five views)
     assert sum(holes) <= bound, holes
 
 

@@ -844,3 +844,43 @@ def test_pile_objects_stay_apart_through_their_proxies():
     depth = shallowest()
     assert (depth >= 0.8).all(), depth
     assert sim.positions()[:, 1].min() > -0.01
+
+
+def test_disks_lie_on_a_coarse_mesh_s_faces_and_shade_smoothly_while_it_moves():
+    """On an 80-face icosphere (faces about three spacings across at 2000 splats) each
+    disk lies in its face's plane (geometry/fit.py disk_normals), where its smooth shading
+    normal leans off it by up to half the 23 degrees between faces; spun, the drawn
+    normals stay the smooth ones turned with the body, not the faces' (a solver
+    that took u x v for the normal, as it once did, shades the sphere faceted)."""
+    import trimesh
+    mesh = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
+    splats = geometry.sample_splats(mesh, count=2000, seed=0)
+    _, _, tri = trimesh.proximity.closest_point(mesh, splats.positions.astype(np.float64))
+    plane = splats.plane_normals
+    on_face = np.einsum("nd,nd->n", plane, mesh.face_normals[tri]) > np.cos(np.radians(0.5))
+    assert on_face.mean() > 0.99, on_face.mean()
+    lean = np.degrees(np.arccos(np.clip(np.einsum("nd,nd->n", plane, splats.normals), -1, 1)))
+    assert lean.max() > 8.0 and np.percentile(lean, 50) > 2.0, (lean.max(), np.percentile(lean, 50))
+
+    body = Body.from_splats(splats, 25, material=Material(mode="linear", damping=0.0, alpha=0.5, beta=0.5))
+    sim = Simulation([body], Environment(ground=None), dt=1 / 60, substeps=4, gravity=(0, 0, 0))
+    rest = sim.model.host_rest_position
+    c = rest.mean(0)
+    sim.state.velocity.from_numpy(np.cross([0.0, 2.0, 1.0], rest - c).astype(np.float32))
+    sim.step(30)
+    x = sim.positions().astype(np.float64)
+    a, b = x - x.mean(0), rest - c
+    u, _, vt = np.linalg.svd(a.T @ b)
+    turn = u @ np.diag([1, 1, np.sign(np.linalg.det(u @ vt))]) @ vt
+    assert np.degrees(np.arccos((np.trace(turn) - 1) / 2)) > 20  # it did turn
+    frames = sim.frames()
+    drawn = frames["normal"].astype(np.float64)
+    smooth_turned = sim.model.host_normal @ turn.T
+    planes_now = np.cross(frames["axis_u"], frames["axis_v"]).astype(np.float64)
+    planes_now /= np.linalg.norm(planes_now, axis=1, keepdims=True)
+    err = np.degrees(np.arccos(np.clip(np.einsum("nd,nd->n", drawn, smooth_turned), -1, 1)))
+    off_plane = np.degrees(np.arccos(np.clip(np.einsum("nd,nd->n", drawn, planes_now), -1, 1)))
+    # measured: 0.05 / 0.12 degrees (median / 99th percentile) from the turned smooth
+    # normals; a median 9.4 degrees off the disks' planes
+    assert np.percentile(err, 99) < 0.5, np.percentile(err, [50, 99, 100])       # smooth, turned
+    assert np.percentile(off_plane, 50) > 4.0, np.percentile(off_plane, [50, 99])  # not the faces'

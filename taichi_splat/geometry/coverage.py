@@ -29,7 +29,7 @@ def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
     _, idx = tree.query(points, k=k, workers=-1)
     idx = idx.reshape(len(points), k)
     offset = points[:, None, :] - splats.positions[idx]
-    n = splats.normals[idx]
+    n = splats.plane_normals[idx]
     height = np.einsum("pkd,pkd->pk", offset, n)
     inplane_sq = np.maximum(np.einsum("pkd,pkd->pk", offset, offset) - height**2, 0.0)
     radius = splats.radii[idx]
@@ -98,7 +98,7 @@ def _ray_covering(splats, idx: np.ndarray, points: np.ndarray, normals: np.ndarr
     (P, k) (not a culled back face, near the point) within its radius; and the facing
     disk that ray hits nearest its centre, with that distance (the radius it must grow
     to; within `limit`, if given)."""
-    c, n = splats.positions[idx], splats.normals[idx]                    # (P, k, 3)
+    c, n = splats.positions[idx], splats.plane_normals[idx]              # (P, k, 3)
     height = np.einsum("pkd,pkd->pk", c - points[:, None, :], n)[:, None]  # disk plane over the point
     along = np.einsum("pvd,pkd->pvk", views, n)                           # (P, V, k)
     ok = np.abs(along) > 1e-6
@@ -262,12 +262,12 @@ def _insert_splats(state: _SplatSet, mesh, points, faces, seed: int, *, fit: _Fi
             moved = np.flatnonzero(np.any(q != p, axis=1))
             qn = _surface_normals(mesh, q[moved], qf[moved], fit.features)
             ql = fit.radii(q[moved], qf[moved], r_max, tol, sag)
-            ok = (_pair_covers(q[moved], qn, np.minimum(0.95 * ql, spacing), p[moved], normals[chosen[moved]])
+            ok = (_pair_covers(q[moved], fit.disk_normals(qf[moved], qn), np.minimum(0.95 * ql, spacing), p[moved], normals[chosen[moved]])
                   & (ql > limit[moved]))
             sel = moved[ok]
             p, f, n, limit = p.copy(), f.copy(), n.copy(), limit.copy()
             p[sel], f[sel], n[sel], limit[sel] = q[sel], qf[sel], qn[ok], ql[ok]
-        t1, t2 = tangent_frames(n)
+        t1, t2 = tangent_frames(fit.disk_normals(f, n))
         new = _SplatSet(p, f, n, t1, t2, np.minimum(limit, spacing), limit)
         covered, best_idx, best_dist, reach, _ = _covering(new, cKDTree(p), points, normals, limit=limit)
         grow = ~covered & reach

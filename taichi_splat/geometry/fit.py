@@ -148,6 +148,9 @@ class _Fit:
             dp = np.linalg.norm(tri[:, i] - tri[:, j], axis=1)
             kappa = np.maximum(kappa, np.where(dp > 0, dn / np.maximum(dp, 1e-300), 0.0))
         self.face_kappa = kappa
+        perimeter = sum(np.linalg.norm(tri[:, i] - tri[:, j], axis=1) for i, j in ((0, 1), (1, 2), (2, 0)))
+        self.face_inradius = 2.0 * area / np.maximum(perimeter, 1e-300)
+        self.face_normals = np.asarray(mesh.face_normals, np.float64)
         self.vertex_kappa = np.zeros(len(mesh.vertices))
         np.maximum.at(self.vertex_kappa, np.asarray(mesh.faces).reshape(-1), np.repeat(kappa, 3))
         self.vertices = np.asarray(mesh.vertices, np.float64)
@@ -229,6 +232,18 @@ class _Fit:
         sel = np.arange(len(x)) * k + np.argmin(d2, axis=1)
         return q[:, sel].T, f[sel]
 
+    def disk_normals(self, faces: np.ndarray, smooth: np.ndarray) -> np.ndarray:
+        """The planes of disks on `faces` whose shading normals are `smooth`. A disk on a
+        face that is large against the spacing lies in the face's own plane: the smooth
+        normal, leaning up to half the angle to the next face on a coarse mesh, would
+        tilt it off the face, which leaves slivers for oblique rays and loses the
+        outline where the face still faces the camera but the smooth normal does not.
+        On faces small against the spacing the smooth normal is the better plane (the
+        disk spans several faces); between, a blend (FACET_PLANE)."""
+        lo, hi = FACET_PLANE
+        w = np.clip((self.face_inradius[faces] / self.spacing - lo) / (hi - lo), 0.0, 1.0)[:, None]
+        return _normalise((1.0 - w) * smooth + w * self.face_normals[faces])
+
 
 class _Segments:
     """Distances to a union of segments, exact to the k nearest pieces (the segments
@@ -282,6 +297,13 @@ class _Segments:
         return dist, foot, along
 
 
+# Face inradius, in spacings, from which a disk starts to take its face's plane and at
+# which it lies in it (_Fit.disk_normals). From 0.5 the shared bunny at 8000 splats
+# (faces about one spacing in) lost silhouette IoU (0.990 -> 0.989: face planes overhang
+# its outline); an 80-face icosphere's faces are 2.8 spacings in at 2000.
+FACET_PLANE = (1.0, 2.0)
+
+
 @dataclasses.dataclass
 class _SplatSet:
     """Growing host arrays of splats while they are sized (float64)."""
@@ -292,6 +314,11 @@ class _SplatSet:
     t2: np.ndarray
     radii: np.ndarray
     limit: np.ndarray   # largest radius each may grow to
+
+    @property
+    def plane_normals(self) -> np.ndarray:
+        """The disks' planes (normals: the shading normals; see _Fit.disk_normals)."""
+        return _normalise(np.cross(self.t1, self.t2))
 
     def append(self, **arrays) -> None:
         for name, value in arrays.items():

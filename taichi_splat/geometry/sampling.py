@@ -218,7 +218,7 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     if len(points) < 4:
         raise InputError(f"{label}: spacing {spacing:g} is too coarse: only {len(points)} splats fit")
     normals = _surface_normals(mesh, points, faces, features)
-    t1, t2 = tangent_frames(normals)
+    t1, t2 = tangent_frames(fit.disk_normals(faces, normals))
     k = min(knn, len(points) - 1)
     m = min(max(k, _CELL_NEIGHBOURS), len(points) - 1)
     dist, idx = cKDTree(points).query(points, k=m + 1, workers=-1)

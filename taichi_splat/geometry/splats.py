@@ -19,9 +19,10 @@ MAX_SPLATS = 4_000_000
 class Splats:
     """Host copy of a set of oriented disks (or ellipses, via scaled tangent axes)."""
     positions: np.ndarray            # (N, 3) float32
-    normals: np.ndarray              # (N, 3) unit
-    tangent_u: np.ndarray            # (N, 3) unit, first tangent axis t1
-    tangent_v: np.ndarray            # (N, 3) unit, t2 = n x t1
+    normals: np.ndarray              # (N, 3) unit, for shading (smooth)
+    tangent_u: np.ndarray            # (N, 3) unit, first axis t1 of the disk
+    tangent_v: np.ndarray            # (N, 3) unit, second axis t2; t1 x t2 = the disk's plane normal, which on a
+    #                                  coarse mesh is its face's while the shading normal is smooth (plane_normals)
     radii: np.ndarray                # (N,)
     colors: np.ndarray | None = None  # (N, 3) in [0, 1]
     cluster_ids: np.ndarray | None = None  # (N,) int32, own cluster
@@ -53,6 +54,11 @@ class Splats:
 
     def __len__(self) -> int:
         return len(self.positions)
+
+    @property
+    def plane_normals(self) -> np.ndarray:
+        """(N, 3) unit normals of the disks' planes, t1 x t2 (the shading `normals` may lean off them)."""
+        return _normalise(np.cross(self.tangent_u.astype(np.float64), self.tangent_v.astype(np.float64)))
 
     @property
     def nbytes(self) -> int:

@@ -135,18 +135,24 @@ class SplatBinning:
             self.sf_zmin[i] = zlo
             self.sf_px[i] = centre_px
             ni = nrm[i]
+            # which side faces the eye is the disk's plane's (u x v, on the shading
+            # normal's side): on a coarse mesh the smooth shading normal leans off it
+            pl = u[i].cross(v[i])
             if ni.norm_sqr() == 0.0:
-                ni = u[i].cross(v[i])
+                ni = pl
+            if pl.dot(ni) < 0.0:
+                pl = -pl
             to_eye = self.cam_vec[0] - c[i]
-            facing = ni.dot(to_eye)
+            facing = pl.dot(to_eye)
             front = facing > 0.0
             open_surface = opened[i] != 0
             self.sf_flags[i] = ti.select(front, FRONT, 0) | ti.select(open_surface, OPEN, 0)
             # a closed surface's back faces are culled, but for those seen nearly
             # edge-on, just past the silhouette: they cover its rim
-            if not front and not open_surface and facing * facing > RIM_COS2 * ni.norm_sqr() * to_eye.norm_sqr():
+            if not front and not open_surface and facing * facing > RIM_COS2 * pl.norm_sqr() * to_eye.norm_sqr():
                 ok = False
             self.sf_n[i] = ni.normalized()
+            self.sf_pl[i] = pl
             self.sf_du[i] = du[i]
             self.sf_dv[i] = dv[i]
             self.sf_col[i] = col[i]

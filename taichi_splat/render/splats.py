@@ -122,6 +122,7 @@ class SplatRenderer(SplatBinning, RasterTarget):
         # numpy and any field inputs (bit-identical frames either way)
         self.sf_n = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_du = ti.Vector.field(3, ti.f32, shape=self.capacity)  # normal gradient along s
+        self.sf_pl = ti.Vector.field(3, ti.f32, shape=self.capacity)  # the disk's plane normal, on the front side
         self.sf_dv = ti.Vector.field(3, ti.f32, shape=self.capacity)  # and along t
         self.sf_col = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_icol = ti.Vector.field(3, ti.f32, shape=self.capacity)
@@ -325,7 +326,7 @@ class SplatRenderer(SplatBinning, RasterTarget):
                                 dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
                                 albedo = self.sf_col[i]
                                 nf = ni + s * du + tt * dv  # Phong splatting: the splat's linear normal field
-                                if ni.dot(dw) > 0.0:  # seen from behind: the inside (closed surfaces never get here)
+                                if self.sf_pl[i].dot(dw) > 0.0:  # seen from behind: the inside (closed surfaces never get here)
                                     if open_surface:
                                         albedo = self.sf_icol[i]
                                     nf = -nf

@@ -104,7 +104,10 @@ class DrawnFrames:
         r = self.model.radius[i]
         x0, x = self.model.rest_position[i], self.state.position[i]
         t1, t2, n0 = self.model.rest_tangent_u[i], self.model.rest_tangent_v[i], self.model.rest_normal[i]
-        u, v, nf = self.state.axis_u[i] / r, self.state.axis_v[i] / r, self.state.normal[i]  # F t1, F t2, F^-T n0
+        p0 = t1.cross(t2).normalized()  # the disk's plane at rest (n0, the shading normal, may lean off it)
+        u, v = self.state.axis_u[i] / r, self.state.axis_v[i] / r  # F t1, F t2
+        nf = u.cross(v).normalized()  # F^-T p0
+        corrected = False
         m00, m01, m11 = 0.0, 0.0, 0.0
         ea = ti.Vector([0.0, 0.0, 0.0])
         eb = ti.Vector([0.0, 0.0, 0.0])
@@ -121,7 +124,7 @@ class DrawnFrames:
                     dX = self.model.rest_position[j] - x0
                     dx = self.state.position[j] - x
                     if dx.norm_sqr() <= FRAME_REACH2 * dX.norm_sqr():  # not torn away
-                        a, b, c = dX.dot(t1), dX.dot(t2), dX.dot(n0)
+                        a, b, c = dX.dot(t1), dX.dot(t2), dX.dot(p0)
                         e = dx - (a * u + b * v + c * nf)  # how it moved beyond the frame's prediction
                         m00 += a * a
                         m01 += a * b
@@ -141,13 +144,16 @@ class DrawnFrames:
             n = uu.cross(vv)
             if n.dot(nf) > 0.5 * n.norm():  # not folded over: take it
                 u, v, nf = uu, vv, n.normalized()
+                corrected = True
         # A linear fit smooths a sharp stretch (next to a pin or a grabber) and
         # leaves the disks short of each other: grow the splat until it reaches
         # the midpoint to every neighbour as far, in its own radii, as at rest.
         grow = self.coverage_growth(u, v, offsets, rest2)
         self.state.axis_u[i] = u * (r * grow)
         self.state.axis_v[i] = v * (r * grow)
-        self.state.normal[i] = nf
+        if corrected:  # the shading normal turns with the corrected frame: F^-T n0 for the F taking t1, t2, p0 to u, v, nf
+            n = n0.dot(t1) * v.cross(nf) + n0.dot(t2) * nf.cross(u) + n0.dot(p0) * u.cross(v)
+            self.state.normal[i] = n.normalized()
 
     @ti.func
     def coverage_growth(self, u, v, offsets, rest2):
@@ -191,7 +197,13 @@ class DrawnFrames:
         v = f @ (self.model.rest_tangent_v[i] * r)
         self.state.axis_u[i] = u
         self.state.axis_v[i] = v
-        n = u.cross(v)  # cofactor: F^-T n0 up to a positive factor when det F > 0
+        # the shading normal F^-T n0, up to the positive factor det F: the cofactor of F
+        # (columns f1 x f2, f2 x f0, f0 x f1) times n0; u x v / r^2 where n0 = t1 x t2
+        n0 = self.model.rest_normal[i]
+        f0 = ti.Vector([f[0, 0], f[1, 0], f[2, 0]])
+        f1 = ti.Vector([f[0, 1], f[1, 1], f[2, 1]])
+        f2 = ti.Vector([f[0, 2], f[1, 2], f[2, 2]])
+        n = n0[0] * f1.cross(f2) + n0[1] * f2.cross(f0) + n0[2] * f0.cross(f1)
         if f.determinant() <= 0 or n.norm() < 1.0e-12:
             n = quat_to_matrix(qr) @ self.model.rest_normal[i]
         self.state.normal[i] = n / (n.norm() + 1.0e-12)
