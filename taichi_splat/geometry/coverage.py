@@ -67,6 +67,8 @@ VIEW_COS = 0.1
 VIEW_CULL_COS = -(RIM_COS - 0.05)
 VIEW_SMOOTH_COS = -0.3
 VIEW_MISS = 2e-4     # fraction of view rays left to grow to that ends the rounds (normal test: 5e-4)
+VIEW_INSERT_FROM = 4  # from this round on, a missed ray whose disk is held at its bound gets a new splat (_cover):
+#                       growth first; from round 0 the shared bunny at 8000 took 5 % more splats, from 4 2 %
 VIEW_ROUNDS = 8      # or after this many rounds in all: the last slivers are closed by VIEW_MARGIN
 VIEW_MARGIN = 1.05   # on every radius at the end, within its bound (see _cover)
 VIEW_LIMIT_SHARE = 0.9  # the view test grows a disk to at most this share of its bound (at the bound a
@@ -174,6 +176,13 @@ def _cover(state: _SplatSet, mesh: trimesh.Trimesh, target: float, seed: int, ma
             break
         grow_to = np.minimum(view_dist[unseen] * growth, VIEW_LIMIT_SHARE * state.limit[view_idx[unseen]])
         np.maximum.at(state.radii, view_idx[unseen], _short_of_features(state, view_idx[unseen], grow_to, insert))
+        # Where that disk is held at its bound (a tight curve: the sag bound), the point
+        # gets a splat of its own, as the normal test's misses do (from VIEW_INSERT_FROM).
+        if insert is not None and round_ >= VIEW_INSERT_FROM:
+            held = unseen & (view_dist > VIEW_LIMIT_SHARE * state.limit[view_idx])
+            at = np.flatnonzero(held.any(axis=1))
+            if len(at):
+                _insert_splats(state, mesh, points[at], faces[at], seed + 64 * round_ + 31, growth=growth, **insert)
         if measured >= goal:
             continue
         miss = ~covered & has_candidate
