@@ -342,6 +342,7 @@ def mesh_gaussians(splats, sh_degree: int = 0, two_d: bool = False, bake: bool =
     if bake:
         colors = bake_shading(colors, splats.normals)
     rest = disk_gaussians(colors, sh_degree, two_d)
-    t1, t2, nn = (getattr(splats, k).astype(np.float64) for k in ("tangent_u", "tangent_v", "normals"))
+    t1, t2 = (getattr(splats, k).astype(np.float64) for k in ("tangent_u", "tangent_v"))
+    nn = splats.plane_normals  # the disk's own frame: the shading normal may lean off its plane
     return gaussians_from_frames(splats.positions, t1 * radius[:, None], t2 * radius[:, None], nn, t1, t2, nn,
                                  radius, rest)

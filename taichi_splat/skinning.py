@@ -346,7 +346,8 @@ def distance_to_splats(points: np.ndarray, positions: np.ndarray, axis_u: np.nda
     _, idx = cKDTree(positions).query(points, k=k)
     idx = idx.reshape(len(points), k)
     d = points[:, None, :] - positions[idx]
-    u, v, n = axis_u[idx], axis_v[idx], normals[idx]
+    u, v = axis_u[idx], axis_v[idx]
+    n = np.cross(u, v)  # the disk's plane (`normals`, for shading, may lean off it)
     n = n / np.maximum(np.linalg.norm(n, axis=2, keepdims=True), 1e-30)
     h = np.einsum("pkd,pkd->pk", d, n)
     a = np.einsum("pkd,pkd->pk", d, u) / np.maximum(np.einsum("pkd,pkd->pk", u, u), 1e-30)

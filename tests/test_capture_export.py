@@ -179,3 +179,26 @@ keyframes = [[0.0, 0.0, 1.3, 0.0], [0.4, 0.0, 0.75, 0.0]]
     assert np.quantile(change, 0.95) > 0.05      # pressed: some changed by more than 5 %
     top = out.positions[:, 1] > np.quantile(out.positions[:, 1], 0.9)
     assert change[top].mean() > change[~top].mean()  # most where the probe pressed
+
+
+def test_low_poly_mesh_splats_export_as_gaussians_flat_in_their_disks_planes():
+    """On an 80-face icosphere the disks lie in their faces' planes while the shading
+    normals lean off them (up to ~20 degrees): the exported Gaussians keep each disk's
+    own frame, flat across its plane, with its radius in the plane. With the shading
+    normal taken as the third axis (as before the fix) the flat axis tilted up to 23
+    degrees off the disk's plane normal."""
+    import trimesh
+    from taichi_splat import captures, geometry
+    from taichi_splat.capture_math import quaternion_matrices
+    splats = geometry.sample_splats(trimesh.creation.icosphere(subdivisions=1, radius=0.5), count=2000, seed=0)
+    lean = np.degrees(np.arccos(np.clip(np.einsum("nd,nd->n", splats.plane_normals, splats.normals), -1, 1)))
+    assert lean.max() > 8.0
+    cap = captures.mesh_gaussians(splats)
+    rot = quaternion_matrices(cap.quaternions)
+    scales = cap.scales
+    flat = np.argmin(scales, axis=1)
+    flat_axis = rot[np.arange(len(cap)), :, flat]
+    tilt = np.degrees(np.arccos(np.clip(np.abs(np.einsum("nd,nd->n", flat_axis, splats.plane_normals)), -1, 1)))
+    assert tilt.max() < 0.5, tilt.max()
+    in_plane = np.sort(scales, axis=1)[:, 1:] / splats.radii[:, None]
+    assert np.abs(in_plane / in_plane.mean() - 1).max() < 0.02 and np.ptp(in_plane) < 0.02 * in_plane.mean()

@@ -49,10 +49,11 @@ def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
     return covered, best_idx, best_dist, has_candidate, idx
 
 
-# How far past edge-on a closed surface's back faces are still drawn (sin of the angle):
-# on a coarse mesh a splat's smooth normal leans up to half the angle between faces, so
-# at the outline the near face's splats face away although the face does not. The
-# renderer culls by it (render/splat_binning.py); the view test below sizes disks for it.
+# How far past edge-on a closed surface's back faces are still drawn (sin of the angle),
+# judged by each disk's plane: the disks just past the outline cover its rim (where
+# disks take the smooth normals' planes, those lean up to half the angle between faces;
+# 0.2 or 0.35 here left more holes). The renderer culls by it (render/splat_binning.py);
+# the view test below sizes disks for it.
 RIM_COS = 0.5
 
 # Coverage along view rays (what a camera sees, not only the projection along each

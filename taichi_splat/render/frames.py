@@ -35,15 +35,20 @@ def splat_axes_from_deformation(
 ):
     """Renderer inputs from a deformed state (METHOD.md section 5):
     axes_u = F t1 r, axes_v = F t2 r and normals = normalize(F^-T n0), the
-    latter computed as the cofactor form (F t1) x (F t2), oriented like n0.
+    latter by the cofactor of F (columns f1 x f2, f2 x f0, f0 x f1) times n0, oriented
+    like n0 (n0 may lean off the disk's plane t1 x t2: smooth normals on a coarse mesh).
     F: ti.Matrix.field(3, 3); t1, t2, normal0, outputs: ti.Vector.field(3);
     radius: ti.field(f32). A splat with radius 0 (dropped) gets zero axes."""
     for i in range(n):
         r = radius[i]
         u = F[i] @ t1[i]
         v = F[i] @ t2[i]
-        nn = u.cross(v)
-        if t1[i].cross(t2[i]).dot(normal0[i]) < 0.0:
+        f, m = F[i], normal0[i]
+        f0 = ti.Vector([f[0, 0], f[1, 0], f[2, 0]])
+        f1 = ti.Vector([f[0, 1], f[1, 1], f[2, 1]])
+        f2 = ti.Vector([f[0, 2], f[1, 2], f[2, 2]])
+        nn = m[0] * f1.cross(f2) + m[1] * f2.cross(f0) + m[2] * f0.cross(f1)
+        if f.determinant() < 0.0:
             nn = -nn
         if r > 0.0 and nn.norm_sqr() > 0.0:
             axes_u[i] = u * r

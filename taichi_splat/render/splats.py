@@ -122,7 +122,7 @@ class SplatRenderer(SplatBinning, RasterTarget):
         # numpy and any field inputs (bit-identical frames either way)
         self.sf_n = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_du = ti.Vector.field(3, ti.f32, shape=self.capacity)  # normal gradient along s
-        self.sf_pl = ti.Vector.field(3, ti.f32, shape=self.capacity)  # the disk's plane normal, on the front side
+        self.sf_pl = ti.Vector.field(3, ti.f32, shape=self.capacity)  # the disk's plane normal, on the shading normal's side
         self.sf_dv = ti.Vector.field(3, ti.f32, shape=self.capacity)  # and along t
         self.sf_col = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_icol = ti.Vector.field(3, ti.f32, shape=self.capacity)
@@ -326,11 +326,11 @@ class SplatRenderer(SplatBinning, RasterTarget):
                                 dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
                                 albedo = self.sf_col[i]
                                 nf = ni + s * du + tt * dv  # Phong splatting: the splat's linear normal field
-                                if self.sf_pl[i].dot(dw) > 0.0:  # seen from behind: the inside (closed surfaces never get here)
+                                if self.sf_pl[i].dot(dw) > 0.0:  # seen from behind: an open surface's inside, or a kept rim disk
                                     if open_surface:
                                         albedo = self.sf_icol[i]
                                     nf = -nf
-                                elif nf.dot(dw) > 0.0:  # the field tilts past the silhouette: keep it facing the eye
+                                if nf.dot(dw) > 0.0:  # the field tilts past the silhouette: keep it facing the eye
                                     nf -= 2.0 * nf.dot(dw) / dw.norm_sqr() * dw
                                 # plain load and store: this thread owns the pixel
                                 self.acc_w[px, py] = self.acc_w[px, py] + _round_fixed(w)

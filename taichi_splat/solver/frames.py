@@ -106,7 +106,10 @@ class DrawnFrames:
         t1, t2, n0 = self.model.rest_tangent_u[i], self.model.rest_tangent_v[i], self.model.rest_normal[i]
         p0 = t1.cross(t2).normalized()  # the disk's plane at rest (n0, the shading normal, may lean off it)
         u, v = self.state.axis_u[i] / r, self.state.axis_v[i] / r  # F t1, F t2
-        nf = u.cross(v).normalized()  # F^-T p0
+        nf = u.cross(v)
+        nf = nf / (nf.norm() + 1.0e-12)  # F^-T p0
+        shade = self.state.normal[i]  # F^-T n0 (update_splat_axes)
+        u_old, v_old, n_old = u, v, nf
         corrected = False
         m00, m01, m11 = 0.0, 0.0, 0.0
         ea = ti.Vector([0.0, 0.0, 0.0])
@@ -142,7 +145,7 @@ class DrawnFrames:
             uu = u + (m11 * ea - m01 * eb) / dm
             vv = v + (m00 * eb - m01 * ea) / dm
             n = uu.cross(vv)
-            if n.dot(nf) > 0.5 * n.norm():  # not folded over: take it
+            if n.dot(nf) > 0.5 * n.norm() and nf.dot(shade) > 0.0:  # not folded over (nor F inverted): take it
                 u, v, nf = uu, vv, n.normalized()
                 corrected = True
         # A linear fit smooths a sharp stretch (next to a pin or a grabber) and
@@ -151,9 +154,12 @@ class DrawnFrames:
         grow = self.coverage_growth(u, v, offsets, rest2)
         self.state.axis_u[i] = u * (r * grow)
         self.state.axis_v[i] = v * (r * grow)
-        if corrected:  # the shading normal turns with the corrected frame: F^-T n0 for the F taking t1, t2, p0 to u, v, nf
-            n = n0.dot(t1) * v.cross(nf) + n0.dot(t2) * nf.cross(u) + n0.dot(p0) * u.cross(v)
-            self.state.normal[i] = n.normalized()
+        if corrected:
+            # the shading normal turns with the correction G (taking the frame u, v, nf
+            # before it to the one after): G^-T m by the dual basis of the new frame
+            n = (shade.dot(u_old) * v.cross(nf) + shade.dot(v_old) * nf.cross(u)
+                 + shade.dot(n_old) * u.cross(v))
+            self.state.normal[i] = n / (n.norm() + 1.0e-12)
 
     @ti.func
     def coverage_growth(self, u, v, offsets, rest2):
