@@ -42,8 +42,11 @@ def test_moment_variants_on_a_gentle_case():
     # copies sit at other x, so float32 rounds them differently: equal to ~1e-5 of the size
     assert gap(False, "off") < 1e-4 and gap(True, "cluster") < 1e-4
     # the per-splat variant runs, differs and stays close (it turns the rolling blob
-    # a little less: each splat's frame is a substep behind its cluster's rotation)
-    assert 1e-3 < gap("splat", "cluster") < 0.02
+    # a little less: each splat's frame is a substep behind its cluster's rotation).
+    # How much it differs depends on the roll: 3.4e-3 of the size with 1358 splats,
+    # 5.6e-4 with the 1378 that the view test's insertions give (#23); the equal pairs
+    # above differ by 4e-6 (float32 rounding), so 2e-4 tells a variant that runs apart.
+    assert 2e-4 < gap("splat", "cluster") < 0.02
     # it rests on the ground where the default does
     assert abs(per["splat"][:, 1].min() - per["cluster"][:, 1].min()) < 0.01 * size
 
