@@ -275,9 +275,9 @@ def state_gaussians(sim, two_d: bool = False):
         sl = slice(lo, hi)
         t1, t2, r = m.host_tangent_u[sl], m.host_tangent_v[sl], m.host_radius[sl]
         # the disks' own frames (t1, t2, their plane's normal): the shading normals may lean off the planes
-        n0 = _unit_rows(np.cross(t1, t2))
+        n0 = m.bodies[o].splats.plane_normals
         u, v = frames["axis_u"][sl], frames["axis_v"][sl]
-        n = _unit_rows(np.cross(u, v))
+        n = np.cross(u, v)  # gaussians_from_frames takes it to unit length
         if m.bodies[o].material.mode == "rigid":
             if turn is None:
                 turn = captures.quaternion_matrices(sim.state.rotation.to_numpy().astype(np.float64))
@@ -286,11 +286,6 @@ def state_gaussians(sim, two_d: bool = False):
         parts.append(captures.gaussians_from_frames(x[sl], u, v, n, t1, t2, n0, r,
                                                     captures.with_sh_degree(rest, degree)))
     return captures.concatenate(parts)
-
-
-def _unit_rows(v: np.ndarray) -> np.ndarray:
-    v = np.asarray(v, np.float64)
-    return v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-30)
 
 
 def export_state_gaussians(sim, path, two_d: bool = False) -> None:
