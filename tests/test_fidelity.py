@@ -234,13 +234,15 @@ def test_silhouette_iou_at_8000_splats(name):
 # Five views (the default framing and four around) of a mesh at rest; the splats' holes
 # counted inside the mesh's own ray-cast silhouette shrunk by one pixel (its rim pixels
 # may fall either way). Measured (sum of the five), 2000 / 8000 splats: 80-face
-# icosphere 0 / 1, 8-sided cylinder (creases at its caps) 6 / 3, liver 11 / 1, bunny
-# 30 / 5. Without new splats where a missed view ray's disk is held at its bound
-# (geometry/coverage.py VIEW_INSERT_FROM) the cylinder had 9 / 4, the liver 11 / 1 and
-# the bunny 36 / 10; with the disks in the smooth normals' planes instead of their
-# faces' too (geometry/fit.py FACET_PLANE pushed out of reach) the icosphere had 7 / 32
-# and the cylinder 125 / 177; with the view-ray test and the final margin off as well
-# the icosphere had 66 / 100, the liver 2 and the bunny 23 at 8000.
+# icosphere, 8-sided cylinder (creases at its caps) and liver 0 / 0, bunny 6 / 0 (at 2000
+# single pixels 1.4-2.2 px inside the outline where its feet and ears curve within a
+# spacing). Without the renderer's pinhole filling (render/splats.py) 0 / 1, 6 / 3,
+# 11 / 1 and 30 / 5; without new splats where a missed view ray's disk is held at its
+# bound (geometry/coverage.py VIEW_INSERT_FROM) as well the cylinder had 9 / 4 and the
+# bunny 36 / 10; with the disks in the smooth normals' planes instead of their faces'
+# too (geometry/fit.py FACET_PLANE pushed out of reach) the icosphere had 7 / 32 and
+# the cylinder 125 / 177; with the view-ray test and the final margin off as well the
+# icosphere had 66 / 100, the liver 2 and the bunny 23 at 8000.
 _AROUND = ((1, 0.2, 0), (-0.3, 0.8, 0.6), (0.7, -0.5, -0.6), (-1, 0.3, -0.4))
 
 
@@ -269,18 +271,18 @@ def coarse_meshes(tmp_path_factory):
     return {name: str(folder / f"{name}.obj") for name in meshes}
 
 
-@pytest.mark.parametrize("name, count, bound", [("icosphere", 2000, 2), ("icosphere", 8000, 3),
-                                                ("cylinder", 2000, 8), ("cylinder", 8000, 5)])
+@pytest.mark.parametrize("name, count, bound", [("icosphere", 2000, 0), ("icosphere", 8000, 0),
+                                                ("cylinder", 2000, 0), ("cylinder", 8000, 0)])
 def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_meshes, name, count, bound):
-    holes = _holes_per_view(coarse_meshes[name], count)  # measured 0, 1, 6, 3 (sum of five views)
+    holes = _holes_per_view(coarse_meshes[name], count)  # measured 0 (sum of five views)
     assert sum(holes) <= bound, holes
 
 
 @needs_meshes
-@pytest.mark.parametrize("name, count, bound", [("liver", 2000, 14), ("liver", 8000, 3),
-                                                ("bunny", 2000, 34), ("bunny", 8000, 8)])
+@pytest.mark.parametrize("name, count, bound", [("liver", 2000, 0), ("liver", 8000, 0),
+                                                ("bunny", 2000, 8), ("bunny", 8000, 0)])
 def test_shared_meshes_show_no_cracks_from_any_side(name, count, bound):
-    holes = _holes_per_view(name, count)  # measured 11, 1, 30, 5 (sum of five views)
+    holes = _holes_per_view(name, count)  # measured 0, 0, 6, 0 (sum of five views)
     assert sum(holes) <= bound, holes
 
 

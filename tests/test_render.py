@@ -346,3 +346,48 @@ def test_splat_axes_from_deformation():
         ref = np.linalg.inv(Fs[i]).T @ nrm[i]
         assert np.allclose(nn[i], ref / np.linalg.norm(ref), atol=1e-4)
     assert not u[2].any() and not v[2].any()
+
+
+def _disk_grid(x0, x1, y0, y1, spacing, radius):
+    """Disks of one radius on a square grid in the plane z = 0, facing +z."""
+    xs = np.arange(x0, x1 + 1e-9, spacing)
+    ys = np.arange(y0, y1 + 1e-9, spacing)
+    c = np.array([(x, y, 0.0) for x in xs for y in ys], np.float32)
+    n = len(c)
+    u = np.tile(np.float32([radius, 0, 0]), (n, 1))
+    v = np.tile(np.float32([0, radius, 0]), (n, 1))
+    return c, u, v, np.tile(np.float32([0, 0, 1]), (n, 1))
+
+
+def test_pinholes_are_filled_and_real_gaps_are_not():
+    """Screen-space pinhole filling (render/splats.py): background through one or two
+    pixels surrounded by the object takes its neighbours' colour; every pixel the
+    splats cover is unchanged, and a gap a pixel wide between two objects stays open.
+    A grid of disks 0.1 apart with radius 0.0568 (under 0.1/sqrt(2)) leaves a gap about
+    a pixel across at each cell corner; the camera looks at one corner along a pixel ray."""
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
+    r = SplatRenderer(65, 65, 8192, shading=Shading(ground_y=None))
+    grid = _disk_grid(-1.5, 1.5, -1.5, 1.5, 0.1, 0.0568)   # corners at multiples of 0.1, one on the axis
+    grid = (grid[0] + np.float32([0.05, 0.05, 0.0]), *grid[1:])
+    inner = np.zeros((65, 65), bool)
+    inner[2:-2, 2:-2] = True          # the grid covers the whole image; keep off its border
+    images = {}
+    for fill in (False, True):
+        r.fill_pinholes = fill
+        _render(r, cam, grid)
+        images[fill] = (r.to_numpy().astype(int), coverage_mask(r))
+    (img0, m0), (img1, m1) = images[False], images[True]
+    assert m0[32, 32] == 0 and (inner & ~m0).sum() >= 5     # the corner on the axis, and others
+    assert (inner & ~m1).sum() == 0
+    assert (img1[m0] == img0[m0]).all()                     # covered pixels untouched
+    filled = m1 & ~m0
+    assert abs(img1[filled] - img0[m0].mean(0)).max() <= 12  # the surface's colour, not the background's
+    # Two slabs whose disks end 1.5 pixels apart: the gap between them stays open.
+    right = _disk_grid(0.08, 1.5, -1.5, 1.5, 0.05, 0.05)
+    left = (right[0] * np.float32([-1, 1, 1]), *right[1:])
+    slabs = tuple(np.concatenate([a, b]) for a, b in zip(left, right))
+    r.fill_pinholes = True
+    _render(r, cam, slabs)
+    m = coverage_mask(r)
+    assert m[:, :32].all() and m[:, 33:].all()
+    assert not m[:, 32].any()

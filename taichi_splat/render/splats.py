@@ -34,6 +34,7 @@ import taichi as ti
 
 from .camera import Camera
 from .constants import DEPTH_FAR_BITS, FIXED, NO_ID, NO_KEY, TILE
+from .pinholes import PinholeFill
 from .shading import Shading
 from .splat_binning import FRONT, OPEN, RIM_COS2, SplatBinning  # noqa: F401 (flags used by the passes)
 from .target import RasterTarget
@@ -54,7 +55,7 @@ def _round_fixed(x):
 
 
 @ti.data_oriented
-class SplatRenderer(SplatBinning, RasterTarget):
+class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
     """EWA-style surface-splat rasteriser.
 
     ``render(camera, centers, axes_u, axes_v, normals, colors, interior_colors, n)``
@@ -74,7 +75,8 @@ class SplatRenderer(SplatBinning, RasterTarget):
     it shows the interior colour; a closed object never shows its inside.
     Splats smaller than a pixel are drawn at least at the pixel of their centre
     (a screen-space prefilter of ``prefilter_px`` high-res pixels), so far
-    objects do not break up.
+    objects do not break up. ``fill_pinholes``: a background pixel nearly
+    surrounded by covered ones takes their colour (pinholes.py).
     """
 
     def __init__(
@@ -87,6 +89,7 @@ class SplatRenderer(SplatBinning, RasterTarget):
         shading: Shading | None = None,
         depth_epsilon: float = 1.0,
         prefilter_px: float = 0.5,
+        fill_pinholes: bool = True,
     ):
         super().__init__(width, height, supersample, shading)
         if capacity < 1:
@@ -94,6 +97,8 @@ class SplatRenderer(SplatBinning, RasterTarget):
         self.capacity = int(capacity)
         self.depth_epsilon = float(depth_epsilon)
         self.prefilter_px = float(prefilter_px)
+        self.fill_pinholes = bool(fill_pinholes)
+        self.pinhole = ti.field(ti.i32, shape=(self.wi, self.hi))  # pixels _find_pinholes marked (pinholes.py)
         self.params = ti.field(ti.f32, shape=2)  # depth epsilon, prefilter radius (high-res pixels)
         self.depth_off = ti.field(ti.i32, shape=(self.wi, self.hi))
         self.acc_w = ti.field(ti.i32, shape=(self.wi, self.hi))
@@ -236,6 +241,9 @@ class SplatRenderer(SplatBinning, RasterTarget):
         if total > 0:
             self._fill(lst, n)
         self._tiles(lst)
+        if self.fill_pinholes:
+            self._find_pinholes()
+            self._fill_marked_pinholes()
         self._draw_tools()  # tools and obstacles (overlays.py): no launch when there are none
         if self.ss > 1:
             self._downsample()
