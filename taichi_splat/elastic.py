@@ -31,7 +31,7 @@ from scipy.spatial import cKDTree
 from .clustering import cluster_splats
 from .errors import InputError
 from .geometry import elastic_cluster_count
-from .model import _field_bytes, stable_inverse
+from .model import _field_bytes, group_sums, stable_inverse
 from .elastic_step import ElasticStep
 
 ELASTIC_ITERATIONS = 2  # local/global iterations per substep
@@ -164,8 +164,7 @@ class Elastic(ElasticStep):
         cm = np.stack([np.bincount(mc, a * x0[ms, d], k) for d in range(3)], 1) / safe[:, None]
         q = x0[ms] - cm[mc]
         spread = np.bincount(mc, a * np.einsum("md,md->m", q, q), k)
-        aqq = np.zeros((k, 3, 3))
-        np.add.at(aqq, mc, a[:, None, None] * q[:, :, None] * q[:, None, :])
+        aqq = group_sums(mc, a[:, None, None] * q[:, :, None] * q[:, None, :], k)
         volume = amass / self.host_density
         self.host_k = np.where(spread > 0, self.host_stiffness_per_volume * volume / np.maximum(spread / 6.0, 1e-300), 0.0)
         self.host_a, self.host_amass, self.host_q, self.host_cm = a, amass, q, cm

@@ -887,3 +887,17 @@ def test_disks_lie_on_a_coarse_mesh_s_faces_and_shade_smoothly_while_it_moves():
     # normals; a median 9.4 degrees off the disks' planes
     assert np.percentile(err, 99) < 0.5, np.percentile(err, [50, 99, 100])       # smooth, turned
     assert np.percentile(off_plane, 50) > 4.0, np.percentile(off_plane, [50, 99])  # not the faces'
+
+
+def test_group_sums_equal_numpy_add_at():
+    """model.group_sums (the rest data's per-cluster sums, rebuilt at every tear and
+    cut) gives np.add.at's result bit for bit, empty input included."""
+    from taichi_splat.model import group_sums
+    rng = np.random.default_rng(3)
+    group = rng.integers(0, 37, 5000)
+    for shape in ((9, 9), (3, 3), ()):
+        values = rng.normal(size=(5000, *shape))
+        expected = np.zeros((40, *shape))
+        np.add.at(expected, group, values)
+        assert np.array_equal(group_sums(group, values, 40), expected)
+    assert group_sums(group[:0], np.zeros((0, 3, 3)), 4).shape == (4, 3, 3)
