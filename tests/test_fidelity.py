@@ -236,7 +236,7 @@ def test_silhouette_iou_at_8000_splats(name):
 # may fall either way). Measured (sum of the five), 2000 / 8000 splats: 80-face
 # icosphere, 8-sided cylinder (creases at its caps) and liver 0 / 0, bunny 6 / 0 (at 2000
 # single pixels 1.4-2.2 px inside the outline where its feet and ears curve within a
-# spacing). Without the renderer's pinhole filling (render/splats.py) 0 / 1, 6 / 3,
+# spacing). Without the renderer's pinhole filling (render/pinholes.py) 0 / 1, 6 / 3,
 # 11 / 1 and 30 / 5; without new splats where a missed view ray's disk is held at its
 # bound (geometry/coverage.py VIEW_INSERT_FROM) as well the cylinder had 9 / 4 and the
 # bunny 36 / 10; with the disks in the smooth normals' planes instead of their faces'

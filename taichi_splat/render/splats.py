@@ -98,7 +98,7 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         self.depth_epsilon = float(depth_epsilon)
         self.prefilter_px = float(prefilter_px)
         self.fill_pinholes = bool(fill_pinholes)
-        self.pinhole = ti.field(ti.i32, shape=(self.wi, self.hi))  # pixels _find_pinholes marked (pinholes.py)
+        self._init_pinholes()
         self.params = ti.field(ti.f32, shape=2)  # depth epsilon, prefilter radius (high-res pixels)
         self.depth_off = ti.field(ti.i32, shape=(self.wi, self.hi))
         self.acc_w = ti.field(ti.i32, shape=(self.wi, self.hi))
@@ -242,8 +242,7 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
             self._fill(lst, n)
         self._tiles(lst)
         if self.fill_pinholes:
-            self._find_pinholes()
-            self._fill_marked_pinholes()
+            self._fill_pinholes()
         self._draw_tools()  # tools and obstacles (overlays.py): no launch when there are none
         if self.ss > 1:
             self._downsample()
