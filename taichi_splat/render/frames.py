@@ -21,6 +21,17 @@ def tangent_frame(normals: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return t1, t2
 
 
+@ti.func
+def cofactor_times(f, m):
+    """cofactor(F) m = det(F) F^-T m (columns f1 x f2, f2 x f0, f0 x f1 times m): how F
+    turns a normal, with no inverse (finite for a singular F). The solver's
+    update_splat_axes takes it too."""
+    f0 = ti.Vector([f[0, 0], f[1, 0], f[2, 0]])
+    f1 = ti.Vector([f[0, 1], f[1, 1], f[2, 1]])
+    f2 = ti.Vector([f[0, 2], f[1, 2], f[2, 2]])
+    return m[0] * f1.cross(f2) + m[1] * f2.cross(f0) + m[2] * f0.cross(f1)
+
+
 @ti.kernel
 def splat_axes_from_deformation(
     F: ti.template(),
@@ -43,11 +54,8 @@ def splat_axes_from_deformation(
         r = radius[i]
         u = F[i] @ t1[i]
         v = F[i] @ t2[i]
-        f, m = F[i], normal0[i]
-        f0 = ti.Vector([f[0, 0], f[1, 0], f[2, 0]])
-        f1 = ti.Vector([f[0, 1], f[1, 1], f[2, 1]])
-        f2 = ti.Vector([f[0, 2], f[1, 2], f[2, 2]])
-        nn = m[0] * f1.cross(f2) + m[1] * f2.cross(f0) + m[2] * f0.cross(f1)
+        f = F[i]
+        nn = cofactor_times(f, normal0[i])
         if f.determinant() < 0.0:
             nn = -nn
         if r > 0.0 and nn.norm_sqr() > 0.0:

@@ -5,6 +5,7 @@ A mixin of `Solver` (core.py): its methods read the fields of `self.model`, `sel
 import taichi as ti
 
 from ..model import mat3
+from ..render.frames import cofactor_times
 from .constants import FRAME_CREASE_COS, FRAME_REACH2, SPLAT_ROTATION_TOLERANCE
 from .linalg import extract_rotation_within, quadratic_part_jacobian, quat_to_matrix
 
@@ -203,14 +204,9 @@ class DrawnFrames:
         v = f @ (self.model.rest_tangent_v[i] * r)
         self.state.axis_u[i] = u
         self.state.axis_v[i] = v
-        # the shading normal F^-T n0, up to the positive factor det F: the cofactor of F
-        # (columns f1 x f2, f2 x f0, f0 x f1) times n0; u x v / r^2 where n0 = t1 x t2
-        # (render/frames.py splat_axes_from_deformation has the same four lines)
+        # the shading normal F^-T n0, up to the positive factor det F; u x v / r^2 where n0 = t1 x t2
         n0 = self.model.rest_normal[i]
-        f0 = ti.Vector([f[0, 0], f[1, 0], f[2, 0]])
-        f1 = ti.Vector([f[0, 1], f[1, 1], f[2, 1]])
-        f2 = ti.Vector([f[0, 2], f[1, 2], f[2, 2]])
-        n = n0[0] * f1.cross(f2) + n0[1] * f2.cross(f0) + n0[2] * f0.cross(f1)
+        n = cofactor_times(f, n0)
         if f.determinant() <= 0 or n.norm() < 1.0e-12:
             n = quat_to_matrix(qr) @ n0
         self.state.normal[i] = n / (n.norm() + 1.0e-12)
