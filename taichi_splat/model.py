@@ -374,6 +374,7 @@ class Model:
         self.host_tangent_u = cat(lambda b: b.splats.tangent_u)
         self.host_tangent_v = cat(lambda b: b.splats.tangent_v)
         self.host_radius = cat(lambda b: b.splats.radii)
+        self.host_clip = cat(lambda b: b.splats.disk_clips())  # each disk's clip line in its own (s, t)
         self.host_object = np.repeat(np.arange(self.n_objects), sizes).astype(np.int32)
         self.host_cluster_object = np.repeat(np.arange(self.n_objects), ks).astype(np.int32)
         self.host_mass = cat(lambda b: solid_masses(b) if b.material.physical()
@@ -422,6 +423,7 @@ class Model:
         self.moment = ti.Matrix.field(3, 3, ti.f32, n)
         self.object_id = ti.field(ti.i32, n)
         self.color = ti.Vector.field(3, ti.f32, n)
+        self.clip = ti.Vector.field(3, ti.f32, n)  # (a, b, e): s a + t b <= e is drawn (geometry/clips.py)
         self.shading_neighbours = ti.Vector.field(self.host_shading_neighbours.shape[1], ti.i32, n)
         self.cluster_object = ti.field(ti.i32, self.k)
         # Per-object material.
@@ -466,7 +468,7 @@ class Model:
         i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
         self._load_splats(f32(self.host_rest_position), f32(self.host_normal), f32(self.host_tangent_u),
                           f32(self.host_tangent_v), f32(self.host_radius), f32(self.host_mass), f32(self.host_moment),
-                          i32(self.host_object), f32(self.host_color), i32(self.host_cluster_object))
+                          i32(self.host_object), f32(self.host_color), f32(self.host_clip), i32(self.host_cluster_object))
         self.shading_neighbours.from_numpy(i32(self.host_shading_neighbours))
         mats = [b.material for b in self.bodies]
         ints = [[MODES[m.mode] for m in mats], [PRIMITIVES[b.primitive] for b in self.bodies],
@@ -484,7 +486,8 @@ class Model:
                      tangent_u: ti.types.ndarray(dtype=vec3, ndim=1), tangent_v: ti.types.ndarray(dtype=vec3, ndim=1),
                      radius: ti.types.ndarray(dtype=ti.f32, ndim=1), mass: ti.types.ndarray(dtype=ti.f32, ndim=1),
                      moment: ti.types.ndarray(dtype=mat3, ndim=1), object_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     color: ti.types.ndarray(dtype=vec3, ndim=1), cluster_object: ti.types.ndarray(dtype=ti.i32, ndim=1)):
+                     color: ti.types.ndarray(dtype=vec3, ndim=1), clip: ti.types.ndarray(dtype=vec3, ndim=1),
+                     cluster_object: ti.types.ndarray(dtype=ti.i32, ndim=1)):
         for i in range(self.n):
             self.rest_position[i] = position[i]
             self.rest_normal[i] = normal[i]
@@ -495,6 +498,7 @@ class Model:
             self.moment[i] = moment[i]
             self.object_id[i] = object_id[i]
             self.color[i] = color[i]
+            self.clip[i] = clip[i]
         for c in range(self.k):
             self.cluster_object[c] = cluster_object[c]
 

@@ -288,13 +288,15 @@ class Simulation:
     def shading_fields(self) -> dict:
         """The renderer's keyword inputs: Phong-splatting normal gradients fitted
         to the current frame (refitted only once the state has moved on, so a
-        paused viewer redraws without it), and which splats lie on an open surface."""
+        paused viewer redraws without it), which splats lie on an open surface, and
+        the disks' clip lines (a coarse mesh's disks stop at its face edges)."""
         self.form_frames()
         if self._gradients_fitted != self._state_version:
             fit_normal_gradients(self.state.position, self.state.axis_u, self.state.axis_v, self.state.normal,
                                  self.model.shading_neighbours, self.state.normal_du, self.state.normal_dv, self.model.n)
             self._gradients_fitted = self._state_version
-        return {"normal_gradients": (self.state.normal_du, self.state.normal_dv), "open_splats": self.state.open_surface}
+        return {"normal_gradients": (self.state.normal_du, self.state.normal_dv), "open_splats": self.state.open_surface,
+                "clips": self.model.clip}
 
     def momentum(self) -> np.ndarray:
         """Linear momentum of everything that moves: splats and the interior samples."""

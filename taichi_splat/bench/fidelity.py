@@ -149,8 +149,9 @@ def render_splats(splats, camera, width: int, height: int, color=DEFAULT_COLOR, 
     c, u, v, nr = splat_arrays(splats)
     n = len(c)
     r = _renderer("splats", width, height, n, shading or Shading(ground_y=None), supersample)
+    clips = None if isinstance(splats, tuple) else splats.disk_clips()  # a coarse mesh's disks stop at face edges
     r.render(camera, c, u, v, nr, _const(color, n), _const(interior, n), n=n, lights=lights,
-             normal_gradients=normal_gradients(c, u, v, nr))  # Phong splatting, as the pipeline draws
+             normal_gradients=normal_gradients(c, u, v, nr), clips=clips)  # Phong splatting, as the pipeline draws
     return r.to_numpy(), r.mask()
 
 

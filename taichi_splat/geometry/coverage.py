@@ -11,6 +11,7 @@ from scipy.spatial import cKDTree
 
 from ..errors import InputError
 from .splats import Splats, tangent_frames
+from .clips import clip_keeps, no_clips
 from .features import mesh_features
 from .fit import MAX_RADIUS, _Fit, _ROW_OFFSET, _SplatSet, _dart_throw, _surface_normals
 
@@ -20,11 +21,18 @@ def surface_test_points(mesh: trimesh.Trimesh, n: int, seed: int) -> tuple[np.nd
     return points, mesh.face_normals[faces]
 
 
+def _clips_of(splats):
+    """(m, d) of the splats' clip lines (geometry/clips.py; none: no clips)."""
+    m = getattr(splats, "clip_normals", None)
+    return no_clips(len(splats.positions)) if m is None else (m, splats.clip_offsets)
+
+
 def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
               k: int = 8, plane_tol: float = 0.5, normal_cos: float = 0.3, limit: np.ndarray | None = None):
     """Per test point: covered?, and the nearest splat that could cover it with its
     in-plane distance (within `limit`, the largest radius of each splat, if given);
-    and the k neighbours looked at (P, k)."""
+    and the k neighbours looked at (P, k). A point past a disk's clip line is never
+    that disk's."""
     k = min(k, len(splats.positions))
     _, idx = tree.query(points, k=k, workers=-1)
     idx = idx.reshape(len(points), k)
@@ -35,7 +43,8 @@ def _covering(splats, tree: cKDTree, points: np.ndarray, normals: np.ndarray,
     radius = splats.radii[idx]
     facing = np.einsum("pkd,pd->pk", n, normals) > normal_cos
     near_plane = np.abs(height) <= plane_tol * np.maximum(radius, np.sqrt(inplane_sq))
-    candidate = facing & near_plane
+    clip_m, clip_d = _clips_of(splats)
+    candidate = facing & near_plane & clip_keeps(offset, clip_m[idx], clip_d[idx])
     covered = np.any(candidate & (inplane_sq <= radius**2), axis=1)
     if limit is not None:
         candidate &= inplane_sq <= limit[idx] ** 2
@@ -102,6 +111,7 @@ def _ray_covering(splats, idx: np.ndarray, points: np.ndarray, normals: np.ndarr
     disk that ray hits nearest its centre, with that distance (the radius it must grow
     to; within `limit`, if given)."""
     c, n = splats.positions[idx], splats.plane_normals[idx]              # (P, k, 3)
+    clip_m, clip_d = _clips_of(splats)
     height = np.einsum("pkd,pkd->pk", c - points[:, None, :], n)[:, None]  # disk plane over the point
     along = np.einsum("pvd,pkd->pvk", views, n)                           # (P, V, k)
     ok = np.abs(along) > 1e-6
@@ -112,6 +122,7 @@ def _ray_covering(splats, idx: np.ndarray, points: np.ndarray, normals: np.ndarr
     radius = splats.radii[idx][:, None]
     reach = np.maximum(radius, np.sqrt(dist_sq))
     near = ok & (along > VIEW_CULL_COS) & (np.abs(height) <= plane_tol * reach) & (np.abs(t) <= 2.0 * reach)
+    near &= clip_keeps(off, clip_m[idx][:, None], clip_d[idx][:, None])
     covered = np.any(near & (dist_sq <= radius**2), axis=2)
     candidate = near & (np.einsum("pkd,pd->pk", n, normals) > normal_cos)[:, None]
     if limit is not None:
@@ -145,7 +156,7 @@ def grow_radii_to_cover(splats: Splats, mesh: trimesh.Trimesh, target: float = 0
         raise InputError("splats: cannot cover a surface with no splats")
     radii = splats.radii.astype(np.float64)
     state = _SplatSet(splats.positions, np.zeros(len(splats), np.int64), splats.normals, splats.tangent_u,
-                      splats.tangent_v, radii, np.full(len(splats), np.inf))
+                      splats.tangent_v, radii, np.full(len(splats), np.inf), *_clips_of(splats))
     measured = _cover(state, mesh, target=target, seed=seed, max_rounds=max_rounds, growth=growth)
     splats.radii[:] = state.radii
     splats.coverage = measured
@@ -238,12 +249,13 @@ def _unseen_views(state: _SplatSet, near: np.ndarray, mesh, points, faces, featu
     return unseen, view_idx, view_dist
 
 
-def _pair_covers(pos, nrm, radius, points, normals, plane_tol: float = 0.5, normal_cos: float = 0.3):
-    """Whether each disk covers its paired point, by the test of _covering."""
+def _pair_covers(pos, nrm, radius, points, normals, clips, plane_tol: float = 0.5, normal_cos: float = 0.3):
+    """Whether each disk covers its paired point, by the test of _covering (`clips`:
+    the disks' (m, d))."""
     off = points - pos
     h = np.einsum("nd,nd->n", off, nrm)
     inplane = np.sqrt(np.maximum(np.einsum("nd,nd->n", off, off) - h * h, 0.0))
-    return ((np.einsum("nd,nd->n", nrm, normals) > normal_cos)
+    return ((np.einsum("nd,nd->n", nrm, normals) > normal_cos) & clip_keeps(off, *clips)
             & (np.abs(h) <= plane_tol * np.maximum(radius, inplane)) & (inplane <= radius))
 
 
@@ -272,13 +284,14 @@ def _insert_splats(state: _SplatSet, mesh, points, faces, seed: int, *, fit: _Fi
             moved = np.flatnonzero(np.any(q != p, axis=1))
             qn = _surface_normals(mesh, q[moved], qf[moved], fit.features)
             ql = fit.radii(q[moved], qf[moved], r_max, tol, sag)
-            ok = (_pair_covers(q[moved], fit.disk_normals(qf[moved], qn), np.minimum(0.95 * ql, spacing), p[moved], normals[chosen[moved]])
+            ok = (_pair_covers(q[moved], fit.disk_normals(qf[moved], qn), np.minimum(0.95 * ql, spacing), p[moved],
+                               normals[chosen[moved]], fit.clips(q[moved], qf[moved]))
                   & (ql > limit[moved]))
             sel = moved[ok]
             p, f, n, limit = p.copy(), f.copy(), n.copy(), limit.copy()
             p[sel], f[sel], n[sel], limit[sel] = q[sel], qf[sel], qn[ok], ql[ok]
         t1, t2 = tangent_frames(fit.disk_normals(f, n))
-        new = _SplatSet(p, f, n, t1, t2, np.minimum(limit, spacing), limit)
+        new = _SplatSet(p, f, n, t1, t2, np.minimum(limit, spacing), limit, *fit.clips(p, f))
         covered, best_idx, best_dist, reach, _ = _covering(new, cKDTree(p), points, normals, limit=limit)
         grow = ~covered & reach
         np.maximum.at(new.radii, best_idx[grow], np.minimum(best_dist[grow] * growth, limit[best_idx[grow]]))

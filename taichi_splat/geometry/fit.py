@@ -10,6 +10,7 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from .splats import _normalise
+from .clips import CLIP_MARGIN, bending_edges, face_edge_clips, no_clips
 from .features import MeshFeatures, mesh_features
 
 
@@ -154,6 +155,13 @@ class _Fit:
         self.vertex_kappa = np.zeros(len(mesh.vertices))
         np.maximum.at(self.vertex_kappa, np.asarray(mesh.faces).reshape(-1), np.repeat(kappa, 3))
         self.vertices = np.asarray(mesh.vertices, np.float64)
+        self.mesh, self.bends = mesh, bending_edges(mesh)
+
+    def clips(self, points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Clip lines (geometry/clips.py) of disks centred at `points` on `faces`: those
+        that lie in their face's plane stop at its nearest bending edge."""
+        return face_edge_clips(self.mesh, points, faces, self.plane_weight(faces) >= 1.0, MAX_RADIUS * self.spacing,
+                               CLIP_MARGIN * self.spacing, self.bends)
 
     def feature_distance(self, x: np.ndarray, upper: float = np.inf) -> np.ndarray:
         """Distance to the nearest feature edge (inf where above `upper`)."""
@@ -240,9 +248,13 @@ class _Fit:
         outline where the face still faces the camera but the smooth normal does not.
         On faces small against the spacing the smooth normal is the better plane (the
         disk spans several faces); between, a blend (FACET_PLANE)."""
-        lo, hi = FACET_PLANE
-        w = np.clip((self.face_inradius[faces] / self.spacing - lo) / (hi - lo), 0.0, 1.0)[:, None]
+        w = self.plane_weight(faces)[:, None]
         return _normalise((1.0 - w) * smooth + w * self.face_normals[faces])
+
+    def plane_weight(self, faces: np.ndarray) -> np.ndarray:
+        """How far disks on `faces` take the face's plane (0: the smooth normal's, 1: the face's)."""
+        lo, hi = FACET_PLANE
+        return np.clip((self.face_inradius[faces] / self.spacing - lo) / (hi - lo), 0.0, 1.0)
 
 
 class _Segments:
@@ -314,6 +326,12 @@ class _SplatSet:
     t2: np.ndarray
     radii: np.ndarray
     limit: np.ndarray   # largest radius each may grow to
+    clip_normals: np.ndarray | None = None  # (N, 3) and (N,): each disk's clip line (geometry/clips.py)
+    clip_offsets: np.ndarray | None = None
+
+    def __post_init__(self):
+        if self.clip_normals is None:
+            self.clip_normals, self.clip_offsets = no_clips(len(self.positions))
 
     @property
     def plane_normals(self) -> np.ndarray:

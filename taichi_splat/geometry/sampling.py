@@ -228,7 +228,7 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     radii = np.maximum(radii, cell_radii(points, normals, t1, t2, idx[:, 1:], radii))
     bounds = dict(spacing=spacing, tol=overhang * spacing, sag=_SAG_FACTOR * overhang * spacing)
     limit = fit.radii(points, faces, MAX_RADIUS * spacing, bounds["tol"], bounds["sag"])
-    state = _SplatSet(points, faces, normals, t1, t2, np.minimum(radii, limit), limit)
+    state = _SplatSet(points, faces, normals, t1, t2, np.minimum(radii, limit), limit, *fit.clips(points, faces))
     # Growth overshoots a little (within the bounds): fewer rounds.
     measured = _coverage._cover(state, mesh, target=coverage, seed=seed, growth=1.3, insert=dict(fit=fit, **bounds))
     order = morton_order(state.positions)
@@ -242,7 +242,8 @@ def sample_splats(mesh: trimesh.Trimesh, *, spacing: float | None = None, count:
     n_parts = int(parts.max()) + 1
     splats = Splats(state.positions[order], state.normals[order], state.t1[order], state.t2[order],
                     state.radii[order], colors=np.tile(np.asarray(color, np.float32), (len(order), 1)),
-                    spacing=spacing, coverage=measured, components=parts if n_parts > 1 else None)
+                    spacing=spacing, coverage=measured, components=parts if n_parts > 1 else None,
+                    clip_normals=state.clip_normals[order], clip_offsets=state.clip_offsets[order])
     if n_parts > 1:
         joined = f" (touching parts joined: {mesh_parts} parts by face connectivity)" if n_parts < mesh_parts else ""
         warnings.warn(f"{label}: the mesh has {n_parts} separate parts{joined}; their splats never share a "

@@ -34,6 +34,10 @@ class Splats:
     volume: float = 0.0                   # enclosed volume (0: open surface or unknown)
     interior_spacing: float = 0.0         # grid step of the interior samples
     depth: float = 0.0                    # how deep the volume reaches under the surface (with_interior)
+    # Clip lines (geometry/clips.py): each disk keeps the points x of its plane with
+    # (x - position) . clip_normals <= clip_offsets; None: none clipped.
+    clip_normals: np.ndarray | None = None  # (N, 3) unit, in the disk's plane (0: no clip)
+    clip_offsets: np.ndarray | None = None  # (N,) world length (inf: no clip)
 
     def __post_init__(self):
         n = len(self.positions)
@@ -51,6 +55,11 @@ class Splats:
             self.components = np.ascontiguousarray(self.components, dtype=np.int32).reshape(n)
         if self.interior is not None:
             self.interior = np.ascontiguousarray(self.interior, dtype=np.float32).reshape(-1, 3)
+        if (self.clip_normals is None) != (self.clip_offsets is None):
+            raise InputError("splats: give both clip_normals and clip_offsets, or neither")
+        if self.clip_normals is not None:
+            self.clip_normals = np.ascontiguousarray(self.clip_normals, dtype=np.float32).reshape(n, 3)
+            self.clip_offsets = np.ascontiguousarray(self.clip_offsets, dtype=np.float32).reshape(n)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -91,7 +100,24 @@ class Splats:
             normals=self.normals @ rot.T, tangent_u=self.tangent_u @ rot.T, tangent_v=self.tangent_v @ rot.T,
             radii=self.radii * scale, spacing=self.spacing * scale, volume=self.volume * scale ** 3,
             interior_spacing=self.interior_spacing * scale, depth=self.depth * scale,
-            interior=None if self.interior is None else self.interior @ lin.T + m[:3, 3])
+            interior=None if self.interior is None else self.interior @ lin.T + m[:3, 3],
+            clip_normals=None if self.clip_normals is None else self.clip_normals @ rot.T,
+            clip_offsets=None if self.clip_offsets is None else self.clip_offsets * scale)
+
+    def disk_clips(self) -> np.ndarray:
+        """(N, 3) float32 (a, b, e): the clip lines in each disk's own coordinates, for the
+        renderer: a point c + s r t1 + t r t2 is drawn where s a + t b <= e (no clip: (0, 0, 2))."""
+        out = np.zeros((len(self), 3), np.float32)
+        out[:, 2] = 2.0
+        if self.clip_normals is None:
+            return out
+        m = self.clip_normals.astype(np.float64)
+        clipped = np.isfinite(self.clip_offsets) & (np.linalg.norm(m, axis=1) > 0)
+        r = np.maximum(self.radii.astype(np.float64), 1e-30)
+        out[clipped, 0] = np.einsum("nd,nd->n", self.tangent_u, m)[clipped]
+        out[clipped, 1] = np.einsum("nd,nd->n", self.tangent_v, m)[clipped]
+        out[clipped, 2] = np.minimum(self.clip_offsets[clipped] / r[clipped], 2.0)
+        return out
 
 
 class SplatFields:

@@ -2,6 +2,7 @@
 of its projected ellipse, the ray-splat intersection, and the per-tile splat lists (counts, prefix sum, fill).
 
 A mixin of `SplatRenderer` (splats.py): its methods use the fields `SplatRenderer` allocates."""
+import numpy as np
 import taichi as ti
 
 from ..geometry.coverage import RIM_COS
@@ -12,7 +13,29 @@ OPEN = 2  # it lies on an open surface (a cut, a tear, an open mesh): its back s
 RIM_COS2 = RIM_COS**2  # closed surfaces: back faces facing away by more than asin(RIM_COS) = 30 degrees are culled
 
 
+NO_CLIP = (0.0, 0.0, 2.0)  # a clip line (a, b, e) outside every unit disk
+
+
 class SplatBinning:
+    def _clip_field(self, clips, n):
+        """Per-splat clip lines (a, b, e) (geometry/clips.py: s a + t b <= e is drawn) as a
+        field: the caller's field, an array copied in, or none (NO_CLIP) for all."""
+        if isinstance(clips, ti.Field):
+            return clips
+        if clips is None:
+            if self._clips_sent is not None:
+                self._clip_input.from_numpy(np.tile(np.asarray(NO_CLIP, np.float32), (self.capacity, 1)))
+                self._clips_sent = None
+            return self._clip_input
+        clips = np.asarray(clips, np.float32)
+        if clips.shape[0] < n or clips.shape[1:] != (3,):
+            raise ValueError(f"clips: expected an array of shape ({n}, 3), got {clips.shape}")
+        buf = np.tile(np.asarray(NO_CLIP, np.float32), (self.capacity, 1))
+        buf[:n] = clips[:n]
+        self._clip_input.from_numpy(buf)
+        self._clips_sent = True
+        return self._clip_input
+
     # -- Taichi: per-splat setup --------------------------------------------------
     @ti.func
     def _splat_frame(self, c: ti.math.vec3, u: ti.math.vec3, v: ti.math.vec3):
@@ -84,9 +107,10 @@ class SplatBinning:
 
     @ti.func
     def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3,
-                   centre_px: ti.math.vec3):
+                   centre_px: ti.math.vec3, clip: ti.math.vec3):
         """Intersect the pixel ray with the splat plane: (inside, depth, r2, s, t)
-        with r2 = s^2 + t^2. Screen-space prefilter: a pixel within the prefilter
+        with r2 = s^2 + t^2; inside the disk and on the kept side of its clip line
+        (s clip[0] + t clip[1] <= clip[2]). Screen-space prefilter: a pixel within the prefilter
         radius of the projected centre is inside too (at the centre's depth,
         r2 its screen distance over that radius), so a splat smaller than a
         pixel still covers the pixel it falls in."""
@@ -103,7 +127,7 @@ class SplatBinning:
                 s = off.dot(a)
                 t = off.dot(b)
                 r2 = s * s + t * t
-                inside = r2 <= 1.0
+                inside = r2 <= 1.0 and s * clip[0] + t * clip[1] <= clip[2]
         rp = centre_px[2]
         dp = ti.math.vec2(ti.cast(px, ti.f32) - centre_px[0], ti.cast(py, ti.f32) - centre_px[1])
         r2_screen = dp.norm_sqr() / ti.max(rp * rp, 1e-12)
@@ -125,7 +149,7 @@ class SplatBinning:
 
     @ti.kernel
     def _setup(self, c: ti.template(), u: ti.template(), v: ti.template(), nrm: ti.template(), col: ti.template(), icol: ti.template(),
-               du: ti.template(), dv: ti.template(), opened: ti.template(), n: ti.i32):
+               du: ti.template(), dv: ti.template(), opened: ti.template(), clip: ti.template(), n: ti.i32):
         """Per splat: camera-space frame and pixel box, and how many splats touch
         each tile. A back-facing splat of a closed surface gets no box (culled)."""
         for t in self.tile_cnt:
@@ -162,6 +186,7 @@ class SplatBinning:
             self.sf_a[i] = a
             self.sf_b[i] = b
             self.sf_eps[i] = eps
+            self.sf_clip[i] = clip[i]
             if not ok:
                 x0, x1, y0, y1 = 0, 0, 0, 0
             self.sf_box[i] = ti.math.ivec4(x0, x1, y0, y1)

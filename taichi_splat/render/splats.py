@@ -113,12 +113,15 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         self._open_input = ti.field(ti.i32, shape=self.capacity)
         self._open_sent = None
         self._params_sent = None
+        self._clip_input = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self._clips_sent = True  # unknown: the first frame without clips fills in NO_CLIP
         # per-splat frame, computed once per frame and shared by both passes
         self.sf_cc = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_pn = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_a = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_b = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_eps = ti.field(ti.f32, shape=self.capacity)
+        self.sf_clip = ti.Vector.field(3, ti.f32, shape=self.capacity)  # clip line in the disk's (s, t)
         self.sf_zmin = ti.field(ti.f32, shape=self.capacity)  # nearest view depth of the ellipse
         self.sf_flags = ti.field(ti.i32, shape=self.capacity)  # FRONT: faces the eye; OPEN: on an open surface
         self.sf_px = ti.Vector.field(3, ti.f32, shape=self.capacity)  # projected centre (high-res pixels), prefilter radius
@@ -212,11 +215,12 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         return self._open_input
 
     def render(self, camera: Camera, centers, axes_u, axes_v, normals, colors, interior_colors=None, n: int | None = None, lights=None,
-               *, normal_gradients=None, open_splats=None):
+               *, normal_gradients=None, open_splats=None, clips=None):
         """Draw the first n splats; returns self (read ``image``, ``ids``,
         ``to_numpy()``). ``normal_gradients``: (du, dv) per splat (fields or
         arrays) for Phong splatting; ``open_splats``: per-splat flags (field,
-        array) or a bool, where back faces show the interior colour."""
+        array) or a bool, where back faces show the interior colour; ``clips``:
+        per-splat clip lines (a, b, e) (field or array, Splats.disk_clips)."""
         if n is None:
             n = centers.shape[0]
         n = int(n)
@@ -227,12 +231,13 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         c, u, v, nr, col, icol = self._as_fields((centers, axes_u, axes_v, normals, colors, interior_colors), n)
         du, dv = self._gradient_fields(normal_gradients, n)
         opened = self._open_field(open_splats, n)
+        clip = self._clip_field(clips, n)
         self._upload_uniforms(camera, lights)
         params = (self.depth_epsilon, self.prefilter_px * self.ss)
         if params != self._params_sent:
             self.params.from_numpy(np.array(params, np.float32))
             self._params_sent = params
-        self._setup(c, u, v, nr, col, icol, du, dv, opened, n)
+        self._setup(c, u, v, nr, col, icol, du, dv, opened, clip, n)
         total = int(self._prefix())
         if total > self._list_cap:
             self._list_cap = max(1 << 16, 1 << int(math.ceil(math.log2(total * 1.25))))
@@ -301,10 +306,10 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
                             continue
                         b = self.sf_box[i]
                         cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
-                        cpx = self.sf_px[i]
+                        cpx, clip = self.sf_px[i], self.sf_clip[i]
                         for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                             for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                                inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx)
+                                inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx, clip)
                                 if inside:
                                     key = self._depth_key(z, i)
                                     if key < self.depth_id[px, py]:
@@ -319,12 +324,12 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
                         continue
                     b = self.sf_box[i]
                     cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
-                    cpx = self.sf_px[i]
+                    cpx, clip = self.sf_px[i], self.sf_clip[i]
                     ni, du, dv = self.sf_n[i], self.sf_du[i], self.sf_dv[i]
                     open_surface = (self.sf_flags[i] & OPEN) != 0
                     for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                         for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                            inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx)
+                            inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx, clip)
                             zb = ti.bit_cast(z, ti.i32)
                             if inside and zb <= self.depth_off[px, py]:
                                 # zero at the rim, so overlapping splats blend without a step;

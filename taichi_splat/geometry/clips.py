@@ -1,0 +1,92 @@
+"""Clip lines: a disk that lies in its face's plane (a coarse mesh: _Fit.disk_normals) stops at the
+nearest edge where the surface bends, instead of reaching past it in the face's plane (issue #23).
+
+Past such an edge the face's plane leaves the surface, so the part of a disk beyond it stands off
+the mesh: on the outline it is a ring of pixels outside the silhouette (an 80-face icosphere at
+2000 splats: silhouette IoU 0.977). The next face's own disks cover the other side up to the same
+edge, and the coverage loop (geometry/coverage.py) tests the clipped disks, so cutting the disk
+there leaves no gap.
+
+A clip is the half-plane (x - c) . m <= d of the disk's plane: m the edge's outward normal in the
+face's plane, d its distance from the centre plus CLIP_MARGIN. The renderer keeps the points
+c + s u + t v (u, v the radius-scaled axes) with s a + t b <= e, where (a, b, e) = (t1 . m,
+t2 . m, d / r) (Splats.disk_clips): those coordinates deform with the disk, so the clip follows
+the simulation.
+"""
+from __future__ import annotations
+
+import numpy as np
+import trimesh
+
+from .splats import _normalise
+
+# Edges whose faces bend by less than this clip nothing (a quad's diagonal, a flat patch).
+CLIP_ANGLE = 2.0      # degrees
+# Past its edge a clipped disk still reaches this x spacing: float rounding must not open a
+# crack between the two faces' disks, and this is far below a pixel at any sensible size.
+CLIP_MARGIN = 0.02
+
+
+def no_clips(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(m, d) of n disks that are not clipped: m = 0, d = inf."""
+    return np.zeros((n, 3)), np.full(n, np.inf)
+
+
+def bending_edges(mesh: trimesh.Trimesh, angle: float = CLIP_ANGLE) -> np.ndarray:
+    """(F, 3) bool: face edge k (corners k, k + 1) is a border, non-manifold, or
+    bends by more than `angle` degrees to the neighbouring face (vertices merged)."""
+    merged = mesh.copy()
+    merged.merge_vertices(merge_tex=True, merge_norm=True)
+    if len(merged.faces) != len(mesh.faces):
+        merged = mesh
+    faces = np.asarray(merged.faces)
+    pairs = np.asarray(merged.face_adjacency, np.int64).reshape(-1, 2)
+    edges = np.asarray(merged.face_adjacency_edges, np.int64).reshape(-1, 2)
+    angles = np.nan_to_num(np.asarray(merged.face_adjacency_angles, np.float64), nan=np.pi)
+    flat = angles <= np.radians(angle)
+    bends = np.ones((len(faces), 3), bool)  # borders and non-manifold edges have no smooth pair
+    for side in (0, 1):
+        f = pairs[flat, side]
+        a, b = edges[flat, 0], edges[flat, 1]
+        ka = np.argmax(faces[f] == a[:, None], axis=1)
+        kb = np.argmax(faces[f] == b[:, None], axis=1)
+        k = np.where((ka + 1) % 3 == kb, ka, kb)
+        bends[f, k] = False
+    return bends
+
+
+def face_edge_clips(mesh: trimesh.Trimesh, points: np.ndarray, faces: np.ndarray, in_face_plane: np.ndarray,
+                    reach: float, margin: float, bends: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Per splat (centre `points` on `faces`): the clip (m, d) at the nearest bending
+    edge of its face (bending_edges), for the disks `in_face_plane` whose centre lies
+    within `reach` of that edge; the others get no clip (m = 0, d = inf). d includes
+    `margin`."""
+    m, d = no_clips(len(points))
+    sel = np.flatnonzero(in_face_plane)
+    if len(sel) == 0:
+        return m, d
+    if bends is None:
+        bends = bending_edges(mesh)
+    tri = np.asarray(mesh.triangles, np.float64)[faces[sel]]            # (S, 3, 3)
+    normal = np.asarray(mesh.face_normals, np.float64)[faces[sel]]
+    p = np.asarray(points, np.float64)[sel]
+    best_d = np.full(len(sel), np.inf)
+    best_m = np.zeros((len(sel), 3))
+    for k in range(3):
+        a, b, c = tri[:, k], tri[:, (k + 1) % 3], tri[:, (k + 2) % 3]
+        out = _normalise(np.cross(b - a, normal))
+        out *= np.where(np.einsum("nd,nd->n", c - a, out) > 0, -1.0, 1.0)[:, None]  # away from the third corner
+        dist = np.einsum("nd,nd->n", a - p, out)
+        use = bends[faces[sel], k] & (dist < best_d) & (np.linalg.norm(b - a, axis=1) > 0)
+        best_d = np.where(use, dist, best_d)
+        best_m[use] = out[use]
+    clipped = best_d < reach
+    m[sel[clipped]] = best_m[clipped]
+    d[sel[clipped]] = np.maximum(best_d[clipped], 0.0) + margin
+    return m, d
+
+
+def clip_keeps(offsets: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Whether points at `offsets` from their disks' centres lie on the kept side of
+    the disks' clips (m, d broadcast against offsets' leading axes)."""
+    return np.einsum("...d,...d->...", offsets, m) <= d
