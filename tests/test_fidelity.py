@@ -251,14 +251,17 @@ def _views(mesh):
 
 
 def _holes_per_view(name, count):
+    """Per view: the holes, and the silhouette IoU."""
     from scipy.ndimage import binary_erosion
 
     mesh, splats = F.object_mesh(name), F.object_splats(name, count)
-    out = []
+    holes, ious = [], []
     for cam in _views(mesh):
-        inside = binary_erosion(F.reference_render(mesh, cam, W, H).mask)
-        out.append(int((inside & ~F.render_splats(splats, cam, W, H)[1]).sum()))
-    return out
+        ref = F.reference_render(mesh, cam, W, H).mask
+        mask = F.render_splats(splats, cam, W, H)[1]
+        holes.append(int((binary_erosion(ref) & ~mask).sum()))
+        ious.append(round(F.silhouette_iou(mask, ref), 4))
+    return holes, ious
 
 
 @pytest.fixture(scope="module")
@@ -274,15 +277,19 @@ def coarse_meshes(tmp_path_factory):
 @pytest.mark.parametrize("name, count, bound", [("icosphere", 2000, 0), ("icosphere", 8000, 0),
                                                 ("cylinder", 2000, 0), ("cylinder", 8000, 0)])
 def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_meshes, name, count, bound):
-    holes = _holes_per_view(coarse_meshes[name], count)  # measured 0 (sum of five views)
-    assert sum(holes) <= bound, holes
+    """No holes, and the outline the mesh's: its disks stop at their faces' edges
+    (geometry/clips.py). Silhouette IoU, lowest of the five views, measured: icosphere
+    0.9908 / 0.9977 at 2000 / 8000, cylinder 0.9958 / 0.9978; unclipped 0.9752 / 0.9695
+    at 2000 (a ring of disks reaching past the outline's face edges)."""
+    holes, ious = _holes_per_view(coarse_meshes[name], count)  # measured 0 (sum of five views)
+    assert sum(holes) <= bound and min(ious) >= 0.99, (holes, ious)
 
 
 @needs_meshes
 @pytest.mark.parametrize("name, count, bound", [("liver", 2000, 0), ("liver", 8000, 0),
                                                 ("bunny", 2000, 8), ("bunny", 8000, 0)])
 def test_shared_meshes_show_no_cracks_from_any_side(name, count, bound):
-    holes = _holes_per_view(name, count)  # measured 0, 0, 6, 0 (sum of five views)
+    holes, _ = _holes_per_view(name, count)  # measured 0, 0, 6, 0 (sum of five views)
     assert sum(holes) <= bound, holes
 
 

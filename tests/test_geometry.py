@@ -478,3 +478,51 @@ def test_mesh_face_count_limit_is_named(tmp_path, monkeypatch):
     monkeypatch.setattr(g.meshes, "MAX_MESH_FACES", 1000)  # where load_mesh looks it up
     with pytest.raises(InputError, match=r"big\.obj: mesh has 1280 faces, above the limit of 1000"):
         g.load_mesh(path)
+
+
+def test_disks_in_their_faces_planes_stop_at_bending_edges_and_still_cover(tmp_path):
+    """On an 80-face icosphere (faces about three spacings across at 2000 splats) the
+    disks lie in their faces' planes and each stops at its face's nearest edge
+    (geometry/clips.py). The coverage loop sizes the clipped disks, so the surface
+    stays covered: measured 0.99989 with clips, 77 % of the disks clipped; clipping
+    the same disks after sizing them unclipped leaves 0.990. A flat quad's diagonal
+    clips nothing; its borders do."""
+    from taichi_splat.geometry import clips
+    from taichi_splat.geometry.coverage import coverage_fraction
+
+    square = trimesh.Trimesh([[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0]], [[0, 1, 2], [0, 2, 3]], process=False)
+    assert clips.bending_edges(square).tolist() == [[True, True, False], [False, True, True]]
+
+    mesh = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
+    splats = g.sample_splats(mesh, count=2000, seed=0)
+    clipped = np.isfinite(splats.clip_offsets)
+    assert clipped.mean() > 0.5, clipped.mean()
+    assert coverage_fraction(splats, mesh) >= 0.999
+    # each clip is a face edge: its normal lies in the disk's plane, its line within a
+    # margin of the disk's face edge (every splat of this mesh is on a face whose edges all bend)
+    m, d = splats.clip_normals[clipped].astype(np.float64), splats.clip_offsets[clipped].astype(np.float64)
+    assert np.abs(np.einsum("nd,nd->n", m, splats.plane_normals[clipped])).max() < 1e-4
+    _, _, face = trimesh.proximity.closest_point(mesh, splats.positions[clipped].astype(np.float64))
+    tri = mesh.triangles[face]
+    edge_dist = []
+    for k in range(3):
+        a, b = tri[:, k], tri[:, (k + 1) % 3]
+        line = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
+        off = splats.positions[clipped] - a
+        edge_dist.append(np.linalg.norm(off - np.einsum("nd,nd->n", off, line)[:, None] * line, axis=1))
+    nearest = np.min(edge_dist, axis=0)
+    assert np.allclose(d - clips.CLIP_MARGIN * splats.spacing, nearest, atol=1e-3 * splats.spacing)
+    # the renderer's form: (t1 . m, t2 . m, d / r), a unit line normal in the disk's axes
+    ab = splats.disk_clips()[clipped]
+    assert np.allclose(np.hypot(ab[:, 0], ab[:, 1]), 1.0, atol=1e-4)
+    assert np.allclose(ab[:, 2], np.minimum(d / splats.radii[clipped], 2.0), rtol=1e-5)
+    # a rotated and scaled copy keeps its clips in place
+    turn = trimesh.transformations.rotation_matrix(0.7, [1, 2, 3]) @ np.diag([2.0, 2.0, 2.0, 1.0])
+    moved = splats.transformed(turn)
+    assert np.allclose(moved.clip_normals, splats.clip_normals @ turn[:3, :3].T / 2.0, atol=1e-5)
+    assert np.allclose(moved.clip_offsets[clipped], 2.0 * d, rtol=1e-5)
+    assert np.allclose(moved.disk_clips(), splats.disk_clips(), atol=1e-5)
+    # and a splat PLY keeps them
+    g.write_splats_ply(tmp_path / "clipped.ply", splats)
+    back, _ = g.read_splats_ply(tmp_path / "clipped.ply")
+    assert np.array_equal(back.clip_normals, splats.clip_normals) and np.array_equal(back.clip_offsets, splats.clip_offsets)

@@ -401,3 +401,25 @@ def test_pinholes_are_filled_and_real_gaps_are_not():
     m = coverage_mask(r)
     assert m[:, :32].all() and m[:, 33:].all()
     assert not m[:, 32].any()
+
+
+def test_a_clipped_disk_draws_only_its_kept_side_and_the_clip_follows_its_axes():
+    """A disk with clip (a, b, e) draws the points c + s u + t v with s a + t b <= e
+    (geometry/clips.py): a clip (1, 0, 0.25) keeps s <= 0.25. The clip is in the disk's
+    own coordinates, so when its axes turn and shear (a deformed disk) the kept part
+    is the same part of it. Without clips the whole disk is drawn."""
+    cam = Camera((0.0, 0.0, 3.0), (0.0, 0.0, 0.0), fov_y=45.0)
+    r = splat_renderer(96, 96)
+    c, n = np.zeros((1, 3), np.float32), np.float32([[0, 0, 1]])
+    def px(p):  # the pixel (column, row) that p falls in
+        x, y, _ = cam.project(np.atleast_2d(p), 96, 96)
+        return int(np.floor(x[0])), int(np.floor(y[0]))
+
+    for u, v in (([0.8, 0, 0], [0, 0.8, 0]), ([0.4, 0.6, 0], [-0.7, 0.3, 0])):  # at rest; turned and sheared
+        u, v = np.float32([u]), np.float32([v])
+        whole = coverage_mask(_render(r, cam, (c, u, v, n)))
+        half = coverage_mask(_render(r, cam, (c, u, v, n), clips=np.float32([[1.0, 0.0, 0.25]])))
+        assert half.sum() < 0.8 * whole.sum() and not (half & ~whole).any()
+        for s, t, kept in ((-0.6, 0.0, True), (0.1, 0.5, True), (0.5, 0.0, False), (0.6, -0.5, False)):
+            x, y = px(s * u[0] + t * v[0])
+            assert half[y, x] == kept and whole[y, x], (u, v, s, t)

@@ -888,6 +888,27 @@ def test_disks_lie_on_a_coarse_mesh_s_faces_and_shade_smoothly_while_it_moves():
     assert np.percentile(err, 99) < 0.5, np.percentile(err, [50, 99, 100])       # smooth, turned
     assert np.percentile(off_plane, 50) > 4.0, np.percentile(off_plane, [50, 99])  # not the faces'
 
+    # The disks stop at their faces' edges (geometry/clips.py) and the clips turn with
+    # them: the drawn outline is the turned mesh's, with no hole inside it. Measured
+    # against the rigidly turned mesh (the body is 0.07 % of its size off it, rms):
+    # IoU 0.988 (0.991 at rest, 0.993 for a rigid body), 0.967 with the clips left out.
+    from scipy.ndimage import binary_erosion
+
+    from taichi_splat.bench import fidelity as F
+    from taichi_splat.render import Camera, Shading, SplatRenderer
+    moved = mesh.copy()
+    moved.apply_transform(np.block([[turn, (x.mean(0) - turn @ c)[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]]))
+    cam = Camera.framing(*moved.bounds, aspect=320 / 240)
+    ref = F.reference_render(moved, cam, 320, 240).mask
+    renderer = SplatRenderer(320, 240, sim.model.n, shading=Shading(ground_y=None))
+    shading = sim.shading_fields()
+    renderer.render(cam, *sim.render_fields()[:6], n=sim.model.n, **shading)
+    iou, holes = F.silhouette_iou(renderer.mask(), ref), int((binary_erosion(ref) & ~renderer.mask()).sum())
+    shading["clips"] = None
+    renderer.render(cam, *sim.render_fields()[:6], n=sim.model.n, **shading)
+    unclipped = F.silhouette_iou(renderer.mask(), ref)
+    assert holes == 0 and iou >= 0.985 and unclipped < iou - 0.015, (holes, iou, unclipped)
+
 
 def test_group_sums_equal_numpy_add_at():
     """model.group_sums (the rest data's per-cluster sums, rebuilt at every tear and

@@ -18,6 +18,8 @@ _PLY_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "
                ("red", "u1"), ("green", "u1"), ("blue", "u1"), ("cluster", "<i4")]
 
 _PLY_TYPES = {"<f4": "float", "u1": "uchar", "<i4": "int"}
+# Written only for splats with clip lines (geometry/clips.py): the clip's normal and offset (inf: none).
+_CLIP_FIELDS = [("clip_nx", "<f4"), ("clip_ny", "<f4"), ("clip_nz", "<f4"), ("clip_d", "<f4")]
 
 
 def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, np.ndarray] | None = None) -> None:
@@ -27,7 +29,8 @@ def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, n
     scaled by nothing: u, v are unit vectors, the ellipse semi-axes are radius * |u|.
     """
     extra = extra or {}
-    fields = _PLY_FIELDS + [(name, "<i4") for name in extra]
+    clipped = splats.clip_normals is not None and bool(np.isfinite(splats.clip_offsets).any())
+    fields = _PLY_FIELDS + (_CLIP_FIELDS if clipped else []) + [(name, "<i4") for name in extra]
     data = np.zeros(len(splats), np.dtype(fields))
     for i, c in enumerate("xyz"):
         data[c] = splats.positions[:, i]
@@ -39,6 +42,10 @@ def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, n
     rgb = np.clip(np.rint(colors * 255), 0, 255).astype(np.uint8)
     data["red"], data["green"], data["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
     data["cluster"] = splats.cluster_ids if splats.cluster_ids is not None else -1
+    if clipped:
+        for i, c in enumerate("xyz"):
+            data["clip_n" + c] = splats.clip_normals[:, i]
+        data["clip_d"] = splats.clip_offsets
     for name, arr in extra.items():
         data[name] = arr
     header = ["ply", "format binary_little_endian 1.0",
@@ -91,10 +98,13 @@ def read_splats_ply(path: str | os.PathLike) -> tuple[Splats, dict[str, np.ndarr
         parts = line.split()
         if len(parts) >= 5 and parts[0] == "taichi_splat":
             spacing, coverage = float(parts[2]), float(parts[4])
+    clipped = all(n in names for n, _ in _CLIP_FIELDS)
     splats = Splats(col("x", "y", "z"), normals, tu, tv, raw["radius"], colors=colors,
                     cluster_ids=raw["cluster"] if "cluster" in names else None,
-                    spacing=spacing, coverage=coverage)
-    known = {n for n, _ in _PLY_FIELDS}
+                    spacing=spacing, coverage=coverage,
+                    clip_normals=col("clip_nx", "clip_ny", "clip_nz") if clipped else None,
+                    clip_offsets=raw["clip_d"] if clipped else None)
+    known = {n for n, _ in _PLY_FIELDS + _CLIP_FIELDS}
     extra = {n: np.asarray(raw[n]) for n in names if n not in known}
     return splats, extra
 
