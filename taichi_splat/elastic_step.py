@@ -95,9 +95,10 @@ class ElasticStep:
                 b = self.cluster_share[c]
                 self.goal[c] = ((1.0 - b) * rot + b * stretch) @ sp
                 self.rotation[c] = qr
-                if flow and self.model.obj_plastic[o]:
-                    self.plastic[c] = plastic_flow(rot.transpose() @ f, sp, h, self.model.obj_yield[o],
-                                                   self.model.obj_creep[o], self.model.obj_max_plastic[o])
+                if ti.static(self.model.any_plastic):  # no plastic object: none of this is compiled
+                    if flow and self.model.obj_plastic[o]:
+                        self.plastic[c] = plastic_flow(rot.transpose() @ f, sp, h, self.model.obj_yield[o],
+                                                       self.model.obj_creep[o], self.model.obj_max_plastic[o])
 
     @ti.kernel
     def sample_rhs(self):

@@ -394,6 +394,10 @@ class Model:
         self.host_shading_neighbours = shading_neighbours(self.host_rest_position, self.host_object.astype(np.int64) * (1 << 32) + parts)
         self.object_moments = [MOMENTS[b.material.moments_mode()] if b.primitive == "splats" else 0 for b in bodies]
         self.splat_moments = any(m == MOMENTS["splat"] for m in self.object_moments)  # a splat frame every substep
+        # The solver's kernels compile the quadratic fit only where some object uses it
+        # (materials are fixed when the model is built): the rest compile in less time.
+        self.any_quadratic = any(b.material.mode == "quadratic" for b in bodies)
+        self.any_plastic = any(b.material.plastic and b.material.mode != "rigid" for b in bodies)
         moments_on = np.array([m > 0 for m in self.object_moments], bool)[self.host_object]
         self.host_moment_used = self.host_moment * moments_on[:, None, None]
         # Initial memberships, sorted by cluster (global splat and cluster indices).

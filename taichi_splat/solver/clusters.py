@@ -57,11 +57,12 @@ class ClusterMatching:
                 for r in ti.static(range(3)):
                     for k in ti.static(range(3)):
                         apq9[r, k] += y[r] * q0[k]
-                if quadratic:
-                    quad = quadratic_terms(q0)
-                    for r in ti.static(range(3)):
-                        for k in ti.static(range(6)):
-                            apq9[r, 3 + k] += y[r] * quad[k]
+                if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+                    if quadratic:
+                        quad = quadratic_terms(q0)
+                        for r in ti.static(range(3)):
+                            for k in ti.static(range(6)):
+                                apq9[r, 3 + k] += y[r] * quad[k]
                 if ti.static(self.model.splat_moments):
                     if per_splat:
                         splat_disks += self.state.mem_weight[j] * self.state.splat_moment[i]
@@ -86,10 +87,11 @@ class ClusterMatching:
         for r in ti.static(range(3)):
             for k in ti.static(range(3)):
                 apq9[r, k] -= d[r] * lift[k]
-        if mode == 2:  # the quadratic columns are used by the quadratic fit only
-            for r in ti.static(range(3)):
-                for k in ti.static(range(3, 9)):
-                    apq9[r, k] -= d[r] * lift[k]
+        if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+            if mode == 2:  # the quadratic columns are used by the quadratic fit only
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(3, 9)):
+                        apq9[r, k] -= d[r] * lift[k]
         moment = mat3(0.0)
         if self.model.obj_moments[o] == CLUSTER_MOMENTS:
             moment = self.state.rest_moment[c]
@@ -126,23 +128,25 @@ class ClusterMatching:
             for r in ti.static(range(3)):
                 for k in ti.static(range(3)):
                     goal[r, k] = beta * a_lin[r, k] + (1 - beta) * rot_sp[r, k]
-        elif mode == 2:
-            a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
-            # The whole quadratic map is scaled (by the linear fit's volume factor:
-            # the quadratic fit's linear block is ill-determined on thin clusters);
-            # scaling only its linear block would make the goals exert a torque.
-            mean = self.state.quad_mean[c]
-            for r in ti.static(range(3)):
-                for k in ti.static(range(9)):
-                    if ti.static(k < 3):
-                        goal[r, k] = beta * scale * a9[r, k] + (1 - beta) * rot_sp[r, k]
-                    else:
-                        goal[r, k] = beta * scale * a9[r, k]
-                        offset[r] -= goal[r, k] * mean[k - 3]  # centring, folded into the offset
-        if self.model.obj_plastic[o]:
-            self.state.plastic[c] = plastic_flow(rot.transpose() @ a_lin @ safe_inverse3(sp), sp, h,
-                                                 self.model.obj_yield[o], self.model.obj_creep[o],
-                                                 self.model.obj_max_plastic[o])
+        if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+            if mode == 2:
+                a9 = matmul_3x9_9x9(apq9, self.state.aqq9_inv[c])
+                # The whole quadratic map is scaled (by the linear fit's volume factor:
+                # the quadratic fit's linear block is ill-determined on thin clusters);
+                # scaling only its linear block would make the goals exert a torque.
+                mean = self.state.quad_mean[c]
+                for r in ti.static(range(3)):
+                    for k in ti.static(range(9)):
+                        if ti.static(k < 3):
+                            goal[r, k] = beta * scale * a9[r, k] + (1 - beta) * rot_sp[r, k]
+                        else:
+                            goal[r, k] = beta * scale * a9[r, k]
+                            offset[r] -= goal[r, k] * mean[k - 3]  # centring, folded into the offset
+        if ti.static(self.model.any_plastic):  # no plastic object: none of this is compiled
+            if self.model.obj_plastic[o]:
+                self.state.plastic[c] = plastic_flow(rot.transpose() @ a_lin @ safe_inverse3(sp), sp, h,
+                                                     self.model.obj_yield[o], self.model.obj_creep[o],
+                                                     self.model.obj_max_plastic[o])
         self.state.goal_offset[c] = offset
         self.state.cluster_rotation[c] = qr
         self.state.goal_matrix[c] = goal

@@ -32,8 +32,9 @@ class DrawnFrames:
                 w = self.state.smem_weight[jj]
                 goal_m = self.state.goal_matrix[c]
                 jac = ti.Matrix([[goal_m[r, k] for k in range(3)] for r in range(3)])
-                if quadratic:
-                    jac += quadratic_part_jacobian(goal_m, self.state.smem_rest[jj])
+                if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+                    if quadratic:
+                        jac += quadratic_part_jacobian(goal_m, self.state.smem_rest[jj])
                 fsum += w * jac
                 wsum += w
         frame = mat3(0.0)
@@ -42,10 +43,11 @@ class DrawnFrames:
         p = self.state.splat_piece[i]
         if p >= 0:
             piece_goal = self.state.piece_goal[p]
-            if quadratic:
-                inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
-                piece_goal += quadratic_part_jacobian(self.state.piece_goal_quad[p],
-                                                      self.state.piece_rest[i] * inv_len) * inv_len
+            if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+                if quadratic:
+                    inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
+                    piece_goal += quadratic_part_jacobian(self.state.piece_goal_quad[p],
+                                                          self.state.piece_rest[i] * inv_len) * inv_len
             if wsum > 0:
                 solid = self.model.obj_solid[o]
                 frame = (1.0 - solid) * frame + solid * piece_goal

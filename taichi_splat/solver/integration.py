@@ -64,11 +64,12 @@ class SplatIntegration:
                 for r in ti.static(range(3)):
                     for k in ti.static(range(3)):
                         d[r] += goal_m[r, k] * q0[k]
-                if quadratic:
-                    quad = quadratic_terms(q0)
-                    for r in ti.static(range(3)):
-                        for k in ti.static(range(6)):
-                            d[r] += goal_m[r, 3 + k] * quad[k]
+                if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+                    if quadratic:
+                        quad = quadratic_terms(q0)
+                        for r in ti.static(range(3)):
+                            for k in ti.static(range(6)):
+                                d[r] += goal_m[r, 3 + k] * quad[k]
                 if tear:
                     self.mem_goal[self.state.splat_mem[jj]] = x + d
                 gsum += w * d
@@ -87,13 +88,14 @@ class SplatIntegration:
             piece_goal = self.state.piece_goal[p]
             rest = self.state.piece_rest[i] - self.state.piece_qbar[p]
             piece_disp = piece_goal @ rest - offset
-            if quadratic:  # the piece's goal bends too (piece_quadratic_goal)
-                goal_quad = self.state.piece_goal_quad[p]
-                inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
-                lift = quadratic_terms(self.state.piece_rest[i] * inv_len) - self.state.piece_quad_mean[p]
-                for r in ti.static(range(3)):
-                    for k in ti.static(range(6)):
-                        piece_disp[r] += goal_quad[r, 3 + k] * lift[k]
+            if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+                if quadratic:  # the piece's goal bends too (piece_quadratic_goal)
+                    goal_quad = self.state.piece_goal_quad[p]
+                    inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
+                    lift = quadratic_terms(self.state.piece_rest[i] * inv_len) - self.state.piece_quad_mean[p]
+                    for r in ti.static(range(3)):
+                        for k in ti.static(range(6)):
+                            piece_disp[r] += goal_quad[r, 3 + k] * lift[k]
             if wsum > 0:
                 disp = (1.0 - solid) * disp + solid * piece_disp
             else:

@@ -46,38 +46,39 @@ class PieceLevel:
             sums.aqq += mq.outer_product(q)
             sums.ayy += wy.outer_product(y)
         self.piece_sums[b] = sums
-        if self.model.obj_mode[o] == 2:  # a second loop, so that the linear modes' loop stays lean
-            # Sums of the lift s = quad(q / L), L the piece's rms radius (dimensionless,
-            # so that the 9x9 fit is as well conditioned in any unit). The bending fit
-            # weighs splats held by a pin or a grabber (not those resting on an
-            # obstacle) as the placement does, so that the bend meets the supports
-            # instead of kinking next to them: weights f.
-            inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
-            bend = PieceBendSums(fw=0.0, fy=vec3(0.0), fq=vec3(0.0), fyq=mat3(0.0), fqq=mat3(0.0),
-                                 ys=mat36(0.0), qs=mat36(0.0), ss=mat6(0.0), fs=vec6(0.0), sw=vec6(0.0))
-            for jj in range(start, end):
-                i = self.state.piece_order[jj]
-                m = self.model.mass[i]
-                held = self.state.contact[i]
-                w = m * (1.0 + CONTACT_WEIGHT * ti.min(held, 1))
-                f = m
-                if held == HELD_BY_ATTACHMENT:
-                    f = w
-                y = self.state.position[i] - ref
-                q = self.state.piece_rest[i]
-                lift = quadratic_terms(q * inv_len)
-                fl = f * lift
-                bend.fw += f
-                bend.fy += f * y
-                bend.fq += f * q
-                bend.fyq += (f * y).outer_product(q)
-                bend.fqq += (f * q).outer_product(q)
-                bend.ys += y.outer_product(fl)
-                bend.qs += (q * inv_len).outer_product(fl)
-                bend.ss += lift.outer_product(fl)
-                bend.fs += fl
-                bend.sw += w * lift
-            self.piece_bend_sums[b] = bend
+        if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+            if self.model.obj_mode[o] == 2:  # a second loop, so that the linear modes' loop stays lean
+                # Sums of the lift s = quad(q / L), L the piece's rms radius (dimensionless,
+                # so that the 9x9 fit is as well conditioned in any unit). The bending fit
+                # weighs splats held by a pin or a grabber (not those resting on an
+                # obstacle) as the placement does, so that the bend meets the supports
+                # instead of kinking next to them: weights f.
+                inv_len = 1.0 / ti.max(self.state.piece_radius[p], 1.0e-30)
+                bend = PieceBendSums(fw=0.0, fy=vec3(0.0), fq=vec3(0.0), fyq=mat3(0.0), fqq=mat3(0.0),
+                                     ys=mat36(0.0), qs=mat36(0.0), ss=mat6(0.0), fs=vec6(0.0), sw=vec6(0.0))
+                for jj in range(start, end):
+                    i = self.state.piece_order[jj]
+                    m = self.model.mass[i]
+                    held = self.state.contact[i]
+                    w = m * (1.0 + CONTACT_WEIGHT * ti.min(held, 1))
+                    f = m
+                    if held == HELD_BY_ATTACHMENT:
+                        f = w
+                    y = self.state.position[i] - ref
+                    q = self.state.piece_rest[i]
+                    lift = quadratic_terms(q * inv_len)
+                    fl = f * lift
+                    bend.fw += f
+                    bend.fy += f * y
+                    bend.fq += f * q
+                    bend.fyq += (f * y).outer_product(q)
+                    bend.fqq += (f * q).outer_product(q)
+                    bend.ys += y.outer_product(fl)
+                    bend.qs += (q * inv_len).outer_product(fl)
+                    bend.ss += lift.outer_product(fl)
+                    bend.fs += fl
+                    bend.sw += w * lift
+                self.piece_bend_sums[b] = bend
 
     @ti.func
     def match_piece(self, p, iterations):
@@ -108,10 +109,11 @@ class PieceLevel:
                 part = self.piece_sums[b]
                 for name in ti.static(PIECE_SUM_NAMES):
                     total[name] += part[name]
-                if quadratic:
-                    more = self.piece_bend_sums[b]
-                    for name in ti.static(PIECE_BEND_SUM_NAMES):
-                        bend[name] += more[name]
+                if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+                    if quadratic:
+                        more = self.piece_bend_sums[b]
+                        for name in ti.static(PIECE_BEND_SUM_NAMES):
+                            bend[name] += more[name]
             msum, wsum, ym, qm, yw, qw = total.msum, total.wsum, total.ym, total.qm, total.yw, total.qw
             vw, lw, ayq, aqq, ayy = total.vw, total.lw, total.ayq, total.aqq, total.ayy
             dm, qbar_m = ym / msum, qm / msum
@@ -131,14 +133,15 @@ class PieceLevel:
                 a_lin *= scale
                 beta = self.model.obj_beta[o]
                 goal = beta * a_lin + (1 - beta) * rot
-                if quadratic:
-                    fw = bend.fw
-                    fd, fqbar = bend.fy / fw, bend.fq / fw
-                    goal, goal_quad = self.piece_quadratic_goal(
-                        bend.fyq - fw * fd.outer_product(fqbar) + rot @ moment,
-                        bend.fqq - fw * fqbar.outer_product(fqbar) + moment, bend.ys, bend.qs, bend.ss, bend.fs,
-                        fw, fd, fqbar, inv_len, rot, beta, scale)
-                    self.state.piece_quad_mean[p] = bend.sw / wsum
+                if ti.static(self.model.any_quadratic):  # no quadratic object: none of this is compiled
+                    if quadratic:
+                        fw = bend.fw
+                        fd, fqbar = bend.fy / fw, bend.fq / fw
+                        goal, goal_quad = self.piece_quadratic_goal(
+                            bend.fyq - fw * fd.outer_product(fqbar) + rot @ moment,
+                            bend.fqq - fw * fqbar.outer_product(fqbar) + moment, bend.ys, bend.qs, bend.ss, bend.fs,
+                            fw, fd, fqbar, inv_len, rot, beta, scale)
+                        self.state.piece_quad_mean[p] = bend.sw / wsum
             self.state.piece_goal_quad[p] = goal_quad
             # Rigid motion (same weights): v_cm and omega = I^-1 L about the centre;
             # held splats dominate it, so the damping also stills bouncing on a support.
