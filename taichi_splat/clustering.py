@@ -34,8 +34,16 @@ class KMeansKernels:
         self.neighbours = ti.field(ti.i32, (k, self.lists))
         self.prune_radius = ti.field(ti.f32, k)
         self.changed = ti.field(ti.i32, ())
-        self.points.from_numpy(points.astype(np.float32))
-        self.assign.fill(-1)
+        self._load_points(points.astype(np.float32))
+
+    @ti.kernel
+    def _load_points(self, points: ti.types.ndarray(dtype=ti.math.vec3, ndim=1)):
+        """The points, no assignment yet, no centre chosen (one kernel: each from_numpy
+        or fill would compile one of its own)."""
+        for i in range(self.n):
+            self.points[i] = points[i]
+            self.assign[i] = -1
+            self.dist2[i] = 3.0e38
 
     @ti.kernel
     def update_min_dist(self, centre: ti.types.vector(3, ti.f32)) -> ti.f64:
@@ -170,7 +178,6 @@ def kmeans(points: np.ndarray, k: int, *, seed: int = 0, max_iterations: int = 1
     centres = np.empty((k, 3), np.float32)
     rng = np.random.default_rng(seed)
     centres[0] = points[rng.integers(n)]
-    kern.dist2.fill(3.0e38)
     for c in range(1, k):
         kern.update_min_dist(centres[c - 1])
         d2 = kern.dist2.to_numpy().astype(np.float64)

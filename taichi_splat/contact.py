@@ -154,18 +154,36 @@ class Environment:
             if not np.linalg.norm(nrm) > 0:
                 raise InputError(f"environment.planes[{i}].normal must be non-zero")
             pp[i], pn[i] = p.point, nrm / np.linalg.norm(nrm)
-        self.plane_point.from_numpy(pp)
-        self.plane_normal.from_numpy(pn)
         sd = np.zeros((MAX_OBSTACLES, 4), np.float32)
         for i, sph in enumerate(self.spheres):
             sd[i] = (*sph.centre, sph.radius)
-        self.sphere_data.from_numpy(sd)
         bc = np.zeros((MAX_OBSTACLES, 3), np.float32)
         bh = np.zeros((MAX_OBSTACLES, 3), np.float32)
         for i, b in enumerate(self.boxes):
             bc[i], bh[i] = b.centre, b.half_extents
-        self.box_centre.from_numpy(bc)
-        self.box_half.from_numpy(bh)
+        self._load_obstacles(pp, pn, sd, bc, bh)
+
+    # One kernel for the group instead of a from_numpy per field (each compiles a kernel of its own).
+    @ti.kernel
+    def _load_obstacles(self, pp: ti.types.ndarray(dtype=ti.math.vec3, ndim=1),
+                        pn: ti.types.ndarray(dtype=ti.math.vec3, ndim=1),
+                        sd: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
+                        bc: ti.types.ndarray(dtype=ti.math.vec3, ndim=1),
+                        bh: ti.types.ndarray(dtype=ti.math.vec3, ndim=1)):
+        for i in range(MAX_OBSTACLES):
+            self.plane_point[i], self.plane_normal[i], self.sphere_data[i] = pp[i], pn[i], sd[i]
+            self.box_centre[i], self.box_half[i] = bc[i], bh[i]
+
+    @ti.kernel
+    def _reset_tools(self, counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
+                     probe_radius: ti.types.ndarray(dtype=ti.f32, ndim=1)):
+        for i in range(self.model.n):
+            self.grabbed[i], self.dropped[i] = 0, 0
+        for i in range(4):
+            self.counts[i] = counts[i]
+        for i in range(MAX_PROBES):
+            self.probe_radius[i] = probe_radius[i]
+        self.grab_count[None] = 0
 
     def attach(self, model, state):
         """Bind to a model/state (called by Simulation) and allocate per-splat tool data."""
@@ -177,15 +195,11 @@ class Environment:
         self.reset()
 
     def reset(self):
-        self.grabbed.fill(0)
-        self.dropped.fill(0)
-        self.grab_count[None] = 0
         self._grab_active = False
         self._scripted_grab = None
         self._snap_handle = False
-        self.counts.from_numpy(np.array([self.n_planes, self.n_spheres, self.n_boxes, len(self.probes)], np.int32))
-        self.probe_radius.from_numpy(np.array([p.radius for p in self.probes] + [0.0] * (MAX_PROBES - len(self.probes)),
-                                              np.float32))
+        self._reset_tools(np.array([self.n_planes, self.n_spheres, self.n_boxes, len(self.probes)], np.int32),
+                          np.array([p.radius for p in self.probes] + [0.0] * (MAX_PROBES - len(self.probes)), np.float32))
         self._probe_prev = [p.position(0.0) for p in self.probes]
 
     def field_bytes(self):
