@@ -467,6 +467,17 @@ class Model:
         return self.host_mass[:, None, None] * (r2[:, None, None] * (outer(self.host_tangent_u) + outer(self.host_tangent_v))
                                                 + t2[:, None, None] * outer(self.host_normal))
 
+    def switch_mode(self, obj: int, mode: str, plastic: bool) -> None:
+        """Change object `obj`'s mode and plasticity in place (the benchmarks time every
+        mode on one build). The kernels hold the quadratic fit and the plastic flow only
+        if the model was built with them (any_quadratic, any_plastic): asking for more
+        than was built is refused instead of silently running without it."""
+        if (mode == "quadratic" and not self.any_quadratic) or (plastic and mode != "rigid" and not self.any_plastic):
+            raise InputError(f"objects[{obj}]: the model was built without {mode}{' + plastic' if plastic else ''} "
+                             "objects, so its kernels cannot run them: build it with such an object")
+        self.obj_mode[obj] = MODES[mode]
+        self.obj_plastic[obj] = int(plastic and mode != "rigid")
+
     def _upload(self) -> None:
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
         i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731

@@ -5,6 +5,7 @@ import numpy as np
 
 from . import geometry
 from .errors import InputError
+from .geometry.clips import world_clips
 from .health import HealthGuard
 from .scene import BuiltScene
 from .sink import Mp4Sink, MultiSink, PngSequenceSink, Progress
@@ -247,9 +248,11 @@ def export_state_ply(sim, path) -> None:
     frames = sim.frames()
     u, v, n = frames["axis_u"], frames["axis_v"], frames["normal"]
     radius = np.linalg.norm(u, axis=1)
+    clip_normals, clip_offsets = world_clips(u, v, m.host_clip)  # the disks' clips, as deformed
     splats = geometry.Splats(s.position.to_numpy(), n, u / np.maximum(radius, 1e-30)[:, None],
                              v / np.maximum(np.linalg.norm(v, axis=1), 1e-30)[:, None], radius,
-                             colors=m.color.to_numpy(), cluster_ids=own_clusters(sim))
+                             colors=m.color.to_numpy(), cluster_ids=own_clusters(sim),
+                             clip_normals=clip_normals, clip_offsets=clip_offsets)
     geometry.write_splats_ply(path, splats, extra={"object": m.host_object.astype(np.int32),
                                                    "piece": np.asarray(s.splat_pieces(), np.int32)})
 

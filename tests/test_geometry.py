@@ -522,6 +522,19 @@ def test_disks_in_their_faces_planes_stop_at_bending_edges_and_still_cover(tmp_p
     assert np.allclose(moved.clip_normals, splats.clip_normals @ turn[:3, :3].T / 2.0, atol=1e-5)
     assert np.allclose(moved.clip_offsets[clipped], 2.0 * d, rtol=1e-5)
     assert np.allclose(moved.disk_clips(), splats.disk_clips(), atol=1e-5)
+    # in world terms again (clips.world_clips, as the state export writes them), also for
+    # deformed axes: the world half-plane holds exactly the points s u + t v with s a + t b <= e
+    r = splats.radii[:, None].astype(np.float64)
+    wm, wd = clips.world_clips(splats.tangent_u * r, splats.tangent_v * r, splats.disk_clips())
+    assert np.allclose(wm[clipped], splats.clip_normals[clipped], atol=1e-5)
+    assert np.allclose(wd[clipped], np.minimum(d, 2.0 * splats.radii[clipped]), rtol=1e-5) and np.isinf(wd[~clipped]).all()
+    shear = np.array([[1.3, 0.4, 0.0], [-0.2, 0.8, 0.3], [0.1, 0.0, 1.1]])
+    u, v, ab = (splats.tangent_u * r) @ shear.T, (splats.tangent_v * r) @ shear.T, splats.disk_clips()
+    wm, wd = clips.world_clips(u, v, ab)
+    st = np.random.default_rng(1).uniform(-1, 1, (len(u), 2))
+    x = st[:, :1] * u + st[:, 1:] * v
+    kept = st[:, 0] * ab[:, 0] + st[:, 1] * ab[:, 1] <= ab[:, 2]
+    assert np.array_equal(clips.clip_keeps(x, wm, wd)[clipped], kept[clipped])
     # and a splat PLY keeps them
     g.write_splats_ply(tmp_path / "clipped.ply", splats)
     back, _ = g.read_splats_ply(tmp_path / "clipped.ply")

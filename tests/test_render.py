@@ -415,11 +415,13 @@ def test_a_clipped_disk_draws_only_its_kept_side_and_the_clip_follows_its_axes()
         x, y, _ = cam.project(np.atleast_2d(p), 96, 96)
         return int(np.floor(x[0])), int(np.floor(y[0]))
 
-    for u, v in (([0.8, 0, 0], [0, 0.8, 0]), ([0.4, 0.6, 0], [-0.7, 0.3, 0])):  # at rest; turned and sheared
+    # at rest; sheared (u . v = 0.46: a clip taken along u / |u|^2 instead of the dual
+    # axis would keep (0.1, 0.6) and drop (0.45, -0.5) the wrong way round)
+    for u, v in (([0.8, 0, 0], [0, 0.8, 0]), ([0.8, 0.1, 0], [0.5, 0.6, 0])):
         u, v = np.float32([u]), np.float32([v])
         whole = coverage_mask(_render(r, cam, (c, u, v, n)))
         half = coverage_mask(_render(r, cam, (c, u, v, n), clips=np.float32([[1.0, 0.0, 0.25]])))
         assert half.sum() < 0.8 * whole.sum() and not (half & ~whole).any()
-        for s, t, kept in ((-0.6, 0.0, True), (0.1, 0.5, True), (0.5, 0.0, False), (0.6, -0.5, False)):
+        for s, t, kept in ((-0.6, 0.0, True), (0.1, 0.6, True), (0.5, 0.0, False), (0.45, -0.5, False)):
             x, y = px(s * u[0] + t * v[0])
             assert half[y, x] == kept and whole[y, x], (u, v, s, t)

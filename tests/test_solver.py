@@ -11,6 +11,7 @@ import taichi as ti
 import numpy_reference as ref
 from taichi_splat import geometry, runtime
 from taichi_splat.contact import Box, Environment, Grabber, Plane, Probe, Sphere
+from taichi_splat.errors import InputError
 from taichi_splat.model import Body, Material
 from taichi_splat.solver import ROTATION_ITERATIONS, Simulation, extract_rotation, quat_to_matrix
 
@@ -867,6 +868,10 @@ def test_disks_lie_on_a_coarse_mesh_s_faces_and_shade_smoothly_while_it_moves():
 
     body = Body.from_splats(splats, 25, material=Material(mode="linear", damping=0.0, alpha=0.5, beta=0.5))
     sim = Simulation([body], Environment(ground=None), dt=1 / 60, substeps=4, gravity=(0, 0, 0))
+    # built without quadratic or plastic objects, its kernels hold neither: asking for them is refused
+    for mode, plastic in (("quadratic", False), ("linear", True)):
+        with pytest.raises(InputError, match="built without"):
+            sim.model.switch_mode(0, mode, plastic)
     rest = sim.model.host_rest_position
     c = rest.mean(0)
     sim.state.velocity.from_numpy(np.cross([0.0, 2.0, 1.0], rest - c).astype(np.float32))

@@ -116,7 +116,8 @@ def _render_splats(sr, cam, s):
     from ..render import normal_gradients
     r = s.radii[:, None]
     u, v = s.tangent_u * r, s.tangent_v * r
-    sr.render(cam, s.positions, u, v, s.normals, COLOR, normal_gradients=normal_gradients(s.positions, u, v, s.normals))
+    sr.render(cam, s.positions, u, v, s.normals, COLOR, normal_gradients=normal_gradients(s.positions, u, v, s.normals),
+              clips=s.disk_clips())
     return sr
 
 

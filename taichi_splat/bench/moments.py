@@ -130,7 +130,7 @@ def cost(n: int = 20000, rounds: int = 4, steps: int = 100, progress=print) -> l
 
     from .. import geometry
     from ..contact import Environment
-    from ..model import MODES, Body, Material
+    from ..model import Body, Material
     from ..simulation import Simulation
     mesh, _ = geometry.load_mesh("sphere", size=0.5)
     splats = geometry.sample_splats(mesh, count=n)
@@ -160,8 +160,7 @@ def cost(n: int = 20000, rounds: int = 4, steps: int = 100, progress=print) -> l
     for mode, plastic in CASES:
         rates = {v: {"steps": [], "frames": []} for v in VARIANTS}
         for v, sim in sims.items():
-            sim.model.obj_mode[0] = MODES[mode]
-            sim.model.obj_plastic[0] = int(plastic)
+            sim.model.switch_mode(0, mode, plastic)
             sim.reset()
             timed(sim, 1, 5)  # compile / settle
         for r in range(rounds):

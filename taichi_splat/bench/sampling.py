@@ -118,7 +118,7 @@ def splat_ious(splats, sils, renderer=None) -> list[float]:
         renderer = SplatRenderer(WIDTH, HEIGHT, max(len(splats), 1))
     out = []
     for cam, sil in sils:
-        renderer.render(cam, splats.positions, au, av, splats.normals, col, n=len(splats))
+        renderer.render(cam, splats.positions, au, av, splats.normals, col, n=len(splats), clips=splats.disk_clips())
         out.append(iou(renderer.mask(), sil))
     return out
 

@@ -27,7 +27,7 @@ import numpy as np
 from .. import geometry, runtime
 from . import numpy_reference as reference
 from ..contact import Environment
-from ..model import MODES, Body, Material
+from ..model import Body, Material
 from ..simulation import Simulation
 
 CASES = [("rigid", False), ("quadratic", False), ("quadratic", True)]
@@ -46,8 +46,7 @@ def _median_time(fn, repeats):
 
 def _use_material(sim, mode, plastic):
     """Same compiled kernels for every case: the material is data (per-object fields)."""
-    sim.model.obj_mode[0] = MODES[mode]
-    sim.model.obj_plastic[0] = int(plastic)
+    sim.model.switch_mode(0, mode, plastic)
     sim.reset()
     sim.step(5)
     sim.dt, sim.substeps = H, 1
@@ -132,8 +131,7 @@ def interactive_fps(n=50000, substeps=(1, 4), frames=30, repeats=5, width=640, h
     rows = []
     for mode, plastic in INTERACTIVE_CASES:
         for sub in substeps:
-            sim.model.obj_mode[0] = MODES[mode]
-            sim.model.obj_plastic[0] = int(plastic)
+            sim.model.switch_mode(0, mode, plastic)
             sim.reset()
             sim.substeps = sub
             frame()

@@ -90,3 +90,23 @@ def clip_keeps(offsets: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Whether points at `offsets` from their disks' centres lie on the kept side of
     the disks' clips (m, d broadcast against offsets' leading axes)."""
     return np.einsum("...d,...d->...", offsets, m) <= d
+
+
+def world_clips(axis_u: np.ndarray, axis_v: np.ndarray, disk_clips: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The clips (m, d) in world terms of disks with axes u, v (radius-scaled, perhaps
+    deformed) and clips (a, b, e) in their own coordinates (Splats.disk_clips): with the
+    dual basis (du, dv) of (u, v), s = du . x and t = dv . x, so s a + t b <= e is
+    x . (a du + b dv) <= e. Unclipped disks (a = b = 0) get m = 0, d = inf."""
+    u, v = np.asarray(axis_u, np.float64), np.asarray(axis_v, np.float64)
+    a, b, e = (np.asarray(disk_clips, np.float64)[:, k] for k in range(3))
+    uu, vv, uv = (np.einsum("nd,nd->n", x, y) for x, y in ((u, u), (v, v), (u, v)))
+    det = np.maximum(uu * vv - uv * uv, 1e-300)
+    du = (vv[:, None] * u - uv[:, None] * v) / det[:, None]
+    dv = (uu[:, None] * v - uv[:, None] * u) / det[:, None]
+    raw = a[:, None] * du + b[:, None] * dv
+    norm = np.linalg.norm(raw, axis=1)
+    m, d = no_clips(len(u))
+    clipped = norm > 0
+    m[clipped] = raw[clipped] / norm[clipped, None]
+    d[clipped] = e[clipped] / norm[clipped]
+    return m, d
