@@ -15,6 +15,7 @@ from . import runtime
 from .clustering import Clustering, cluster_splats
 from .errors import InputError
 from .geometry import Splats, shading_neighbours
+from .geometry.clips import CLIP_LINES
 
 # Taichi element types of the simulation's fields, shared by model, state and solver.
 vec3 = ti.types.vector(3, ti.f32)
@@ -427,7 +428,7 @@ class Model:
         self.moment = ti.Matrix.field(3, 3, ti.f32, n)
         self.object_id = ti.field(ti.i32, n)
         self.color = ti.Vector.field(3, ti.f32, n)
-        self.clip = ti.Vector.field(3, ti.f32, n)  # (a, b, e): s a + t b <= e is drawn (geometry/clips.py)
+        self.clip = ti.Matrix.field(CLIP_LINES, 3, ti.f32, n)  # lines (a, b, e): s a + t b <= e is drawn (geometry/clips.py)
         self.shading_neighbours = ti.Vector.field(self.host_shading_neighbours.shape[1], ti.i32, n)
         self.cluster_object = ti.field(ti.i32, self.k)
         # Per-object material.
@@ -501,7 +502,8 @@ class Model:
                      tangent_u: ti.types.ndarray(dtype=vec3, ndim=1), tangent_v: ti.types.ndarray(dtype=vec3, ndim=1),
                      radius: ti.types.ndarray(dtype=ti.f32, ndim=1), mass: ti.types.ndarray(dtype=ti.f32, ndim=1),
                      moment: ti.types.ndarray(dtype=mat3, ndim=1), object_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     color: ti.types.ndarray(dtype=vec3, ndim=1), clip: ti.types.ndarray(dtype=vec3, ndim=1),
+                     color: ti.types.ndarray(dtype=vec3, ndim=1),
+                     clip: ti.types.ndarray(dtype=ti.types.matrix(CLIP_LINES, 3, ti.f32), ndim=1),
                      cluster_object: ti.types.ndarray(dtype=ti.i32, ndim=1)):
         for i in range(self.n):
             self.rest_position[i] = position[i]

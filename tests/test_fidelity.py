@@ -279,8 +279,9 @@ def coarse_meshes(tmp_path_factory):
 def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_meshes, name, count, bound):
     """No holes, and the outline the mesh's: its disks stop at their faces' edges
     (geometry/clips.py). Silhouette IoU, lowest of the five views, measured: icosphere
-    0.9908 / 0.9977 at 2000 / 8000, cylinder 0.9958 / 0.9978; unclipped 0.9752 / 0.9695
-    at 2000 (a ring of disks reaching past the outline's face edges). A coverage loop that
+    0.9990 / 0.9994 at 2000 / 8000, cylinder 0.9958 / 0.9978; unclipped 0.9752 / 0.9695
+    at 2000 (a ring of disks reaching past the outline's face edges); with one clip line
+    per disk instead of two the icosphere had 0.9908 (corners still reached out). A coverage loop that
     sized the disks unclipped (the renderer clipping them) left 202 holes on the icosphere
     at 2000."""
     holes, ious = _holes_per_view(coarse_meshes[name], count)  # measured 0 (sum of five views)

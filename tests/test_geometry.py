@@ -482,11 +482,11 @@ def test_mesh_face_count_limit_is_named(tmp_path, monkeypatch):
 
 def test_disks_in_their_faces_planes_stop_at_bending_edges_and_still_cover(tmp_path):
     """On an 80-face icosphere (faces about three spacings across at 2000 splats) the
-    disks lie in their faces' planes and each stops at its face's nearest edge
-    (geometry/clips.py). The coverage loop sizes the clipped disks, so the surface
-    stays covered: measured 0.99989 with clips, 77 % of the disks clipped; clipping
-    the same disks after sizing them unclipped leaves 0.990. A flat quad's diagonal
-    clips nothing; its borders do."""
+    disks lie in their faces' planes and each stops at its face's nearest edges, up to
+    two (geometry/clips.py). The coverage loop sizes the clipped disks, so the surface
+    stays covered (a loop that sized them unclipped leaves 0.990, and holes in the
+    renders: tests/test_fidelity.py). A flat quad's diagonal clips nothing; its
+    borders do."""
     from taichi_splat.geometry import clips
     from taichi_splat.geometry.coverage import coverage_fraction
 
@@ -495,46 +495,51 @@ def test_disks_in_their_faces_planes_stop_at_bending_edges_and_still_cover(tmp_p
 
     mesh = trimesh.creation.icosphere(subdivisions=1, radius=0.5)
     splats = g.sample_splats(mesh, count=2000, seed=0)
-    clipped = np.isfinite(splats.clip_offsets)
-    assert clipped.mean() > 0.5, clipped.mean()
+    lines = np.isfinite(splats.clip_offsets)          # (N, 2): which clip lines each disk has
+    assert lines[:, 0].mean() > 0.5 and lines[:, 1].mean() > 0.05, lines.mean(0)
+    assert not (lines[:, 1] & ~lines[:, 0]).any()     # the nearest edge first
     assert coverage_fraction(splats, mesh) >= 0.999
     # each clip is a face edge: its normal lies in the disk's plane, its line within a
-    # margin of the disk's face edge (every splat of this mesh is on a face whose edges all bend)
-    m, d = splats.clip_normals[clipped].astype(np.float64), splats.clip_offsets[clipped].astype(np.float64)
-    assert np.abs(np.einsum("nd,nd->n", m, splats.plane_normals[clipped])).max() < 1e-4
-    _, _, face = trimesh.proximity.closest_point(mesh, splats.positions[clipped].astype(np.float64))
+    # margin of one of the disk's face edges, the first the nearest (every edge of this
+    # mesh bends)
+    m, d = splats.clip_normals.astype(np.float64), splats.clip_offsets.astype(np.float64)
+    plane = np.repeat(splats.plane_normals[:, None], 2, 1)
+    assert np.abs(np.einsum("nld,nld->nl", m, plane)[lines]).max() < 1e-4
+    _, _, face = trimesh.proximity.closest_point(mesh, splats.positions.astype(np.float64))
     tri = mesh.triangles[face]
     edge_dist = []
     for k in range(3):
         a, b = tri[:, k], tri[:, (k + 1) % 3]
         line = (b - a) / np.linalg.norm(b - a, axis=1, keepdims=True)
-        off = splats.positions[clipped] - a
+        off = splats.positions - a
         edge_dist.append(np.linalg.norm(off - np.einsum("nd,nd->n", off, line)[:, None] * line, axis=1))
-    nearest = np.min(edge_dist, axis=0)
-    assert np.allclose(d - clips.CLIP_MARGIN * splats.spacing, nearest, atol=1e-3 * splats.spacing)
+    nearest = np.sort(np.stack(edge_dist, 1), axis=1)[:, :2]
+    margin = clips.CLIP_MARGIN * splats.spacing
+    assert np.allclose((d - margin)[lines], nearest[lines], atol=1e-3 * splats.spacing)
     # the renderer's form: (t1 . m, t2 . m, d / r), a unit line normal in the disk's axes
-    ab = splats.disk_clips()[clipped]
-    assert np.allclose(np.hypot(ab[:, 0], ab[:, 1]), 1.0, atol=1e-4)
-    assert np.allclose(ab[:, 2], np.minimum(d / splats.radii[clipped], 2.0), rtol=1e-5)
+    ab = splats.disk_clips()
+    r = splats.radii.astype(np.float64)
+    assert np.allclose(np.hypot(ab[..., 0], ab[..., 1])[lines], 1.0, atol=1e-4)
+    assert np.allclose(ab[..., 2][lines], np.minimum(d / r[:, None], 2.0)[lines], rtol=1e-5)
+    assert np.array_equal(ab[~lines], np.tile(np.float32([0, 0, 2]), (int((~lines).sum()), 1)))
     # a rotated and scaled copy keeps its clips in place
     turn = trimesh.transformations.rotation_matrix(0.7, [1, 2, 3]) @ np.diag([2.0, 2.0, 2.0, 1.0])
     moved = splats.transformed(turn)
     assert np.allclose(moved.clip_normals, splats.clip_normals @ turn[:3, :3].T / 2.0, atol=1e-5)
-    assert np.allclose(moved.clip_offsets[clipped], 2.0 * d, rtol=1e-5)
-    assert np.allclose(moved.disk_clips(), splats.disk_clips(), atol=1e-5)
+    assert np.allclose(moved.clip_offsets[lines], 2.0 * d[lines], rtol=1e-5)
+    assert np.allclose(moved.disk_clips(), ab, atol=1e-5)
     # in world terms again (clips.world_clips, as the state export writes them), also for
-    # deformed axes: the world half-plane holds exactly the points s u + t v with s a + t b <= e
-    r = splats.radii[:, None].astype(np.float64)
-    wm, wd = clips.world_clips(splats.tangent_u * r, splats.tangent_v * r, splats.disk_clips())
-    assert np.allclose(wm[clipped], splats.clip_normals[clipped], atol=1e-5)
-    assert np.allclose(wd[clipped], np.minimum(d, 2.0 * splats.radii[clipped]), rtol=1e-5) and np.isinf(wd[~clipped]).all()
+    # deformed axes: the world half-planes hold exactly the points s u + t v with s a + t b <= e
+    wm, wd = clips.world_clips(splats.tangent_u * r[:, None], splats.tangent_v * r[:, None], ab)
+    assert np.allclose(wm[lines], m[lines], atol=1e-5) and np.isinf(wd[~lines]).all()
+    assert np.allclose(wd[lines], np.minimum(d, 2.0 * r[:, None])[lines], rtol=1e-5)
     shear = np.array([[1.3, 0.4, 0.0], [-0.2, 0.8, 0.3], [0.1, 0.0, 1.1]])
-    u, v, ab = (splats.tangent_u * r) @ shear.T, (splats.tangent_v * r) @ shear.T, splats.disk_clips()
+    u, v = (splats.tangent_u * r[:, None]) @ shear.T, (splats.tangent_v * r[:, None]) @ shear.T
     wm, wd = clips.world_clips(u, v, ab)
     st = np.random.default_rng(1).uniform(-1, 1, (len(u), 2))
     x = st[:, :1] * u + st[:, 1:] * v
-    kept = st[:, 0] * ab[:, 0] + st[:, 1] * ab[:, 1] <= ab[:, 2]
-    assert np.array_equal(clips.clip_keeps(x, wm, wd)[clipped], kept[clipped])
+    kept = np.all(st[:, None, 0] * ab[..., 0] + st[:, None, 1] * ab[..., 1] <= ab[..., 2], axis=1)
+    assert np.array_equal(clips.clip_keeps(x, wm, wd), kept)
     # and a splat PLY keeps them
     g.write_splats_ply(tmp_path / "clipped.ply", splats)
     back, _ = g.read_splats_ply(tmp_path / "clipped.ply")

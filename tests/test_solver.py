@@ -896,7 +896,7 @@ def test_disks_lie_on_a_coarse_mesh_s_faces_and_shade_smoothly_while_it_moves():
     # The disks stop at their faces' edges (geometry/clips.py) and the clips turn with
     # them: the drawn outline is the turned mesh's, with no hole inside it. Measured
     # against the rigidly turned mesh (the body is 0.07 % of its size off it, rms):
-    # IoU 0.988 (0.991 at rest, 0.993 for a rigid body), 0.967 with the clips left out.
+    # IoU 0.996 (0.967 with the clips left out; 0.988 with one clip line per disk).
     from scipy.ndimage import binary_erosion
 
     from taichi_splat.bench import fidelity as F
@@ -912,7 +912,7 @@ def test_disks_lie_on_a_coarse_mesh_s_faces_and_shade_smoothly_while_it_moves():
     shading["clips"] = None
     renderer.render(cam, *sim.render_fields()[:6], n=sim.model.n, **shading)
     unclipped = F.silhouette_iou(renderer.mask(), ref)
-    assert holes == 0 and iou >= 0.985 and unclipped < iou - 0.015, (holes, iou, unclipped)
+    assert holes == 0 and iou >= 0.99 and unclipped < iou - 0.02, (holes, iou, unclipped)
 
 
 def test_group_sums_equal_numpy_add_at():

@@ -8,10 +8,11 @@ edge, and the coverage loop (geometry/coverage.py) tests the clipped disks, so c
 there leaves no gap.
 
 A clip is the half-plane (x - c) . m <= d of the disk's plane: m the edge's outward normal in the
-face's plane, d its distance from the centre plus CLIP_MARGIN. The renderer keeps the points
-c + s u + t v (u, v the radius-scaled axes) with s a + t b <= e, where (a, b, e) = (t1 . m,
-t2 . m, d / r) (Splats.disk_clips): those coordinates deform with the disk, so the clip follows
-the simulation.
+face's plane, d its distance from the centre plus CLIP_MARGIN. A disk has up to CLIP_LINES of them
+(its face's nearest bending edges within reach: near a corner, two). The renderer keeps the
+points c + s u + t v (u, v the radius-scaled axes) with s a + t b <= e for each, where
+(a, b, e) = (t1 . m, t2 . m, d / r) (Splats.disk_clips): those coordinates deform with the disk,
+so the clip follows the simulation.
 """
 from __future__ import annotations
 
@@ -25,11 +26,14 @@ CLIP_ANGLE = 2.0      # degrees
 # Past its edge a clipped disk still reaches this x spacing: float rounding must not open a
 # crack between the two faces' disks, and this is far below a pixel at any sensible size.
 CLIP_MARGIN = 0.02
+# Clip lines per disk: a disk near a corner of its face reaches past two of its edges (an 80-face
+# icosphere at 2000 splats: 15 % of the disks); the third edge is a spacing or more away.
+CLIP_LINES = 2
 
 
 def no_clips(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(m, d) of n disks that are not clipped: m = 0, d = inf."""
-    return np.zeros((n, 3)), np.full(n, np.inf)
+    """(m, d) of n disks that are not clipped, (n, CLIP_LINES, 3) and (n, CLIP_LINES): m = 0, d = inf."""
+    return np.zeros((n, CLIP_LINES, 3)), np.full((n, CLIP_LINES), np.inf)
 
 
 def bending_edges(mesh: trimesh.Trimesh, angle: float = CLIP_ANGLE) -> np.ndarray:
@@ -57,10 +61,10 @@ def bending_edges(mesh: trimesh.Trimesh, angle: float = CLIP_ANGLE) -> np.ndarra
 
 def face_edge_clips(mesh: trimesh.Trimesh, points: np.ndarray, faces: np.ndarray, in_face_plane: np.ndarray,
                     reach: float, margin: float, bends: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Per splat (centre `points` on `faces`): the clip (m, d) at the nearest bending
-    edge of its face (bending_edges), for the disks `in_face_plane` whose centre lies
-    within `reach` of that edge; the others get no clip (m = 0, d = inf). d includes
-    `margin`."""
+    """Per splat (centre `points` on `faces`): the clips (m, d) at the CLIP_LINES nearest
+    bending edges of its face (bending_edges; nearest first), for the disks
+    `in_face_plane`, each edge within `reach` of the centre; the rest are no clip
+    (m = 0, d = inf). d includes `margin`."""
     m, d = no_clips(len(points))
     sel = np.flatnonzero(in_face_plane)
     if len(sel) == 0:
@@ -70,26 +74,29 @@ def face_edge_clips(mesh: trimesh.Trimesh, points: np.ndarray, faces: np.ndarray
     tri = np.asarray(mesh.triangles, np.float64)[faces[sel]]            # (S, 3, 3)
     normal = np.asarray(mesh.face_normals, np.float64)[faces[sel]]
     p = np.asarray(points, np.float64)[sel]
-    best_d = np.full(len(sel), np.inf)
-    best_m = np.zeros((len(sel), 3))
+    dist, out = np.full((len(sel), 3), np.inf), np.zeros((len(sel), 3, 3))
     for k in range(3):
         a, b, c = tri[:, k], tri[:, (k + 1) % 3], tri[:, (k + 2) % 3]
-        out = _normalise(np.cross(b - a, normal))
-        out *= np.where(np.einsum("nd,nd->n", c - a, out) > 0, -1.0, 1.0)[:, None]  # away from the third corner
-        dist = np.einsum("nd,nd->n", a - p, out)
-        use = bends[faces[sel], k] & (dist < best_d) & (np.linalg.norm(b - a, axis=1) > 0)
-        best_d = np.where(use, dist, best_d)
-        best_m[use] = out[use]
-    clipped = best_d < reach
-    m[sel[clipped]] = best_m[clipped]
-    d[sel[clipped]] = np.maximum(best_d[clipped], 0.0) + margin
+        o = _normalise(np.cross(b - a, normal))
+        o *= np.where(np.einsum("nd,nd->n", c - a, o) > 0, -1.0, 1.0)[:, None]  # away from the third corner
+        use = bends[faces[sel], k] & (np.linalg.norm(b - a, axis=1) > 0)
+        dist[:, k] = np.where(use, np.einsum("nd,nd->n", a - p, o), np.inf)
+        out[:, k] = o
+    order = np.argsort(dist, axis=1, kind="stable")[:, :CLIP_LINES]
+    near_d = np.take_along_axis(dist, order, axis=1)
+    near_m = np.take_along_axis(out, order[..., None], axis=1)
+    clipped = near_d < reach
+    rows, line = np.nonzero(clipped)
+    m[sel[rows], line] = near_m[rows, line]
+    d[sel[rows], line] = np.maximum(near_d[rows, line], 0.0) + margin
     return m, d
 
 
 def clip_keeps(offsets: np.ndarray, m: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Whether points at `offsets` from their disks' centres lie on the kept side of
-    the disks' clips (m, d broadcast against offsets' leading axes)."""
-    return np.einsum("...d,...d->...", offsets, m) <= d
+    """Whether points at `offsets` (..., 3) from their disks' centres lie on the kept
+    side of all the disks' clips (m (..., L, 3), d (..., L), broadcast against offsets'
+    leading axes)."""
+    return np.all(np.einsum("...d,...ld->...l", offsets, m) <= d, axis=-1)
 
 
 def world_clips(axis_u: np.ndarray, axis_v: np.ndarray, disk_clips: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -98,15 +105,15 @@ def world_clips(axis_u: np.ndarray, axis_v: np.ndarray, disk_clips: np.ndarray) 
     dual basis (du, dv) of (u, v), s = du . x and t = dv . x, so s a + t b <= e is
     x . (a du + b dv) <= e. Unclipped disks (a = b = 0) get m = 0, d = inf."""
     u, v = np.asarray(axis_u, np.float64), np.asarray(axis_v, np.float64)
-    a, b, e = (np.asarray(disk_clips, np.float64)[:, k] for k in range(3))
+    a, b, e = (np.asarray(disk_clips, np.float64)[..., k] for k in range(3))   # (N, L)
     uu, vv, uv = (np.einsum("nd,nd->n", x, y) for x, y in ((u, u), (v, v), (u, v)))
     det = np.maximum(uu * vv - uv * uv, 1e-300)
     du = (vv[:, None] * u - uv[:, None] * v) / det[:, None]
     dv = (uu[:, None] * v - uv[:, None] * u) / det[:, None]
-    raw = a[:, None] * du + b[:, None] * dv
-    norm = np.linalg.norm(raw, axis=1)
+    raw = a[..., None] * du[:, None] + b[..., None] * dv[:, None]             # (N, L, 3)
+    norm = np.linalg.norm(raw, axis=-1)
     m, d = no_clips(len(u))
     clipped = norm > 0
-    m[clipped] = raw[clipped] / norm[clipped, None]
+    m[clipped] = raw[clipped] / norm[clipped][:, None]
     d[clipped] = e[clipped] / norm[clipped]
     return m, d

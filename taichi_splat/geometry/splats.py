@@ -35,9 +35,9 @@ class Splats:
     interior_spacing: float = 0.0         # grid step of the interior samples
     depth: float = 0.0                    # how deep the volume reaches under the surface (with_interior)
     # Clip lines (geometry/clips.py): each disk keeps the points x of its plane with
-    # (x - position) . clip_normals <= clip_offsets; None: none clipped.
-    clip_normals: np.ndarray | None = None  # (N, 3) unit, in the disk's plane (0: no clip)
-    clip_offsets: np.ndarray | None = None  # (N,) world length (inf: no clip)
+    # (x - position) . clip_normals[:, l] <= clip_offsets[:, l] for each line l; None: none clipped.
+    clip_normals: np.ndarray | None = None  # (N, CLIP_LINES, 3) unit, in the disk's plane (0: no clip)
+    clip_offsets: np.ndarray | None = None  # (N, CLIP_LINES) world length (inf: no clip)
 
     def __post_init__(self):
         n = len(self.positions)
@@ -58,8 +58,9 @@ class Splats:
         if (self.clip_normals is None) != (self.clip_offsets is None):
             raise InputError("splats: give both clip_normals and clip_offsets, or neither")
         if self.clip_normals is not None:
-            self.clip_normals = np.ascontiguousarray(self.clip_normals, dtype=np.float32).reshape(n, 3)
-            self.clip_offsets = np.ascontiguousarray(self.clip_offsets, dtype=np.float32).reshape(n)
+            from .clips import CLIP_LINES
+            self.clip_normals = np.ascontiguousarray(self.clip_normals, dtype=np.float32).reshape(n, CLIP_LINES, 3)
+            self.clip_offsets = np.ascontiguousarray(self.clip_offsets, dtype=np.float32).reshape(n, CLIP_LINES)
 
     def __len__(self) -> int:
         return len(self.positions)
@@ -105,18 +106,22 @@ class Splats:
             clip_offsets=None if self.clip_offsets is None else self.clip_offsets * scale)
 
     def disk_clips(self) -> np.ndarray:
-        """(N, 3) float32 (a, b, e): the clip lines in each disk's own coordinates, for the
-        renderer: a point c + s r t1 + t r t2 is drawn where s a + t b <= e (no clip: (0, 0, 2))."""
-        out = np.zeros((len(self), 3), np.float32)
-        out[:, 2] = 2.0
+        """(N, CLIP_LINES, 3) float32 (a, b, e): the clip lines in each disk's own
+        coordinates, for the renderer: a point c + s r t1 + t r t2 is drawn where
+        s a + t b <= e for every line (no clip: (0, 0, 2))."""
+        from .clips import CLIP_LINES
+        out = np.zeros((len(self), CLIP_LINES, 3), np.float32)
+        out[..., 2] = 2.0
         if self.clip_normals is None:
             return out
         m = self.clip_normals.astype(np.float64)
-        clipped = np.isfinite(self.clip_offsets) & (np.linalg.norm(m, axis=1) > 0)
-        r = np.maximum(self.radii.astype(np.float64), 1e-30)
-        out[clipped, 0] = np.einsum("nd,nd->n", self.tangent_u, m)[clipped]
-        out[clipped, 1] = np.einsum("nd,nd->n", self.tangent_v, m)[clipped]
-        out[clipped, 2] = np.minimum(self.clip_offsets[clipped] / r[clipped], 2.0)
+        clipped = np.isfinite(self.clip_offsets) & (np.linalg.norm(m, axis=-1) > 0)
+        r = np.maximum(self.radii.astype(np.float64), 1e-30)[:, None]
+        a = np.einsum("nd,nld->nl", self.tangent_u, m)
+        b = np.einsum("nd,nld->nl", self.tangent_v, m)
+        e = np.minimum(np.where(clipped, self.clip_offsets, 0.0) / r, 2.0)
+        out[..., 0], out[..., 1] = np.where(clipped, a, 0.0), np.where(clipped, b, 0.0)
+        out[..., 2] = np.where(clipped, e, 2.0)
         return out
 
 

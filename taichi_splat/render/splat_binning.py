@@ -5,6 +5,7 @@ A mixin of `SplatRenderer` (splats.py): its methods use the fields `SplatRendere
 import numpy as np
 import taichi as ti
 
+from ..geometry.clips import CLIP_LINES
 from ..geometry.coverage import RIM_COS
 from .constants import TILE
 
@@ -14,24 +15,30 @@ RIM_COS2 = RIM_COS**2  # closed surfaces: back faces facing away by more than as
 
 
 NO_CLIP = (0.0, 0.0, 2.0)  # a clip line (a, b, e) outside every unit disk
+clip_lines = ti.types.matrix(CLIP_LINES, 3, ti.f32)
 
 
 class SplatBinning:
     def _clip_field(self, clips, n):
-        """Per-splat clip lines (a, b, e) (geometry/clips.py: s a + t b <= e is drawn) as a
-        field: the caller's field, an array copied in, or none (NO_CLIP) for all."""
+        """Per-splat clip lines (a, b, e) (geometry/clips.py: s a + t b <= e is drawn for
+        each) as a field: the caller's (CLIP_LINES x 3 per splat), an array copied in
+        ((n, CLIP_LINES, 3), or (n, 3) for one line each), or none (NO_CLIP) for all."""
         if isinstance(clips, ti.Field):
+            if clips.shape[0] < n:
+                raise ValueError(f"clips: a field of shape {clips.shape} holds fewer than n={n} splats")
             return clips
+        buf = np.tile(np.asarray(NO_CLIP, np.float32), (self.capacity, CLIP_LINES, 1))
         if clips is None:
             if self._clips_sent is not None:
-                self._clip_input.from_numpy(np.tile(np.asarray(NO_CLIP, np.float32), (self.capacity, 1)))
+                self._clip_input.from_numpy(buf)
                 self._clips_sent = None
             return self._clip_input
         clips = np.asarray(clips, np.float32)
-        if clips.shape[0] < n or clips.shape[1:] != (3,):
-            raise ValueError(f"clips: expected an array of shape ({n}, 3), got {clips.shape}")
-        buf = np.tile(np.asarray(NO_CLIP, np.float32), (self.capacity, 1))
-        buf[:n] = clips[:n]
+        if clips.ndim == 2:
+            clips = clips[:, None, :]
+        if clips.shape[0] < n or clips.shape[2:] != (3,) or not 1 <= clips.shape[1] <= CLIP_LINES:
+            raise ValueError(f"clips: expected an array of shape ({n}, {CLIP_LINES}, 3), got {clips.shape}")
+        buf[:n, :clips.shape[1]] = clips[:n]
         self._clip_input.from_numpy(buf)
         self._clips_sent = True
         return self._clip_input
@@ -107,10 +114,10 @@ class SplatBinning:
 
     @ti.func
     def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3,
-                   centre_px: ti.math.vec3, clip: ti.math.vec3):
+                   centre_px: ti.math.vec3, clip: clip_lines):
         """Intersect the pixel ray with the splat plane: (inside, depth, r2, s, t)
-        with r2 = s^2 + t^2; inside the disk and on the kept side of its clip line
-        (s clip[0] + t clip[1] <= clip[2]). Screen-space prefilter: a pixel within the prefilter
+        with r2 = s^2 + t^2; inside the disk and on the kept side of its clip lines
+        (s clip[l, 0] + t clip[l, 1] <= clip[l, 2]). Screen-space prefilter: a pixel within the prefilter
         radius of the projected centre is inside too (at the centre's depth,
         r2 its screen distance over that radius), so a splat smaller than a
         pixel still covers the pixel it falls in."""
@@ -127,7 +134,9 @@ class SplatBinning:
                 s = off.dot(a)
                 t = off.dot(b)
                 r2 = s * s + t * t
-                inside = r2 <= 1.0 and s * clip[0] + t * clip[1] <= clip[2]
+                inside = r2 <= 1.0
+                for line in ti.static(range(CLIP_LINES)):
+                    inside = inside and s * clip[line, 0] + t * clip[line, 1] <= clip[line, 2]
         rp = centre_px[2]
         dp = ti.math.vec2(ti.cast(px, ti.f32) - centre_px[0], ti.cast(py, ti.f32) - centre_px[1])
         r2_screen = dp.norm_sqr() / ti.max(rp * rp, 1e-12)

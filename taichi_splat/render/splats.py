@@ -36,7 +36,7 @@ from .camera import Camera
 from .constants import DEPTH_FAR_BITS, FIXED, NO_ID, NO_KEY, TILE
 from .pinholes import PinholeFill
 from .shading import Shading
-from .splat_binning import FRONT, OPEN, RIM_COS2, SplatBinning  # noqa: F401 (flags used by the passes)
+from .splat_binning import CLIP_LINES, FRONT, OPEN, RIM_COS2, SplatBinning  # noqa: F401 (flags used by the passes)
 from .target import RasterTarget
 
 KERNEL_FLOOR = 1.0 / 4096.0  # smallest blending weight (the kernel's rim), 16 fixed-point units
@@ -113,7 +113,7 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         self._open_input = ti.field(ti.i32, shape=self.capacity)
         self._open_sent = None
         self._params_sent = None
-        self._clip_input = ti.Vector.field(3, ti.f32, shape=self.capacity)
+        self._clip_input = ti.Matrix.field(CLIP_LINES, 3, ti.f32, shape=self.capacity)
         self._clips_sent = True  # unknown: the first frame without clips fills in NO_CLIP
         # per-splat frame, computed once per frame and shared by both passes
         self.sf_cc = ti.Vector.field(3, ti.f32, shape=self.capacity)
@@ -121,7 +121,7 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         self.sf_a = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_b = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_eps = ti.field(ti.f32, shape=self.capacity)
-        self.sf_clip = ti.Vector.field(3, ti.f32, shape=self.capacity)  # clip line in the disk's (s, t)
+        self.sf_clip = ti.Matrix.field(CLIP_LINES, 3, ti.f32, shape=self.capacity)  # clip lines in the disk's (s, t)
         self.sf_zmin = ti.field(ti.f32, shape=self.capacity)  # nearest view depth of the ellipse
         self.sf_flags = ti.field(ti.i32, shape=self.capacity)  # FRONT: faces the eye; OPEN: on an open surface
         self.sf_px = ti.Vector.field(3, ti.f32, shape=self.capacity)  # projected centre (high-res pixels), prefilter radius
