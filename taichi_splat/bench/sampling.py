@@ -153,10 +153,14 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--json", default=None)
     ap.add_argument("--raycast", action="store_true", help="reference silhouettes by render.mesh_silhouette")
+    ap.add_argument("--picture", default=None, help="only draw the coarse meshes' clipped splats beside the mesh (PNG)")
     args = ap.parse_args(argv)
     global RAYCAST
     RAYCAST = args.raycast
     runtime.ensure_init()
+    if args.picture:
+        clipped_picture(args.picture)
+        return []
     rows = []
     print(f"{'object':8} {'req':>6} {'splats':>6} {'ratio':>6} {'max/med r':>9} {'max r/d':>7} {'cover':>7} "
           f"{'indep':>7} {'facen':>6} {'IoU (3 views)':>22} {'time s':>7} {'over/d max,p99':>14}")
@@ -178,6 +182,26 @@ def main(argv=None) -> list[dict]:
     if args.json:
         Path(args.json).write_text(json.dumps(rows, indent=1))
     return rows
+
+
+def clipped_picture(path, count: int = 2000, width: int = 640, height: int = 480) -> None:
+    """An 80-face icosphere and an 8-sided cylinder at `count` splats (their disks clipped
+    at the faces' edges, geometry/clips.py), each beside the ray-cast mesh (right)."""
+    import imageio.v3 as iio
+    import trimesh
+
+    from .. import geometry
+    from ..render import Camera
+    from .fidelity import reference_render, render_splats
+
+    rows = []
+    for mesh in (trimesh.creation.icosphere(subdivisions=1, radius=0.5),
+                 trimesh.creation.cylinder(radius=0.3, height=1.0, sections=8)):
+        splats = geometry.sample_splats(mesh, count=count, seed=0)
+        cam = Camera.framing(*mesh.bounds, direction=(0.7, 0.5, 1.0), aspect=width / height)
+        rows.append(np.concatenate([render_splats(splats, cam, width, height)[0],
+                                    reference_render(mesh, cam, width, height).rgb], 1))
+    iio.imwrite(path, np.concatenate(rows, 0))
 
 
 if __name__ == "__main__":
