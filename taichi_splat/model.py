@@ -40,6 +40,11 @@ REFERENCE_SUBSTEP = 1.0 / 120.0
 DEFAULT_SOLID = 0.5
 
 
+def plastic_flows(mode: str, plastic: bool) -> bool:
+    """Whether a material of `mode` with `plastic` set flows (a rigid one never deforms)."""
+    return bool(plastic) and mode != "rigid"
+
+
 @dataclasses.dataclass
 class Material:
     """Per-object simulation parameters (METHOD.md sections 4 and 6).
@@ -96,6 +101,10 @@ class Material:
         if self.youngs_modulus > 0 and self.mode != "rigid" and self.fracture > 0:
             raise InputError(f"{where}.fracture: {self.fracture!r} with youngs_modulus: tearing a physical solid is "
                              "not supported yet (cuts are); set fracture = 0 or youngs_modulus = 0")
+
+    def flows(self) -> bool:
+        """Its rest shape flows plastically (plastic, and not rigid)."""
+        return plastic_flows(self.mode, self.plastic)
 
     def physical(self) -> bool:
         """A solid in physical units (youngs_modulus set, not rigid): elastic.py moves it."""
@@ -375,7 +384,7 @@ class Model:
         self.host_tangent_u = cat(lambda b: b.splats.tangent_u)
         self.host_tangent_v = cat(lambda b: b.splats.tangent_v)
         self.host_radius = cat(lambda b: b.splats.radii)
-        self.host_clip = cat(lambda b: b.splats.disk_clips())  # each disk's clip line in its own (s, t)
+        self.host_clip = cat(lambda b: b.splats.disk_clips())  # each disk's clip lines in its own (s, t)
         self.host_object = np.repeat(np.arange(self.n_objects), sizes).astype(np.int32)
         self.host_cluster_object = np.repeat(np.arange(self.n_objects), ks).astype(np.int32)
         self.host_mass = cat(lambda b: solid_masses(b) if b.material.physical()
@@ -398,7 +407,7 @@ class Model:
         # The solver's kernels compile the quadratic fit only where some object uses it
         # (materials are fixed when the model is built): the rest compile in less time.
         self.any_quadratic = any(b.material.mode == "quadratic" for b in bodies)
-        self.any_plastic = any(b.material.plastic and b.material.mode != "rigid" for b in bodies)
+        self.any_plastic = any(b.material.flows() for b in bodies)
         moments_on = np.array([m > 0 for m in self.object_moments], bool)[self.host_object]
         self.host_moment_used = self.host_moment * moments_on[:, None, None]
         # Initial memberships, sorted by cluster (global splat and cluster indices).
@@ -473,11 +482,11 @@ class Model:
         mode on one build). The kernels hold the quadratic fit and the plastic flow only
         if the model was built with them (any_quadratic, any_plastic): asking for more
         than was built is refused instead of silently running without it."""
-        if (mode == "quadratic" and not self.any_quadratic) or (plastic and mode != "rigid" and not self.any_plastic):
+        if (mode == "quadratic" and not self.any_quadratic) or (plastic_flows(mode, plastic) and not self.any_plastic):
             raise InputError(f"objects[{obj}]: the model was built without {mode}{' + plastic' if plastic else ''} "
                              "objects, so its kernels cannot run them: build it with such an object")
         self.obj_mode[obj] = MODES[mode]
-        self.obj_plastic[obj] = int(plastic and mode != "rigid")
+        self.obj_plastic[obj] = int(plastic_flows(mode, plastic))
 
     def _upload(self) -> None:
         f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
@@ -488,7 +497,7 @@ class Model:
         self.shading_neighbours.from_numpy(i32(self.host_shading_neighbours))
         mats = [b.material for b in self.bodies]
         ints = [[MODES[m.mode] for m in mats], [PRIMITIVES[b.primitive] for b in self.bodies],
-                [int(m.plastic and m.mode != "rigid") for m in mats],
+                [int(m.flows()) for m in mats],
                 self.object_moments,
                 [int(m.volume_preserve) for m in mats], [int(m.physical()) for m in mats]]
         floats = [[m.alpha for m in mats], [m.beta for m in mats], [m.damping for m in mats], [m.yield_strain() for m in mats],

@@ -240,7 +240,7 @@ class State(StateUploads):
         offset = np.concatenate([[0], np.cumsum(np.bincount(splat_piece[splat_piece >= 0], minlength=cap))])
         first = order[np.minimum(offset[:-1], max(m.n - 1, 0))]
         obj = np.where(offset[1:] > offset[:-1], m.host_object[first], 0)
-        plastic = np.array([b.material.plastic and b.material.mode != "rigid" for b in m.bodies])[obj]
+        plastic = np.array([b.material.flows() for b in m.bodies])[obj]
         # A piece keeps the rotation of the piece its first splat was in (warm start
         # after a split) and starts from its current centre (the reference of its sums).
         old_piece, old_rot = self.splat_piece.to_numpy(), self.piece_rotation.to_numpy()

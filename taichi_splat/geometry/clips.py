@@ -19,6 +19,7 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
+from .features import edge_slot, face_adjacency, face_corner
 from .splats import _normalise
 
 # Edges whose faces bend by less than this clip nothing (a quad's diagonal, a flat patch).
@@ -29,6 +30,7 @@ CLIP_MARGIN = 0.02
 # Clip lines per disk: a disk near a corner of its face reaches past two of its edges (an 80-face
 # icosphere at 2000 splats: 15 % of the disks); the third edge is a spacing or more away.
 CLIP_LINES = 2
+NO_CLIP = (0.0, 0.0, 2.0)  # a clip line (a, b, e) in disk coordinates outside every unit disk
 
 
 def no_clips(n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -39,23 +41,13 @@ def no_clips(n: int) -> tuple[np.ndarray, np.ndarray]:
 def bending_edges(mesh: trimesh.Trimesh, angle: float = CLIP_ANGLE) -> np.ndarray:
     """(F, 3) bool: face edge k (corners k, k + 1) is a border, non-manifold, or
     bends by more than `angle` degrees to the neighbouring face (vertices merged)."""
-    merged = mesh.copy()
-    merged.merge_vertices(merge_tex=True, merge_norm=True)
-    if len(merged.faces) != len(mesh.faces):
-        merged = mesh
+    merged, pairs, edges, angles = face_adjacency(mesh)
     faces = np.asarray(merged.faces)
-    pairs = np.asarray(merged.face_adjacency, np.int64).reshape(-1, 2)
-    edges = np.asarray(merged.face_adjacency_edges, np.int64).reshape(-1, 2)
-    angles = np.nan_to_num(np.asarray(merged.face_adjacency_angles, np.float64), nan=np.pi)
     flat = angles <= np.radians(angle)
     bends = np.ones((len(faces), 3), bool)  # borders and non-manifold edges have no smooth pair
     for side in (0, 1):
         f = pairs[flat, side]
-        a, b = edges[flat, 0], edges[flat, 1]
-        ka = np.argmax(faces[f] == a[:, None], axis=1)
-        kb = np.argmax(faces[f] == b[:, None], axis=1)
-        k = np.where((ka + 1) % 3 == kb, ka, kb)
-        bends[f, k] = False
+        bends[f, edge_slot(face_corner(faces, f, edges[flat, 0]), face_corner(faces, f, edges[flat, 1]))] = False
     return bends
 
 

@@ -36,30 +36,46 @@ class MeshFeatures:
         return len(self.edge_face)
 
 
+def face_adjacency(mesh: trimesh.Trimesh):
+    """(merged, pairs, edges, angles): the mesh with coincident vertices merged (seams a
+    file split are not edges; faces keep their order), the pairs of faces sharing an
+    edge, that edge's two vertices, and the angle between the pair's normals (pi where
+    undefined)."""
+    merged = mesh.copy()
+    merged.merge_vertices(merge_tex=True, merge_norm=True)
+    if len(merged.faces) != len(mesh.faces):
+        merged = mesh
+    pairs = np.asarray(merged.face_adjacency, np.int64).reshape(-1, 2)
+    edges = np.asarray(merged.face_adjacency_edges, np.int64).reshape(-1, 2)
+    angles = np.nan_to_num(np.asarray(merged.face_adjacency_angles, np.float64), nan=np.pi)
+    return merged, pairs, edges, angles
+
+
+def face_corner(faces: np.ndarray, f: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Local corner (0..2) of vertex v in face f (paired arrays)."""
+    return np.argmax(faces[f] == v[:, None], axis=1)
+
+
+def edge_slot(ca: np.ndarray, cb: np.ndarray) -> np.ndarray:
+    """Local index k of the face edge between corners ca and cb: edge k joins corners k and k + 1."""
+    return np.where((ca + 1) % 3 == cb, ca, cb)
+
+
 def mesh_features(mesh: trimesh.Trimesh, crease_angle: float = CREASE_ANGLE) -> MeshFeatures:
     """Creases from the edge dihedral angles, smooth-fan corner normals, feature half-edges.
 
     Coincident vertices are merged first (seams a file split are not creases); faces
     keep their order. Faces of zero area never make a crease (their normal is undefined)."""
-    merged = mesh.copy()
-    merged.merge_vertices(merge_tex=True, merge_norm=True)
-    if len(merged.faces) != len(mesh.faces):
-        merged = mesh
+    merged, pairs, edges, angles = face_adjacency(mesh)
     faces = np.asarray(merged.faces)
     n_faces = len(faces)
     face_n = np.asarray(mesh.face_normals, np.float64)
     area = np.asarray(mesh.area_faces, np.float64)
     degenerate = ~(area > 1e-14 * max(float(area.max()), 1e-300)) | ~(np.linalg.norm(face_n, axis=1) > 0.5)
-    pairs = np.asarray(merged.face_adjacency, np.int64).reshape(-1, 2)
-    edges = np.asarray(merged.face_adjacency_edges, np.int64).reshape(-1, 2)
-    angles = np.nan_to_num(np.asarray(merged.face_adjacency_angles, np.float64), nan=np.pi)
     smooth = (angles <= np.radians(crease_angle)) | degenerate[pairs[:, 0]] | degenerate[pairs[:, 1]]
     pairs, edges = pairs[smooth], edges[smooth]
-
-    def corner(f, v):  # local corner (0..2) of vertex v in face f
-        return np.argmax(faces[f] == v[:, None], axis=1)
-
-    local = [(pairs[:, s], corner(pairs[:, s], edges[:, 0]), corner(pairs[:, s], edges[:, 1])) for s in (0, 1)]
+    local = [(pairs[:, s], face_corner(faces, pairs[:, s], edges[:, 0]), face_corner(faces, pairs[:, s], edges[:, 1]))
+             for s in (0, 1)]
     # Corners joined across smooth edges form the fans.
     rows = np.concatenate([3 * local[0][0] + local[0][1], 3 * local[0][0] + local[0][2]])
     cols = np.concatenate([3 * local[1][0] + local[1][1], 3 * local[1][0] + local[1][2]])
@@ -77,8 +93,7 @@ def mesh_features(mesh: trimesh.Trimesh, crease_angle: float = CREASE_ANGLE) -> 
     # Feature half-edges: face edge k joins corners k and k + 1.
     smooth_edge = np.zeros(3 * n_faces, bool)
     for f, ca, cb in local:
-        k = np.where((ca + 1) % 3 == cb, ca, cb)
-        smooth_edge[3 * f + k] = True
+        smooth_edge[3 * f + edge_slot(ca, cb)] = True
     feature = np.flatnonzero(~smooth_edge & ~np.repeat(degenerate, 3))
     f, k = feature // 3, feature % 3
     verts = np.asarray(mesh.vertices, np.float64)

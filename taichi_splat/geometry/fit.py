@@ -159,7 +159,7 @@ class _Fit:
 
     def clips(self, points: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Clip lines (geometry/clips.py) of disks centred at `points` on `faces`: those
-        that lie in their face's plane stop at its nearest bending edge."""
+        that lie in their face's plane stop at its nearest bending edges."""
         return face_edge_clips(self.mesh, points, faces, self.plane_weight(faces) >= 1.0, MAX_RADIUS * self.spacing,
                                CLIP_MARGIN * self.spacing, self.bends)
 
@@ -326,7 +326,7 @@ class _SplatSet:
     t2: np.ndarray
     radii: np.ndarray
     limit: np.ndarray   # largest radius each may grow to
-    clip_normals: np.ndarray | None = None  # (N, 3) and (N,): each disk's clip line (geometry/clips.py)
+    clip_normals: np.ndarray | None = None  # (N, CLIP_LINES, 3) and (N, CLIP_LINES): each disk's clip lines (clips.py)
     clip_offsets: np.ndarray | None = None
 
     def __post_init__(self):

@@ -9,6 +9,7 @@ import numpy as np
 import trimesh
 
 from ..errors import InputError
+from .clips import CLIP_LINES
 from .splats import Splats, _normalise, tangent_frames
 
 
@@ -19,7 +20,7 @@ _PLY_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("nx", "<f4"), ("ny", "
 
 _PLY_TYPES = {"<f4": "float", "u1": "uchar", "<i4": "int"}
 # Written only for splats with clip lines (geometry/clips.py): the clip's normal and offset (inf: none).
-_CLIP_FIELDS = [(f"clip{line}_{c}", "<f4") for line in (0, 1) for c in ("nx", "ny", "nz", "d")]
+_CLIP_FIELDS = [(f"clip{line}_{c}", "<f4") for line in range(CLIP_LINES) for c in ("nx", "ny", "nz", "d")]
 
 
 def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, np.ndarray] | None = None) -> None:
@@ -43,7 +44,7 @@ def write_splats_ply(path: str | os.PathLike, splats: Splats, extra: dict[str, n
     data["red"], data["green"], data["blue"] = rgb[:, 0], rgb[:, 1], rgb[:, 2]
     data["cluster"] = splats.cluster_ids if splats.cluster_ids is not None else -1
     if clipped:
-        for line in (0, 1):
+        for line in range(CLIP_LINES):
             for i, c in enumerate("xyz"):
                 data[f"clip{line}_n{c}"] = splats.clip_normals[:, line, i]
             data[f"clip{line}_d"] = splats.clip_offsets[:, line]
@@ -103,9 +104,9 @@ def read_splats_ply(path: str | os.PathLike) -> tuple[Splats, dict[str, np.ndarr
     splats = Splats(col("x", "y", "z"), normals, tu, tv, raw["radius"], colors=colors,
                     cluster_ids=raw["cluster"] if "cluster" in names else None,
                     spacing=spacing, coverage=coverage,
-                    clip_normals=np.stack([col(f"clip{k}_nx", f"clip{k}_ny", f"clip{k}_nz") for k in (0, 1)], 1)
+                    clip_normals=np.stack([col(f"clip{k}_nx", f"clip{k}_ny", f"clip{k}_nz") for k in range(CLIP_LINES)], 1)
                     if clipped else None,
-                    clip_offsets=col("clip0_d", "clip1_d") if clipped else None)
+                    clip_offsets=col(*(f"clip{k}_d" for k in range(CLIP_LINES))) if clipped else None)
     known = {n for n, _ in _PLY_FIELDS + _CLIP_FIELDS}
     extra = {n: np.asarray(raw[n]) for n in names if n not in known}
     return splats, extra

@@ -109,9 +109,8 @@ class Splats:
         """(N, CLIP_LINES, 3) float32 (a, b, e): the clip lines in each disk's own
         coordinates, for the renderer: a point c + s r t1 + t r t2 is drawn where
         s a + t b <= e for every line (no clip: (0, 0, 2))."""
-        from .clips import CLIP_LINES
-        out = np.zeros((len(self), CLIP_LINES, 3), np.float32)
-        out[..., 2] = 2.0
+        from .clips import CLIP_LINES, NO_CLIP
+        out = np.tile(np.float32(NO_CLIP), (len(self), CLIP_LINES, 1))
         if self.clip_normals is None:
             return out
         m = self.clip_normals.astype(np.float64)
@@ -121,7 +120,7 @@ class Splats:
         b = np.einsum("nd,nld->nl", self.tangent_v, m)
         e = np.minimum(np.where(clipped, self.clip_offsets, 0.0) / r, 2.0)
         out[..., 0], out[..., 1] = np.where(clipped, a, 0.0), np.where(clipped, b, 0.0)
-        out[..., 2] = np.where(clipped, e, 2.0)
+        out[..., 2] = np.where(clipped, e, NO_CLIP[2])
         return out
 
 

@@ -5,7 +5,7 @@ A mixin of `SplatRenderer` (splats.py): its methods use the fields `SplatRendere
 import numpy as np
 import taichi as ti
 
-from ..geometry.clips import CLIP_LINES
+from ..geometry.clips import CLIP_LINES, NO_CLIP
 from ..geometry.coverage import RIM_COS
 from .constants import TILE
 
@@ -14,7 +14,6 @@ OPEN = 2  # it lies on an open surface (a cut, a tear, an open mesh): its back s
 RIM_COS2 = RIM_COS**2  # closed surfaces: back faces facing away by more than asin(RIM_COS) = 30 degrees are culled
 
 
-NO_CLIP = (0.0, 0.0, 2.0)  # a clip line (a, b, e) outside every unit disk
 clip_lines = ti.types.matrix(CLIP_LINES, 3, ti.f32)
 
 
@@ -27,10 +26,10 @@ class SplatBinning:
             if clips.shape[0] < n:
                 raise ValueError(f"clips: a field of shape {clips.shape} holds fewer than n={n} splats")
             return clips
-        buf = np.tile(np.asarray(NO_CLIP, np.float32), (self.capacity, CLIP_LINES, 1))
+        buf = lambda: np.tile(np.asarray(NO_CLIP, np.float32), (self.capacity, CLIP_LINES, 1))  # noqa: E731
         if clips is None:
             if self._clips_sent is not None:
-                self._clip_input.from_numpy(buf)
+                self._clip_input.from_numpy(buf())
                 self._clips_sent = None
             return self._clip_input
         clips = np.asarray(clips, np.float32)
@@ -38,8 +37,9 @@ class SplatBinning:
             clips = clips[:, None, :]
         if clips.shape[0] < n or clips.shape[2:] != (3,) or not 1 <= clips.shape[1] <= CLIP_LINES:
             raise ValueError(f"clips: expected an array of shape ({n}, {CLIP_LINES}, 3), got {clips.shape}")
-        buf[:n, :clips.shape[1]] = clips[:n]
-        self._clip_input.from_numpy(buf)
+        full = buf()
+        full[:n, :clips.shape[1]] = clips[:n]
+        self._clip_input.from_numpy(full)
         self._clips_sent = True
         return self._clip_input
 
