@@ -234,9 +234,10 @@ def test_silhouette_iou_at_8000_splats(name):
 # Five views (the default framing and four around) of a mesh at rest; the splats' holes
 # counted inside the mesh's own ray-cast silhouette shrunk by one pixel (its rim pixels
 # may fall either way). Measured (sum of the five), 2000 / 8000 splats: 80-face
-# icosphere, 8-sided cylinder (creases at its caps) and liver 0 / 0, bunny 6 / 0 (at 2000
-# single pixels 1.4-2.2 px inside the outline where its feet and ears curve within a
-# spacing). Without the renderer's pinhole filling (render/pinholes.py) 0 / 1, 6 / 3,
+# icosphere, 8-sided cylinder (creases at its caps) and liver 0 / 0, bunny 3 / 0 (at 2000
+# single pixels 1.4-2 px inside the outline: two notches where view rays graze a curved
+# splat within 1-2 % of its rim, one on an ear thinner than a spacing; 6 with flat
+# disks). Without the renderer's pinhole filling (render/pinholes.py) 0 / 1, 6 / 3,
 # 11 / 1 and 30 / 5; without new splats where a missed view ray's disk is held at its
 # bound (geometry/coverage.py VIEW_INSERT_FROM) as well the cylinder had 9 / 4 and the
 # bunny 36 / 10; with the disks in the smooth normals' planes instead of their faces'
@@ -250,15 +251,15 @@ def _views(mesh):
     return [F.framing_camera(mesh, W, H)] + [Camera.framing(*mesh.bounds, direction=d, aspect=W / H) for d in _AROUND]
 
 
-def _holes_per_view(name, count):
-    """Per view: the holes, and the silhouette IoU."""
+def _holes_per_view(name, count, phong=True):
+    """Per view: the holes, and the silhouette IoU (`phong` False: flat disks)."""
     from scipy.ndimage import binary_erosion
 
     mesh, splats = F.object_mesh(name), F.object_splats(name, count)
     holes, ious = [], []
     for cam in _views(mesh):
         ref = F.reference_render(mesh, cam, W, H).mask
-        mask = F.render_splats(splats, cam, W, H)[1]
+        mask = F.render_splats(splats, cam, W, H, phong=phong)[1]
         holes.append(int((binary_erosion(ref) & ~mask).sum()))
         ious.append(round(F.silhouette_iou(mask, ref), 4))
     return holes, ious
@@ -288,12 +289,31 @@ def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_meshes, name, count, b
     assert sum(holes) <= bound and min(ious) >= 0.99, (holes, ious)
 
 
+def test_curved_splats_follow_a_curved_outline(tmp_path):
+    """A splat bends as its linear normal field integrates to (render/splat_binning.py
+    _splat_bend), so a curved outline is the surface's: a flat disk tangent near the
+    outline reaches past it by the surface's sag, r^2 kappa / 2. A torus (no part
+    thinner than a spacing) at 2000 splats, lowest IoU of the five views, measured
+    0.9976 curved, 0.9846 flat (the normal fields off); no holes either way."""
+    path = tmp_path / "torus.obj"
+    trimesh.creation.torus(0.4, 0.15, 64, 32).export(path)
+    holes, ious = _holes_per_view(str(path), 2000)
+    flat_holes, flat_ious = _holes_per_view(str(path), 2000, phong=False)
+    assert sum(holes) == 0 and min(ious) >= 0.995, (holes, ious)
+    assert sum(flat_holes) == 0 and min(flat_ious) < 0.99, (flat_holes, flat_ious)
+
+
 @needs_meshes
 @pytest.mark.parametrize("name, count, bound", [("liver", 2000, 0), ("liver", 8000, 0),
-                                                ("bunny", 2000, 8), ("bunny", 8000, 0)])
+                                                ("bunny", 2000, 3), ("bunny", 8000, 0)])
 def test_shared_meshes_show_no_cracks_from_any_side(name, count, bound):
-    holes, _ = _holes_per_view(name, count)  # measured 0, 0, 6, 0 (sum of five views)
+    """And the outline is the mesh's where it has no part thinner than a spacing (the
+    liver; the bunny's ears are thinner). Liver IoU, lowest of the five views, measured
+    0.9945 / 0.9967 at 2000 / 8000 (0.9840 / 0.9940 with flat disks)."""
+    holes, ious = _holes_per_view(name, count)  # measured 0, 0, 3, 0 (sum of five views)
     assert sum(holes) <= bound, holes
+    if name == "liver":
+        assert min(ious) >= 0.99, ious
 
 
 @functools.lru_cache(maxsize=None)

@@ -256,8 +256,8 @@ def test_surgery_cut_shows_the_interior_colour_only_after_it():
     from taichi_splat.bench import fidelity as F
     config = scene.load_scene_dict(scene.find_scene("surgery"))
     config["objects"][0].update(color=list(F.GREY), interior_color=list(F.GREEN), count=3000)
-    built = scene.build(config, resolution=(160, 120))
-    renderer = pipeline.SceneRenderer(built, resolution=(160, 120), draw_tools=False)
+    built = scene.build(config, resolution=(320, 240))
+    renderer = pipeline.SceneRenderer(built, resolution=(320, 240), draw_tools=False)
     fps = built.fps
     built.sim.step(int(round(1.5 * fps)))
     before = F.interior_pixels(renderer.render())
@@ -265,7 +265,9 @@ def test_surgery_cut_shows_the_interior_colour_only_after_it():
     after_img = renderer.render()
     after = F.interior_pixels(after_img)
     assert before == 0, before
-    assert after >= 10, after  # 19 here at 160x120 (the gap between the halves, seen obliquely)
+    # 36 here at 320x240 (the gap between the halves, seen obliquely); 56 with flat disks,
+    # whose rims past the outline also showed specks of interior colour along it
+    assert after >= 20, after
     # Along the cut: the interior pixels lie near the cut plane's image (x . (1, 0, 0.15) ~ 0).
     ys, xs = np.nonzero(F.interior_mask(after_img))
     assert np.ptp(xs) < 0.5 * after_img.shape[1], (xs.min(), xs.max())

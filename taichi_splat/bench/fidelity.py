@@ -141,9 +141,11 @@ def _const(color, n):
 
 
 def render_splats(splats, camera, width: int, height: int, color=DEFAULT_COLOR, interior=GREEN, shading=None,
-                  supersample: int = 1, lights=None):
+                  supersample: int = 1, lights=None, phong: bool = True):
     """Draw splats (geometry.Splats or (c, u, v, n)) with the package's
-    SplatRenderer, no ground; returns (rgb uint8, mask)."""
+    SplatRenderer, no ground; returns (rgb uint8, mask). `phong`: with the splats'
+    linear normal fields, as the pipeline draws (smooth shading, curved splats);
+    False: flat disks of constant normal."""
     from ..render import Shading, normal_gradients
 
     c, u, v, nr = splat_arrays(splats)
@@ -151,7 +153,7 @@ def render_splats(splats, camera, width: int, height: int, color=DEFAULT_COLOR, 
     r = _renderer("splats", width, height, n, shading or Shading(ground_y=None), supersample)
     clips = None if isinstance(splats, tuple) else splats.disk_clips()  # a coarse mesh's disks stop at face edges
     r.render(camera, c, u, v, nr, _const(color, n), _const(interior, n), n=n, lights=lights,
-             normal_gradients=normal_gradients(c, u, v, nr), clips=clips)  # Phong splatting, as the pipeline draws
+             normal_gradients=normal_gradients(c, u, v, nr) if phong else None, clips=clips)
     return r.to_numpy(), r.mask()
 
 

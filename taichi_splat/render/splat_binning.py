@@ -14,6 +14,13 @@ OPEN = 2  # it lies on an open surface (a cut, a tear, an open mesh): its back s
 RIM_COS2 = RIM_COS**2  # closed surfaces: back faces facing away by more than asin(RIM_COS) = 30 degrees are culled
 
 
+# Splats seen within acos(CURVED_BELOW_COS) = 45 degrees of face-on are drawn flat: only
+# those nearer edge-on reach an outline (a splat reaches one from within r / R radians of
+# it, R the radius of curvature, and the rise is kept under r / 2, so R > r), and a curved
+# hit costs a quadratic per pixel. Face-on, curved and flat hits differ only in depth.
+CURVED_BELOW_COS = 0.7
+CURVED_FROM_PX = 0.05  # and those that rise off their plane by less than this (high-res pixels)
+
 clip_lines = ti.types.matrix(CLIP_LINES, 3, ti.f32)
 
 
@@ -45,11 +52,12 @@ class SplatBinning:
 
     # -- Taichi: per-splat setup --------------------------------------------------
     @ti.func
-    def _splat_frame(self, c: ti.math.vec3, u: ti.math.vec3, v: ti.math.vec3):
+    def _splat_frame(self, c: ti.math.vec3, u: ti.math.vec3, v: ti.math.vec3, rise: ti.f32):
         """Camera-space centre, plane normal and dual axes (so that s = d.a,
         t = d.b for an offset d in the plane), the high-res pixel box
         [x0, x1) x [y0, y1) (the ellipse's, grown to the prefilter disk around
-        the projected centre), the depth epsilon, the projected centre, the
+        the projected centre, and to the ellipses `rise` above and below it, between
+        which a curved splat lies), the depth epsilon, the projected centre, the
         nearest depth and whether to draw it."""
         cc = self._world_to_cam(c)
         uc = self._world_to_cam_dir(u)
@@ -60,12 +68,15 @@ class SplatBinning:
         a = ti.math.vec3(0.0)
         b = ti.math.vec3(0.0)
         pn = uc.cross(vc)
+        lift = ti.math.vec3(0.0)  # from the plane to the farthest a curved splat reaches off it
+        if rise > 0.0 and ok:
+            lift = pn.normalized() * rise
         x0, x1, y0, y1 = 0, 0, 0, 0
         centre_px = ti.math.vec3(-1.0e9, -1.0e9, 0.0)  # projected centre (high-res pixels), prefilter radius
         if ok:
             a = (vv * uc - uv * vc) / det
             b = (uu * vc - uv * uc) / det
-            ext = ti.sqrt(uc * uc + vc * vc)  # half extents of the ellipse's box
+            ext = ti.sqrt(uc * uc + vc * vc) + ti.abs(lift)  # half extents of the (curved) splat's box
             zmin, zmax = cc[2] - ext[2], cc[2] + ext[2]
             near = self.cam_par[2]
             if zmax <= near:
@@ -78,6 +89,10 @@ class SplatBinning:
                 # touch the ellipse, a quadratic in X (Y)
                 X0, X1 = self._conic_bounds(cc[0], cc[2], uc[0], uc[2], vc[0], vc[2])
                 Y0, Y1 = self._conic_bounds(cc[1], cc[2], uc[1], uc[2], vc[1], vc[2])
+                # a curved splat lies between the ellipses lifted by +-rise: a point moved by
+                # |lift| at depth >= zmin moves on screen by at most |lift| / zmin (x 1.5 off axis)
+                shift = 1.5 * rise / zmin
+                X0, X1, Y0, Y1 = X0 - shift, X1 + shift, Y0 - shift, Y1 + shift
                 pad = 0.05  # pixels, for rounding: a pixel centre this close to the rim is tested anyway
                 centre_px = ti.math.vec3(self._screen_x(cc[0] / cc[2]), self._screen_y(cc[1] / cc[2]), 0.0)
                 # the prefilter only for splats under a pixel across: on larger ones
@@ -96,7 +111,7 @@ class SplatBinning:
                 if x0 >= x1 or y0 >= y1:
                     ok = False
         eps = self.params[0] * ti.sqrt(ti.max(uu, vv))
-        zlo = cc[2] - ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2])
+        zlo = cc[2] - ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2]) - ti.abs(lift[2])
         return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px
 
     @ti.func
@@ -114,29 +129,67 @@ class SplatBinning:
 
     @ti.func
     def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3,
-                   centre_px: ti.math.vec3, clip: clip_lines):
-        """Intersect the pixel ray with the splat plane: (inside, depth, r2, s, t)
-        with r2 = s^2 + t^2; inside the disk and on the kept side of its clip lines
-        (s clip[l, 0] + t clip[l, 1] <= clip[l, 2]). Screen-space prefilter: a pixel within the prefilter
-        radius of the projected centre is inside too (at the centre's depth,
-        r2 its screen distance over that radius), so a splat smaller than a
-        pixel still covers the pixel it falls in."""
+                   centre_px: ti.math.vec3, clip: clip_lines, bend: ti.math.vec3):
+        """Intersect the pixel ray with the splat: (inside, depth, r2, s, t) with
+        r2 = s^2 + t^2 and (s, t) the hit's disk coordinates; inside the disk and on the
+        kept side of its clip lines (s clip[l, 0] + t clip[l, 1] <= clip[l, 2]).
+
+        A splat with `bend` = (k_ss, k_st, k_tt) != 0 is curved: the surface
+        h(s, t) = -(k_ss s^2 + 2 k_st s t + k_tt t^2) / 2 above its plane (along pn), the
+        height that its linear normal field integrates to (splat_bend). A flat disk
+        reaches past a curved outline by the surface's sag, r^2 kappa / 2; a ray that
+        passes beyond the curved splat misses it. The nearest hit of the ray x = z d is
+        a root of a quadratic in z.
+
+        Screen-space prefilter: a pixel within the prefilter radius of the projected
+        centre is inside too (at the centre's depth, r2 its screen distance over that
+        radius), so a splat smaller than a pixel still covers the pixel it falls in."""
         d = self._pixel_dir_cam(px, py)
-        denom = d.dot(pn)
         inside = False
         z = 0.0
         r2 = 2.0
         s, t = 0.0, 0.0
-        if denom != 0.0:
-            z = cc.dot(pn) / denom
-            if z > self.cam_par[2]:
-                off = z * d - cc
-                s = off.dot(a)
-                t = off.dot(b)
-                r2 = s * s + t * t
-                inside = r2 <= 1.0
-                for line in ti.static(range(CLIP_LINES)):
-                    inside = inside and s * clip[line, 0] + t * clip[line, 1] <= clip[line, 2]
+        if bend[0] == 0.0 and bend[1] == 0.0 and bend[2] == 0.0:
+            denom = d.dot(pn)
+            if denom != 0.0:
+                z = cc.dot(pn) / denom
+                if z > self.cam_par[2]:
+                    off = z * d - cc
+                    s = off.dot(a)
+                    t = off.dot(b)
+                    r2 = s * s + t * t
+                    inside = r2 <= 1.0
+        else:
+            # s = s1 z + s0, t = t1 z + t0, w = w1 z + w0 (height over the plane) for x = z d;
+            # the curved splat is w + Q(s, t) / 2 = 0: qa z^2 + qb z + qc = 0
+            nh = pn.normalized()
+            s1, s0 = d.dot(a), -cc.dot(a)
+            t1, t0 = d.dot(b), -cc.dot(b)
+            w1, w0 = d.dot(nh), -cc.dot(nh)
+            qa = 0.5 * (bend[0] * s1 * s1 + 2.0 * bend[1] * s1 * t1 + bend[2] * t1 * t1)
+            qb = w1 + bend[0] * s1 * s0 + bend[1] * (s1 * t0 + t1 * s0) + bend[2] * t1 * t0
+            qc = w0 + 0.5 * (bend[0] * s0 * s0 + 2.0 * bend[1] * s0 * t0 + bend[2] * t0 * t0)
+            disc = qb * qb - 4.0 * qa * qc
+            if disc >= 0.0:
+                q = -0.5 * (qb + ti.select(qb >= 0.0, 1.0, -1.0) * ti.sqrt(disc))  # no cancellation
+                za, zb = -1.0, -1.0  # the roots (-1: none): qc / q near the plane's hit, q / qa
+                if q != 0.0:
+                    za = qc / q
+                if qa != 0.0:
+                    zb = q / qa
+                for root in ti.static(range(2)):  # the nearer first
+                    zr = ti.select(root == 0, ti.min(za, zb), ti.max(za, zb))
+                    if not inside and zr > self.cam_par[2]:
+                        sr, tr = s1 * zr + s0, t1 * zr + t0
+                        rr = sr * sr + tr * tr
+                        kept = rr <= 1.0
+                        for line in ti.static(range(CLIP_LINES)):
+                            kept = kept and sr * clip[line, 0] + tr * clip[line, 1] <= clip[line, 2]
+                        if kept:
+                            inside, z, s, t, r2 = True, zr, sr, tr, rr
+        if inside:
+            for line in ti.static(range(CLIP_LINES)):
+                inside = inside and s * clip[line, 0] + t * clip[line, 1] <= clip[line, 2]
         rp = centre_px[2]
         dp = ti.math.vec2(ti.cast(px, ti.f32) - centre_px[0], ti.cast(py, ti.f32) - centre_px[1])
         r2_screen = dp.norm_sqr() / ti.max(rp * rp, 1e-12)
@@ -146,6 +199,31 @@ class SplatBinning:
             inside = True
             r2 = r2_screen
         return inside, z, r2, s, t
+
+    @ti.func
+    def _splat_bend(self, u: ti.math.vec3, v: ti.math.vec3, du: ti.math.vec3, dv: ti.math.vec3, clip: clip_lines,
+                    flipped: ti.i32):
+        """The curvature of a splat, (k_ss, k_st, k_tt) along its plane's normal u x v
+        (_ray_splat), and the most its surface rises off the plane over the disk. The
+        normal field n + s du + t dv tilts as the gradient of a height h(s, t) does:
+        dh/ds = -(s du + t dv).u, so k_ss = du.u, k_st = (du.v + dv.u) / 2, k_tt = dv.v,
+        along the shading normal (`flipped`: u x v points the other way). A clipped
+        disk lies in its face's plane (geometry/clips.py): flat. The rise is kept
+        under half the radius (a fit across a fold stays a gentle bowl)."""
+        bend = ti.math.vec3(du.dot(u), 0.5 * (du.dot(v) + dv.dot(u)), dv.dot(v))
+        if flipped:
+            bend = -bend
+        for line in ti.static(range(CLIP_LINES)):
+            if clip[line, 2] < 1.5:  # NO_CLIP's e is 2: beyond any disk point
+                bend = ti.math.vec3(0.0)
+        mean = 0.5 * (bend[0] + bend[2])
+        half_gap = ti.sqrt(0.25 * (bend[0] - bend[2]) ** 2 + bend[1] ** 2)
+        rise = 0.5 * (ti.abs(mean) + half_gap)  # |Q(s, t)| / 2 <= rise for s^2 + t^2 <= 1
+        cap = 0.5 * ti.sqrt(ti.max(u.norm_sqr(), v.norm_sqr()))
+        if rise > cap:
+            bend *= cap / rise
+            rise = cap
+        return bend, rise
 
     @ti.func
     def _tile_range(self, i: ti.i32):
@@ -164,15 +242,24 @@ class SplatBinning:
         for t in self.tile_cnt:
             self.tile_cnt[t] = 0
         for i in range(n):
-            ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px = self._splat_frame(c[i], u[i], v[i])
-            self.sf_zmin[i] = zlo
-            self.sf_px[i] = centre_px
             ni = nrm[i]
             # which side faces the eye is the disk's plane's (u x v, on the shading
             # normal's side): on a coarse mesh the smooth shading normal leans off it
             pl = u[i].cross(v[i])
             if ni.norm_sqr() == 0.0:
                 ni = pl
+            bend, rise = ti.math.vec3(0.0), 0.0
+            to_centre = c[i] - self.cam_vec[0]
+            if pl.dot(to_centre) ** 2 < ti.static(CURVED_BELOW_COS**2) * pl.norm_sqr() * to_centre.norm_sqr():
+                bend, rise = self._splat_bend(u[i], v[i], du[i], dv[i], clip[i], pl.dot(ni) < 0.0)
+                if rise * (0.5 * self.hi / self.cam_par[1]) < ti.static(CURVED_FROM_PX) * to_centre.norm():
+                    bend, rise = ti.math.vec3(0.0), 0.0  # its rise would not show on screen
+            ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px = self._splat_frame(c[i], u[i], v[i], rise)
+            self.sf_zmin[i] = zlo
+            self.sf_px[i] = centre_px
+            if pn.dot(self._world_to_cam_dir(pl)) < 0.0:  # the camera's frame is left-handed
+                bend = -bend
+            self.sf_bend[i] = bend
             if pl.dot(ni) < 0.0:
                 pl = -pl
             to_eye = self.cam_vec[0] - c[i]

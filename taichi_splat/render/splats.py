@@ -122,6 +122,7 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         self.sf_b = ti.Vector.field(3, ti.f32, shape=self.capacity)
         self.sf_eps = ti.field(ti.f32, shape=self.capacity)
         self.sf_clip = ti.Matrix.field(CLIP_LINES, 3, ti.f32, shape=self.capacity)  # clip lines in the disk's (s, t)
+        self.sf_bend = ti.Vector.field(3, ti.f32, shape=self.capacity)  # curvature (k_ss, k_st, k_tt): _ray_splat
         self.sf_zmin = ti.field(ti.f32, shape=self.capacity)  # nearest view depth of the ellipse
         self.sf_flags = ti.field(ti.i32, shape=self.capacity)  # FRONT: faces the eye; OPEN: on an open surface
         self.sf_px = ti.Vector.field(3, ti.f32, shape=self.capacity)  # projected centre (high-res pixels), prefilter radius
@@ -306,10 +307,10 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
                             continue
                         b = self.sf_box[i]
                         cc, pn, a, bb, eps = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i], self.sf_eps[i]
-                        cpx, clip = self.sf_px[i], self.sf_clip[i]
+                        cpx, clip, bend = self.sf_px[i], self.sf_clip[i], self.sf_bend[i]
                         for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                             for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                                inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx, clip)
+                                inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx, clip, bend)
                                 if inside:
                                     key = self._depth_key(z, i)
                                     if key < self.depth_id[px, py]:
@@ -324,12 +325,12 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
                         continue
                     b = self.sf_box[i]
                     cc, pn, a, bb = self.sf_cc[i], self.sf_pn[i], self.sf_a[i], self.sf_b[i]
-                    cpx, clip = self.sf_px[i], self.sf_clip[i]
+                    cpx, clip, bend = self.sf_px[i], self.sf_clip[i], self.sf_bend[i]
                     ni, du, dv = self.sf_n[i], self.sf_du[i], self.sf_dv[i]
                     open_surface = (self.sf_flags[i] & OPEN) != 0
                     for px in range(ti.max(b[0], tx0), ti.min(b[1], tx1)):
                         for py in range(ti.max(b[2], ty0), ti.min(b[3], ty1)):
-                            inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx, clip)
+                            inside, z, r2, s, tt = self._ray_splat(px, py, cc, pn, a, bb, cpx, clip, bend)
                             zb = ti.bit_cast(z, ti.i32)
                             if inside and zb <= self.depth_off[px, py]:
                                 # zero at the rim, so overlapping splats blend without a step;
