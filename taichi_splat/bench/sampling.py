@@ -154,12 +154,17 @@ def main(argv=None) -> list[dict]:
     ap.add_argument("--json", default=None)
     ap.add_argument("--raycast", action="store_true", help="reference silhouettes by render.mesh_silhouette")
     ap.add_argument("--picture", default=None, help="only draw the coarse meshes' clipped splats beside the mesh (PNG)")
+    ap.add_argument("--outline-picture", default=None,
+                    help="only draw the shared liver's outline, flat disks beside curved splats (PNG)")
     args = ap.parse_args(argv)
     global RAYCAST
     RAYCAST = args.raycast
     runtime.ensure_init()
     if args.picture:
         clipped_picture(args.picture)
+        return []
+    if args.outline_picture:
+        outline_picture(args.outline_picture)
         return []
     rows = []
     print(f"{'object':8} {'req':>6} {'splats':>6} {'ratio':>6} {'max/med r':>9} {'max r/d':>7} {'cover':>7} "
@@ -202,6 +207,32 @@ def clipped_picture(path, count: int = 2000, width: int = 640, height: int = 480
         rows.append(np.concatenate([render_splats(splats, cam, width, height)[0],
                                     reference_render(mesh, cam, width, height).rgb], 1))
     iio.imwrite(path, np.concatenate(rows, 0))
+
+
+def outline_picture(path, name: str = "liver", count: int = 2000, width: int = 320, height: int = 240,
+                    zoom: int = 4) -> None:
+    """The shared liver's silhouette at `count` splats against the ray-cast mesh's, drawn
+    as flat disks (left) and as curved splats (right): grey where both cover, red where
+    the splats reach outside the mesh's silhouette, blue where they miss it."""
+    import imageio.v3 as iio
+
+    from .fidelity import framing_camera, object_mesh, object_splats, reference_render, render_splats
+
+    mesh, splats = object_mesh(name), object_splats(name, count)
+    cam = framing_camera(mesh, width, height)
+    ref = reference_render(mesh, cam, width, height).mask
+    ys, xs = np.nonzero(ref)
+    y0, y1, x0, x1 = max(ys.min() - 6, 0), ys.max() + 7, max(xs.min() - 6, 0), xs.max() + 7  # the object, cropped
+    panels = []
+    for phong in (False, True):
+        mask = render_splats(splats, cam, width, height, phong=phong)[1]
+        img = np.full((height, width, 3), 255, np.uint8)
+        img[mask & ref] = (170, 170, 170)
+        img[mask & ~ref] = (220, 30, 30)
+        img[ref & ~mask] = (30, 60, 220)
+        panels.append(img[y0:y1, x0:x1].repeat(zoom, 0).repeat(zoom, 1))
+    gap = np.zeros((panels[0].shape[0], 4, 3), np.uint8)
+    iio.imwrite(path, np.concatenate([panels[0], gap, panels[1]], 1))
 
 
 if __name__ == "__main__":
