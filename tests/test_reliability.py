@@ -258,8 +258,7 @@ def test_restart_frees_the_field_trees_and_taichi_runs_again():
     runtime.ensure_init()
     mesh, _ = geometry.load_mesh("sphere", size=0.3)
     splats = geometry.sample_splats(mesh, count=300)
-    for _ in range(3):
-        Simulation([Body.from_splats(splats, 6, area=mesh.area)]).step(1)
+    Simulation([Body.from_splats(splats, 6, area=mesh.area)]).step(1)  # one is enough to hold trees
     before = runtime.snode_trees()
     arch = runtime.current_arch()
     assert runtime.restart() == arch

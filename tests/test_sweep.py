@@ -65,7 +65,7 @@ def test_a_sweep_writes_a_folder_and_a_row_per_job_and_records_failures(first_sw
 
 def test_a_rerun_runs_only_what_is_missing(first_sweep, scene_file):
     out, _ = first_sweep
-    args = ["sweep", str(scene_file), *SETS, *FRAMES, "--simulate-only", "--out", str(out), "--workers", "1"]
+    args = ["sweep", str(scene_file), *SETS, *FRAMES, "--simulate-only", "--out", str(out), "--workers", "2"]
     before = {r["job"]: r for r in manifest(out)}
     done = sorted(j for j, r in before.items() if r["status"] == "done")
     removed = done[0]
