@@ -50,7 +50,7 @@ def fuzzed_scene(draw):
     return data
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
 @given(fuzzed_scene())
 def test_fuzzed_scenes_are_valid_or_refused_clearly(data):
     try:
@@ -78,7 +78,7 @@ def test_huge_requests_refused_before_allocating():
 
 # ------------------------------------------------------------------ fuzzed meshes
 @pytest.mark.filterwarnings("ignore")  # open soups warn "not watertight"; that is expected here
-@settings(max_examples=15, deadline=None)
+@settings(max_examples=15, deadline=None, derandomize=True)
 @given(st.integers(0, 30), st.integers(0, 20), st.booleans(), st.integers(0, 2**16))
 def test_fuzzed_meshes_sample_or_refuse(n_vertices, n_faces, with_nan, seed):
     rng = np.random.default_rng(seed)
