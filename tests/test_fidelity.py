@@ -309,7 +309,7 @@ def test_curved_splats_follow_a_curved_outline(tmp_path):
 def test_shared_meshes_show_no_cracks_from_any_side(name, count, bound):
     """And the outline is the mesh's where it has no part thinner than a spacing (the
     liver; the bunny's ears are thinner). Liver IoU, lowest of the five views, measured
-    0.9945 / 0.9967 at 2000 / 8000 (0.9840 / 0.9940 with flat disks)."""
+    0.9944 / 0.9958 at 2000 / 8000 (0.9840 / 0.9940 with flat disks)."""
     holes, ious = _holes_per_view(name, count)  # measured 0, 0, 3, 0 (sum of five views)
     assert sum(holes) <= bound, holes
     if name == "liver":

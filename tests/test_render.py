@@ -427,29 +427,39 @@ def test_a_clipped_disk_draws_only_its_kept_side_and_the_clip_follows_its_axes()
             assert half[y, x] == kept and whole[y, x], (u, v, s, t)
 
 
-def test_a_curved_splat_is_drawn_as_the_surface_its_normal_field_integrates_to():
+@pytest.mark.parametrize("far", [False, True])
+def test_a_curved_splat_is_drawn_as_the_surface_its_normal_field_integrates_to(far):
     """A splat whose normal field tilts as a sphere's (du = u / R, dv = v / R) is drawn
     as the paraboloid cap y = -(x^2 + z^2) / 2R over its disk (render/splat_binning.py
     _splat_bend), seen 60 degrees off face-on: its pixels are those that the cap's points,
     sampled densely and projected by the camera, fall in (to a pixel's margin), while a
-    flat disk reaches past the cap's far rim by its sag (r^2 / 2R = 0.25 r here)."""
+    flat disk reaches past the cap's far rim by its sag (r^2 / 2R = 0.25 r here).
+    `far`: 200 radii away, zoomed in to fill a 1024-pixel image, 80 degrees off face-on
+    (R = r): solved from the eye in float32, the quadratic left 8-10 pinholes on the fold."""
     from scipy.ndimage import binary_dilation, binary_erosion
 
-    R, rad, W = 1.0, 0.5, 96
-    cam = Camera((0.0, 3.0 * math.sin(math.radians(30)), 3.0 * math.cos(math.radians(30))), (0.0, 0.0, 0.0),
-                 fov_y=45.0)
+    rad = 0.5
+    if far:
+        R, W, dist, off = rad, 1024, 200 * rad, math.radians(10)
+        cam = Camera((0.0, dist * math.sin(off), dist * math.cos(off)), (0.0, 0.0, 0.0),
+                     fov_y=math.degrees(2 * math.atan(3 * rad / dist)))
+    else:
+        R, W = 1.0, 96
+        cam = Camera((0.0, 3.0 * math.sin(math.radians(30)), 3.0 * math.cos(math.radians(30))), (0.0, 0.0, 0.0),
+                     fov_y=45.0)
     r = splat_renderer(W, W)
     c, n = np.zeros((1, 3), np.float32), np.float32([[0, 1, 0]])
     u, v = np.float32([[0, 0, rad]]), np.float32([[rad, 0, 0]])  # u x v along +y, the normal's side
     curved = coverage_mask(_render(r, cam, (c, u, v, n), normal_gradients=(u / R, v / R)))
     flat = coverage_mask(_render(r, cam, (c, u, v, n)))
-    s, t = np.meshgrid(np.linspace(-1, 1, 801), np.linspace(-1, 1, 801))
+    s, t = np.meshgrid(np.linspace(-1, 1, 1601), np.linspace(-1, 1, 1601))
     keep = s * s + t * t <= 1.0
     x, z = rad * t[keep], rad * s[keep]
     cap = np.stack([x, -(x * x + z * z) / (2 * R), z], axis=1)
     px, py, _ = cam.project(cap, W, W)
+    inside = (px >= 0) & (px < W) & (py >= 0) & (py < W)
     ref = np.zeros((W, W), bool)
-    ref[np.floor(py).astype(int), np.floor(px).astype(int)] = True
+    ref[np.floor(py[inside]).astype(int), np.floor(px[inside]).astype(int)] = True
     assert not (curved & ~binary_dilation(ref)).any()
     assert not (binary_erosion(ref) & ~curved).any()
     assert (flat & ~binary_dilation(ref)).sum() >= 20   # the flat disk's far rim stands off the cap

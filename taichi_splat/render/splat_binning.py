@@ -90,9 +90,12 @@ class SplatBinning:
                 X0, X1 = self._conic_bounds(cc[0], cc[2], uc[0], uc[2], vc[0], vc[2])
                 Y0, Y1 = self._conic_bounds(cc[1], cc[2], uc[1], uc[2], vc[1], vc[2])
                 # a curved splat lies between the ellipses lifted by +-rise: a point moved by
-                # |lift| at depth >= zmin moves on screen by at most |lift| / zmin (x 1.5 off axis)
-                shift = 1.5 * rise / zmin
-                X0, X1, Y0, Y1 = X0 - shift, X1 + shift, Y0 - shift, Y1 + shift
+                # |lift| at depth >= zmin moves its x / z by at most |lift| sqrt(1 + X^2) / zmin
+                # (X its x / z: grown by a tenth, as the lifted point's may be larger)
+                if rise > 0.0:
+                    shift_x = 1.1 * rise * ti.sqrt(1.0 + ti.max(X0 * X0, X1 * X1)) / zmin
+                    shift_y = 1.1 * rise * ti.sqrt(1.0 + ti.max(Y0 * Y0, Y1 * Y1)) / zmin
+                    X0, X1, Y0, Y1 = X0 - shift_x, X1 + shift_x, Y0 - shift_y, Y1 + shift_y
                 pad = 0.05  # pixels, for rounding: a pixel centre this close to the rim is tested anyway
                 centre_px = ti.math.vec3(self._screen_x(cc[0] / cc[2]), self._screen_y(cc[1] / cc[2]), 0.0)
                 # the prefilter only for splats under a pixel across: on larger ones
@@ -160,27 +163,30 @@ class SplatBinning:
                     r2 = s * s + t * t
                     inside = r2 <= 1.0
         else:
-            # s = s1 z + s0, t = t1 z + t0, w = w1 z + w0 (height over the plane) for x = z d;
-            # the curved splat is w + Q(s, t) / 2 = 0: qa z^2 + qb z + qc = 0
+            # for x = (cc_z + dz) d: s = s1 dz + s0, t = t1 dz + t0, w = w1 dz + w0 (the height
+            # over the plane), offsets from the ray's point at the centre's depth, so all terms are
+            # of the disk's size (from the eye they are distance / radius: float32 cancels);
+            # the curved splat is w + Q(s, t) / 2 = 0: qa dz^2 + qb dz + qc = 0
             nh = pn.normalized()
-            s1, s0 = d.dot(a), -cc.dot(a)
-            t1, t0 = d.dot(b), -cc.dot(b)
-            w1, w0 = d.dot(nh), -cc.dot(nh)
+            e0 = cc[2] * d - cc
+            s1, s0 = d.dot(a), e0.dot(a)
+            t1, t0 = d.dot(b), e0.dot(b)
+            w1, w0 = d.dot(nh), e0.dot(nh)
             qa = 0.5 * (bend[0] * s1 * s1 + 2.0 * bend[1] * s1 * t1 + bend[2] * t1 * t1)
             qb = w1 + bend[0] * s1 * s0 + bend[1] * (s1 * t0 + t1 * s0) + bend[2] * t1 * t0
             qc = w0 + 0.5 * (bend[0] * s0 * s0 + 2.0 * bend[1] * s0 * t0 + bend[2] * t0 * t0)
             disc = qb * qb - 4.0 * qa * qc
             if disc >= 0.0:
                 q = -0.5 * (qb + ti.select(qb >= 0.0, 1.0, -1.0) * ti.sqrt(disc))  # no cancellation
-                za, zb = -1.0, -1.0  # the roots (-1: none): qc / q near the plane's hit, q / qa
+                za, zb = -1.0, -1.0  # the roots' depths (-1: none): qc / q near the plane's hit, q / qa
                 if q != 0.0:
-                    za = qc / q
+                    za = cc[2] + qc / q
                 if qa != 0.0:
-                    zb = q / qa
+                    zb = cc[2] + q / qa
                 for root in ti.static(range(2)):  # the nearer first
                     zr = ti.select(root == 0, ti.min(za, zb), ti.max(za, zb))
                     if not inside and zr > self.cam_par[2]:
-                        sr, tr = s1 * zr + s0, t1 * zr + t0
+                        sr, tr = s1 * (zr - cc[2]) + s0, t1 * (zr - cc[2]) + t0
                         rr = sr * sr + tr * tr
                         kept = rr <= 1.0
                         for line in ti.static(range(CLIP_LINES)):
