@@ -131,15 +131,23 @@ class SplatBinning:
         return (qb - r) / qa, (qb + r) / qa
 
     @ti.func
+    def _in_disk(self, s: ti.f32, t: ti.f32, clip: clip_lines):
+        """(s, t) lies in the unit disk and on the kept side of every clip line."""
+        kept = s * s + t * t <= 1.0
+        for line in ti.static(range(CLIP_LINES)):
+            kept = kept and s * clip[line, 0] + t * clip[line, 1] <= clip[line, 2]
+        return kept
+
+    @ti.func
     def _ray_splat(self, px: ti.i32, py: ti.i32, cc: ti.math.vec3, pn: ti.math.vec3, a: ti.math.vec3, b: ti.math.vec3,
                    centre_px: ti.math.vec3, clip: clip_lines, bend: ti.math.vec3):
         """Intersect the pixel ray with the splat: (inside, depth, r2, s, t) with
         r2 = s^2 + t^2 and (s, t) the hit's disk coordinates; inside the disk and on the
         kept side of its clip lines (s clip[l, 0] + t clip[l, 1] <= clip[l, 2]).
 
-        A splat with `bend` = (k_ss, k_st, k_tt) != 0 is curved: the surface
+        A splat with `bend` = |pn| (k_ss, k_st, k_tt) != 0 is curved: the surface
         h(s, t) = -(k_ss s^2 + 2 k_st s t + k_tt t^2) / 2 above its plane (along pn), the
-        height that its linear normal field integrates to (splat_bend). A flat disk
+        height that its linear normal field integrates to (_splat_bend). A flat disk
         reaches past a curved outline by the surface's sag, r^2 kappa / 2; a ray that
         passes beyond the curved splat misses it. The nearest hit of the ray x = z d is
         a root of a quadratic in z.
@@ -161,17 +169,17 @@ class SplatBinning:
                     s = off.dot(a)
                     t = off.dot(b)
                     r2 = s * s + t * t
-                    inside = r2 <= 1.0
+                    inside = self._in_disk(s, t, clip)
         else:
             # for x = (cc_z + dz) d: s = s1 dz + s0, t = t1 dz + t0, w = w1 dz + w0 (the height
             # over the plane), offsets from the ray's point at the centre's depth, so all terms are
             # of the disk's size (from the eye they are distance / radius: float32 cancels);
-            # the curved splat is w + Q(s, t) / 2 = 0: qa dz^2 + qb dz + qc = 0
-            nh = pn.normalized()
+            # the curved splat is w + Q(s, t) / 2 = 0: qa dz^2 + qb dz + qc = 0 (w and bend
+            # both scaled by |pn|: _setup stores bend so, sparing a square root per pixel)
             e0 = cc[2] * d - cc
             s1, s0 = d.dot(a), e0.dot(a)
             t1, t0 = d.dot(b), e0.dot(b)
-            w1, w0 = d.dot(nh), e0.dot(nh)
+            w1, w0 = d.dot(pn), e0.dot(pn)
             qa = 0.5 * (bend[0] * s1 * s1 + 2.0 * bend[1] * s1 * t1 + bend[2] * t1 * t1)
             qb = w1 + bend[0] * s1 * s0 + bend[1] * (s1 * t0 + t1 * s0) + bend[2] * t1 * t0
             qc = w0 + 0.5 * (bend[0] * s0 * s0 + 2.0 * bend[1] * s0 * t0 + bend[2] * t0 * t0)
@@ -187,15 +195,8 @@ class SplatBinning:
                     zr = ti.select(root == 0, ti.min(za, zb), ti.max(za, zb))
                     if not inside and zr > self.cam_par[2]:
                         sr, tr = s1 * (zr - cc[2]) + s0, t1 * (zr - cc[2]) + t0
-                        rr = sr * sr + tr * tr
-                        kept = rr <= 1.0
-                        for line in ti.static(range(CLIP_LINES)):
-                            kept = kept and sr * clip[line, 0] + tr * clip[line, 1] <= clip[line, 2]
-                        if kept:
-                            inside, z, s, t, r2 = True, zr, sr, tr, rr
-        if inside:
-            for line in ti.static(range(CLIP_LINES)):
-                inside = inside and s * clip[line, 0] + t * clip[line, 1] <= clip[line, 2]
+                        if self._in_disk(sr, tr, clip):
+                            inside, z, s, t, r2 = True, zr, sr, tr, sr * sr + tr * tr
         rp = centre_px[2]
         dp = ti.math.vec2(ti.cast(px, ti.f32) - centre_px[0], ti.cast(py, ti.f32) - centre_px[1])
         r2_screen = dp.norm_sqr() / ti.max(rp * rp, 1e-12)
@@ -207,18 +208,14 @@ class SplatBinning:
         return inside, z, r2, s, t
 
     @ti.func
-    def _splat_bend(self, u: ti.math.vec3, v: ti.math.vec3, du: ti.math.vec3, dv: ti.math.vec3, clip: clip_lines,
-                    flipped: ti.i32):
-        """The curvature of a splat, (k_ss, k_st, k_tt) along its plane's normal u x v
-        (_ray_splat), and the most its surface rises off the plane over the disk. The
-        normal field n + s du + t dv tilts as the gradient of a height h(s, t) does:
-        dh/ds = -(s du + t dv).u, so k_ss = du.u, k_st = (du.v + dv.u) / 2, k_tt = dv.v,
-        along the shading normal (`flipped`: u x v points the other way). A clipped
-        disk lies in its face's plane (geometry/clips.py): flat. The rise is kept
-        under half the radius (a fit across a fold stays a gentle bowl)."""
+    def _splat_bend(self, u: ti.math.vec3, v: ti.math.vec3, du: ti.math.vec3, dv: ti.math.vec3, clip: clip_lines):
+        """The curvature of a splat, (k_ss, k_st, k_tt) along its shading normal, and the
+        most its surface rises off the plane over the disk. The normal field
+        n + s du + t dv tilts as the gradient of a height h(s, t) does:
+        dh/ds = -(s du + t dv).u, so k_ss = du.u, k_st = (du.v + dv.u) / 2, k_tt = dv.v.
+        A clipped disk lies in its face's plane (geometry/clips.py): flat. The rise is
+        kept under half the radius (a fit across a fold stays a gentle bowl)."""
         bend = ti.math.vec3(du.dot(u), 0.5 * (du.dot(v) + dv.dot(u)), dv.dot(v))
-        if flipped:
-            bend = -bend
         for line in ti.static(range(CLIP_LINES)):
             if clip[line, 2] < 1.5:  # NO_CLIP's e is 2: beyond any disk point
                 bend = ti.math.vec3(0.0)
@@ -255,20 +252,18 @@ class SplatBinning:
             if ni.norm_sqr() == 0.0:
                 ni = pl
             bend, rise = ti.math.vec3(0.0), 0.0
-            to_centre = c[i] - self.cam_vec[0]
-            if pl.dot(to_centre) ** 2 < ti.static(CURVED_BELOW_COS**2) * pl.norm_sqr() * to_centre.norm_sqr():
-                bend, rise = self._splat_bend(u[i], v[i], du[i], dv[i], clip[i], pl.dot(ni) < 0.0)
-                if rise * (0.5 * self.hi / self.cam_par[1]) < ti.static(CURVED_FROM_PX) * to_centre.norm():
+            to_eye = self.cam_vec[0] - c[i]
+            if pl.dot(to_eye) ** 2 < ti.static(CURVED_BELOW_COS**2) * pl.norm_sqr() * to_eye.norm_sqr():
+                bend, rise = self._splat_bend(u[i], v[i], du[i], dv[i], clip[i])
+                if rise * (0.5 * self.hi / self.cam_par[1]) < ti.static(CURVED_FROM_PX) * to_eye.norm():
                     bend, rise = ti.math.vec3(0.0), 0.0  # its rise would not show on screen
             ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px = self._splat_frame(c[i], u[i], v[i], rise)
             self.sf_zmin[i] = zlo
             self.sf_px[i] = centre_px
-            if pn.dot(self._world_to_cam_dir(pl)) < 0.0:  # the camera's frame is left-handed
-                bend = -bend
-            self.sf_bend[i] = bend
+            # _ray_splat measures heights along the camera-space pn, scaled by |pn|
+            self.sf_bend[i] = bend * ti.select(pn.dot(self._world_to_cam_dir(ni)) < 0.0, -1.0, 1.0) * pn.norm()
             if pl.dot(ni) < 0.0:
                 pl = -pl
-            to_eye = self.cam_vec[0] - c[i]
             facing = pl.dot(to_eye)
             front = facing > 0.0
             open_surface = opened[i] != 0
