@@ -71,13 +71,14 @@ class SplatBinning:
         lift = ti.math.vec3(0.0)  # from the plane to the farthest a curved splat reaches off it
         if rise > 0.0 and ok:
             lift = pn.normalized() * rise
+        half_depth = ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2]) + ti.abs(lift[2])  # of the (curved) splat's box
+        zmin = cc[2] - half_depth  # also returned: the nearest depth
         x0, x1, y0, y1 = 0, 0, 0, 0
         centre_px = ti.math.vec3(-1.0e9, -1.0e9, 0.0)  # projected centre (high-res pixels), prefilter radius
         if ok:
             a = (vv * uc - uv * vc) / det
             b = (uu * vc - uv * uc) / det
-            ext = ti.sqrt(uc * uc + vc * vc) + ti.abs(lift)  # half extents of the (curved) splat's box
-            zmin, zmax = cc[2] - ext[2], cc[2] + ext[2]
+            zmax = cc[2] + half_depth
             near = self.cam_par[2]
             if zmax <= near:
                 ok = False
@@ -114,8 +115,7 @@ class SplatBinning:
                 if x0 >= x1 or y0 >= y1:
                     ok = False
         eps = self.params[0] * ti.sqrt(ti.max(uu, vv))
-        zlo = cc[2] - ti.sqrt(uc[2] * uc[2] + vc[2] * vc[2]) - ti.abs(lift[2])
-        return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zlo, centre_px
+        return ok, cc, pn, a, b, eps, x0, x1, y0, y1, zmin, centre_px
 
     @ti.func
     def _conic_bounds(self, A: ti.f32, B: ti.f32, ux: ti.f32, uz: ti.f32, vx: ti.f32, vz: ti.f32):
