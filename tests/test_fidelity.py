@@ -234,10 +234,12 @@ def test_silhouette_iou_at_8000_splats(name):
 # Five views (the default framing and four around) of a mesh at rest; the splats' holes
 # counted inside the mesh's own ray-cast silhouette shrunk by one pixel (its rim pixels
 # may fall either way). Measured (sum of the five), 2000 / 8000 splats: 80-face
-# icosphere, 8-sided cylinder (creases at its caps) and liver 0 / 0, bunny 3 / 0 (at 2000
-# single pixels 1.4-2 px inside the outline: two notches where view rays graze a curved
-# splat within 1-2 % of its rim, one on an ear thinner than a spacing; 6 with flat
-# disks). Without the renderer's pinhole filling (render/pinholes.py) 0 / 1, 6 / 3,
+# icosphere, 8-sided cylinder (creases at its caps), liver and bunny 0 / 0. With the
+# pinhole rule of one uncovered neighbour and one pass (render/pinholes.py) the bunny had
+# 3 at 2000, single pixels 1.4-2 px inside the outline: two where view rays graze a
+# curved splat within 1-2 % of its rim (the foot of a notch a pixel wide at a step of
+# the outline, and a pixel next to a pinhole), one the tip of a background wedge between
+# an ear and the head, detail finer than the spacing. Without the pinhole filling 0 / 1, 6 / 3,
 # 11 / 1 and 30 / 5; without new splats where a missed view ray's disk is held at its
 # bound (geometry/coverage.py VIEW_INSERT_FROM) as well the cylinder had 9 / 4 and the
 # bunny 36 / 10; with the disks in the smooth normals' planes instead of their faces'
@@ -305,12 +307,12 @@ def test_curved_splats_follow_a_curved_outline(tmp_path):
 
 @needs_meshes
 @pytest.mark.parametrize("name, count, bound", [("liver", 2000, 0), ("liver", 8000, 0),
-                                                ("bunny", 2000, 3), ("bunny", 8000, 0)])
+                                                ("bunny", 2000, 0), ("bunny", 8000, 0)])
 def test_shared_meshes_show_no_cracks_from_any_side(name, count, bound):
     """And the outline is the mesh's where it has no part thinner than a spacing (the
     liver; the bunny's ears are thinner). Liver IoU, lowest of the five views, measured
     0.9944 / 0.9958 at 2000 / 8000 (0.9840 / 0.9940 with flat disks)."""
-    holes, ious = _holes_per_view(name, count)  # measured 0, 0, 3, 0 (sum of five views)
+    holes, ious = _holes_per_view(name, count)  # measured 0 (sum of five views)
     assert sum(holes) <= bound, holes
     if name == "liver":
         assert min(ious) >= 0.99, ious

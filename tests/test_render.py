@@ -403,6 +403,48 @@ def test_pinholes_are_filled_and_real_gaps_are_not():
     assert not m[:, 32].any()
 
 
+# The pinhole rule on drawn coverage: '#' covered, 'o' uncovered and to be filled, '.'
+# uncovered and to stay so. The bunny's last three holes at 2000 splats (tests/test_fidelity.py)
+# were the first three: a pixel next to a pinhole (filled in the second pass), and the feet
+# of two notches a pixel wide at steps of its outline.
+_PINHOLE_CASES = {
+    "next to a pinhole": ["######", "#o####", "##o###", "###.##", "###...", "###..."],
+    "foot of a notch at a step": ["#########", "#########", "#######..", "####o#...", "####.....", "###......",
+                                  "##......."],
+    "foot of a notch at a corner": ["#########", "#########", "#########", "....o####", "....#####", "..#######",
+                                    "#########"],
+    "a notch 3 deep": ["#####", "##o##", "##o##", "##.##", "##.##"],
+    "a gap a pixel wide": ["##.##", "##.##", "##.##", "##.##"],
+    "a diagonal gap": ["#.####", "##.###", "###.##", "####.#"],
+    "an outline and a square corner": ["######", "######", "###...", "###...", "###..."],
+}
+
+
+def test_pinhole_rule_fills_pinholes_and_notch_feet_and_leaves_gaps_and_outlines():
+    """A background pixel is filled when its uncovered neighbours are at most two and
+    next to each other; two passes. Switching the rule back to at most one uncovered
+    neighbour, or to one pass, leaves some 'o' open; a rule that counts only covered
+    neighbours (six of eight) closes the gaps."""
+    rows = []
+    for case in _PINHOLE_CASES.values():   # stacked, two background rows and columns apart
+        rows += [".." + line.ljust(9, ".") + ".." for line in case] + ["." * 13] * 2
+    art = np.array([list(line) for line in ["." * 13] * 2 + rows])
+    h, w = art.shape
+    r = SplatRenderer(w, h, 16, shading=Shading(ground_y=None))
+    covered = art == "#"
+    r.ids.from_numpy(np.where(covered, 7, -1).T.astype(np.int32))
+    r.id_hi.from_numpy(np.where(covered, 7, -1).T.astype(np.int32))
+    r.image.from_numpy(np.where(covered[..., None], np.float32([0.5, 0.25, 0.125]), 0.0).transpose(1, 0, 2)
+                       .astype(np.float32))
+    r.depth_out.from_numpy(np.where(covered, 2.0, 1e30).T.astype(np.float32))
+    r._fill_pinholes()
+    ids, image = r.ids.to_numpy().T, r.image.to_numpy().transpose(1, 0, 2)
+    assert ((ids >= 0) == ((art == "#") | (art == "o"))).all(), "\n".join(
+        "".join("#" if c else "." for c in row) for row in ids >= 0)
+    assert (ids[art == "o"] == 7).all() and np.allclose(image[art == "o"], [0.5, 0.25, 0.125])
+    assert (r.depth_out.to_numpy().T[art == "o"] == 2.0).all()
+
+
 def test_a_clipped_disk_draws_only_its_kept_side_and_the_clip_follows_its_axes():
     """A disk with clip (a, b, e) draws the points c + s u + t v with s a + t b <= e
     (geometry/clips.py): a clip (1, 0, 0.25) keeps s <= 0.25. The clip is in the disk's
