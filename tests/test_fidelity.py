@@ -253,17 +253,20 @@ def _views(mesh):
     return [F.framing_camera(mesh, W, H)] + [Camera.framing(*mesh.bounds, direction=d, aspect=W / H) for d in _AROUND]
 
 
-def _holes_per_view(name, count, phong=True):
-    """Per view: the holes, and the silhouette IoU (`phong` False: flat disks)."""
+def _holes_per_view(name, count, phong=True, specks=None):
+    """Per view: the holes, and the silhouette IoU (`phong` False: flat disks); the
+    dark specks along the outline (F.rim_specks) appended to `specks`."""
     from scipy.ndimage import binary_erosion
 
     mesh, splats = F.object_mesh(name), F.object_splats(name, count)
     holes, ious = [], []
     for cam in _views(mesh):
         ref = F.reference_render(mesh, cam, W, H).mask
-        mask = F.render_splats(splats, cam, W, H, phong=phong)[1]
+        img, mask = F.render_splats(splats, cam, W, H, phong=phong)
         holes.append(int((binary_erosion(ref) & ~mask).sum()))
         ious.append(round(F.silhouette_iou(mask, ref), 4))
+        if specks is not None:
+            specks.append(F.rim_specks(img, mask))
     return holes, ious
 
 
@@ -286,9 +289,14 @@ def test_coarse_mesh_shows_no_cracks_from_any_side(coarse_meshes, name, count, b
     at 2000 (a ring of disks reaching past the outline's face edges); with one clip line
     per disk instead of two the icosphere had 0.9908 (corners still reached out). A coverage loop that
     sized the disks unclipped (the renderer clipping them) left 202 holes on the icosphere
-    at 2000."""
-    holes, ious = _holes_per_view(coarse_meshes[name], count)  # measured 0 (sum of five views)
+    at 2000. Dark specks along the outline (F.rim_specks), sum of five views, on the
+    icosphere: measured 0 at 2000 (82 when a normal facing away from the eye at the rim
+    was mirrored instead of drawn edge-on)."""
+    specks = []
+    holes, ious = _holes_per_view(coarse_meshes[name], count, specks=specks)  # measured 0 (sum of five views)
     assert sum(holes) <= bound and min(ious) >= 0.99, (holes, ious)
+    if name == "icosphere":
+        assert sum(specks) <= 5, specks
 
 
 def test_curved_splats_follow_a_curved_outline(tmp_path):
@@ -296,13 +304,21 @@ def test_curved_splats_follow_a_curved_outline(tmp_path):
     _splat_bend), so a curved outline is the surface's: a flat disk tangent near the
     outline reaches past it by the surface's sag, r^2 kappa / 2. A torus (no part
     thinner than a spacing) at 2000 splats, lowest IoU of the five views, measured
-    0.9976 curved, 0.9846 flat (the normal fields off); no holes either way."""
+    0.9976 curved, 0.9846 flat (the normal fields off); no holes either way.
+
+    And the outline is lit as the surface is: a normal that faces away from the eye
+    there (the field tilted past the silhouette, or a back disk kept at the rim) is
+    drawn edge-on. Dark specks along the outline (F.rim_specks), sum of five views,
+    measured 3; 34 when such a normal was mirrored to face the eye instead (the ray-cast
+    mesh reference, which turns its normals toward the eye, has 13)."""
     path = tmp_path / "torus.obj"
     trimesh.creation.torus(0.4, 0.15, 64, 32).export(path)
-    holes, ious = _holes_per_view(str(path), 2000)
+    specks = []
+    holes, ious = _holes_per_view(str(path), 2000, specks=specks)
     flat_holes, flat_ious = _holes_per_view(str(path), 2000, phong=False)
     assert sum(holes) == 0 and min(ious) >= 0.995, (holes, ious)
     assert sum(flat_holes) == 0 and min(flat_ious) < 0.99, (flat_holes, flat_ious)
+    assert sum(specks) <= 8, specks
 
 
 @needs_meshes

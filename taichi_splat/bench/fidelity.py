@@ -43,7 +43,7 @@ import numpy as np
 
 from .reference_render import (  # noqa: F401 (re-exported: __all__)
     Sphere, GREY, GREEN, INTERIOR_MARGIN, DEFAULT_COLOR, Reference, blinn_phong, to_u8, reference_render,
-    shading_error, silhouette_iou, interior_mask, interior_pixels, hole_mask, hole_pixels, closed_hole_pixels)
+    shading_error, silhouette_iou, interior_mask, interior_pixels, hole_mask, hole_pixels, closed_hole_pixels, rim_specks)
 
 __all__ = [
     "Sphere",
@@ -66,6 +66,7 @@ __all__ = [
     "interior_pixels",
     "hole_mask",
     "hole_pixels",
+    "rim_specks",
     "closed_hole_pixels",
     "splat_arrays",
     "render_splats",

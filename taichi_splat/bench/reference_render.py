@@ -8,6 +8,8 @@ import dataclasses
 import math
 from collections import namedtuple
 
+import warnings
+
 import numpy as np
 
 
@@ -230,3 +232,23 @@ def closed_hole_pixels(mask, img, margin: int = INTERIOR_MARGIN) -> int:
 
     m = np.asarray(mask, bool)
     return int((hole_mask(m) | interior_mask(img, binary_fill_holes(m), margin)).sum())
+
+
+def rim_specks(img, mask, ratio: float = 0.6) -> int:
+    """Outline pixels (object pixels next to the background) darker than `ratio`
+    of the median brightness of their object neighbours: a normal turned the wrong
+    way at the rim shows as such a speck along a lit outline."""
+    from scipy.ndimage import binary_erosion
+
+    m = np.asarray(mask, bool)
+    lum = np.asarray(img, np.float64).sum(-1)
+    rim = m & ~binary_erosion(m)
+    rim[[0, -1], :] = rim[:, [0, -1]] = False
+    pad = np.pad(np.where(m, lum, np.nan), 1, constant_values=np.nan)
+    h, w = m.shape
+    around = np.stack([pad[1 + dy:1 + dy + h, 1 + dx:1 + dx + w]
+                       for dy in (-1, 0, 1) for dx in (-1, 0, 1) if dy or dx])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # pixels with no object neighbour
+        median = np.nanmedian(around, axis=0)
+    return int((rim & (lum < ratio * median)).sum())

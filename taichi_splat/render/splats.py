@@ -339,12 +339,12 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
                                 dw = self._cam_to_world_dir(self._pixel_dir_cam(px, py))
                                 albedo = self.sf_col[i]
                                 nf = ni + s * du + tt * dv  # Phong splatting: the splat's linear normal field
-                                if self.sf_pl[i].dot(dw) > 0.0:  # seen from behind: an open surface's inside, or a kept rim disk
-                                    if open_surface:
-                                        albedo = self.sf_icol[i]
+                                if self.sf_pl[i].dot(dw) > 0.0 and open_surface:  # an open surface's inside
+                                    albedo = self.sf_icol[i]
                                     nf = -nf
-                                if nf.dot(dw) > 0.0:  # the field tilts past the silhouette: keep it facing the eye
-                                    nf -= 2.0 * nf.dot(dw) / dw.norm_sqr() * dw
+                                if nf.dot(dw) > 0.0:  # facing away (the field tilts past the silhouette, or a
+                                    # kept rim disk): edge-on, as the surface is where it turns away
+                                    nf -= nf.dot(dw) / dw.norm_sqr() * dw
                                 # plain load and store: this thread owns the pixel
                                 self.acc_w[px, py] = self.acc_w[px, py] + _round_fixed(w)
                                 self.acc_c[px, py] = self.acc_c[px, py] + _round_fixed(w * albedo)
