@@ -8,6 +8,7 @@ from scipy import ndimage
 
 from taichi_splat import runtime
 from taichi_splat.bench.render import mesh_splats, sphere_splats
+from taichi_splat.render.constants import DEPTH_FAR_BITS, NO_ID
 from taichi_splat.render import (
     Camera,
     Light,
@@ -413,36 +414,43 @@ _PINHOLE_CASES = {
                                   "##......."],
     "foot of a notch at a corner": ["#########", "#########", "#########", "....o####", "....#####", "..#######",
                                     "#########"],
-    "a notch 3 deep": ["#####", "##o##", "##o##", "##.##", "##.##"],
+    "a notch 4 deep": ["#####", "##o##", "##o##", "##.##", "##.##"],
     "a gap a pixel wide": ["##.##", "##.##", "##.##", "##.##"],
     "a diagonal gap": ["#.####", "##.###", "###.##", "####.#"],
     "an outline and a square corner": ["######", "######", "###...", "###...", "###..."],
 }
 
 
-def test_pinhole_rule_fills_pinholes_and_notch_feet_and_leaves_gaps_and_outlines():
+@pytest.mark.parametrize("ss", [1, 2])
+def test_pinhole_rule_fills_pinholes_and_notch_feet_and_leaves_gaps_and_outlines(ss):
     """A background pixel is filled when its uncovered neighbours are at most two and
     next to each other; two passes. Switching the rule back to at most one uncovered
     neighbour, or to one pass, leaves some 'o' open; a rule that counts only covered
-    neighbours (six of eight) closes the gaps."""
+    neighbours (six of eight) closes the gaps. With supersampling (ss 2) the rule works
+    on the high-res buffers, which the patterns are written into."""
     rows = []
     for case in _PINHOLE_CASES.values():   # stacked, two background rows and columns apart
-        rows += [".." + line.ljust(9, ".") + ".." for line in case] + ["." * 13] * 2
-    art = np.array([list(line) for line in ["." * 13] * 2 + rows])
-    h, w = art.shape
-    r = SplatRenderer(w, h, 16, shading=Shading(ground_y=None))
-    covered = art == "#"
-    r.ids.from_numpy(np.where(covered, 7, -1).T.astype(np.int32))
-    r.id_hi.from_numpy(np.where(covered, 7, -1).T.astype(np.int32))
-    r.image.from_numpy(np.where(covered[..., None], np.float32([0.5, 0.25, 0.125]), 0.0).transpose(1, 0, 2)
-                       .astype(np.float32))
-    r.depth_out.from_numpy(np.where(covered, 2.0, 1e30).T.astype(np.float32))
+        rows += [".." + line.ljust(10, ".") + ".." for line in case] + ["." * 14] * 2
+    art = np.array([list(line) for line in ["." * 14] * 2 + rows])
+    h, w = art.shape                      # both even: the high-res size at ss 2
+    r = SplatRenderer(w // ss, h // ss, 16, supersample=ss, shading=Shading(ground_y=None))
+    covered, colour = art == "#", np.float32([0.5, 0.25, 0.125])
+    ids, image, depth = ((r.ids, r.image, r.depth_out) if ss == 1 else (r.id_hi, r.color_hi, r.depth))
+    ids.from_numpy(np.where(covered, 7, -1 if ss == 1 else NO_ID).T.astype(np.int32))
+    if ss == 1:
+        r.id_hi.from_numpy(np.where(covered, 7, NO_ID).T.astype(np.int32))
+        depth.from_numpy(np.where(covered, 2.0, 1e30).T.astype(np.float32))
+    else:
+        depth.from_numpy(np.where(covered, np.float32(2.0).view(np.int32), DEPTH_FAR_BITS).T.astype(np.int32))
+    image.from_numpy(np.where(covered[..., None], colour, 0.0).transpose(1, 0, 2).astype(np.float32))
     r._fill_pinholes()
-    ids, image = r.ids.to_numpy().T, r.image.to_numpy().transpose(1, 0, 2)
-    assert ((ids >= 0) == ((art == "#") | (art == "o"))).all(), "\n".join(
-        "".join("#" if c else "." for c in row) for row in ids >= 0)
-    assert (ids[art == "o"] == 7).all() and np.allclose(image[art == "o"], [0.5, 0.25, 0.125])
-    assert (r.depth_out.to_numpy().T[art == "o"] == 2.0).all()
+    got, img = ids.to_numpy().T, image.to_numpy().transpose(1, 0, 2)
+    filled = (got >= 0) & (got != NO_ID)
+    assert (filled == ((art == "#") | (art == "o"))).all(), "\n".join(
+        "".join("#" if c else "." for c in row) for row in filled)
+    assert (got[art == "o"] == 7).all() and np.allclose(img[art == "o"], colour)
+    z = depth.to_numpy().T[art == "o"]
+    assert (z == (2.0 if ss == 1 else np.float32(2.0).view(np.int32))).all()
 
 
 def test_a_clipped_disk_draws_only_its_kept_side_and_the_clip_follows_its_axes():

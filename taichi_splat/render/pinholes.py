@@ -33,8 +33,9 @@ class PinholeFill:
     def _init_pinholes(self) -> None:
         """The mask of marked pixels (1 found by the first pass, 2 by the second; the
         first pass writes every pixel's), the list of them and its lengths after each pass. A pass
-        that finds more than the list holds (1/16 of the pixels) fills none, so that
-        which ones are filled never depends on the order of the threads."""
+        whose list would run past its capacity (1/16 of the pixels) fills none, and an
+        overflowing first pass skips the second, so that which ones are filled never
+        depends on the order of the threads."""
         self.pinhole = ti.field(ti.i32, shape=(self.wi, self.hi))
         self.pinhole_capacity = self.wi * self.hi // 16 + 1024
         self.pinhole_list = ti.field(ti.i32, shape=self.pinhole_capacity)
@@ -83,8 +84,8 @@ class PinholeFill:
 
     @ti.kernel
     def _find_pinholes_beside_filled(self):
-        """The second pass: the neighbours of the pixels the first one filled, listed
-        after them and marked 2 (the mark taken atomically: a pixel beside two filled
+        """The second pass: the neighbours of the pixels the first one filled that now
+        qualify, listed after them and marked 2 (the mark taken atomically: a pixel beside two filled
         ones is listed once)."""
         first = self.pinhole_count[0]
         for k in range(ti.select(first > self.pinhole_capacity, 0, first)):
