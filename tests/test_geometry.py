@@ -266,15 +266,20 @@ def test_raster_silhouette_is_the_ray_cast():
 @needs_meshes
 @pytest.mark.parametrize("name", ["liver", "bunny"])
 def test_silhouette_iou_at_8000_on_shared_meshes(name):
-    """Splats drawn as the pipeline draws them at rest (axes = tangent frame x radius)
-    against the mesh's silhouette (bench.sampling: 320x240, three directions)."""
+    """Splats drawn as the pipeline draws them at rest (axes = tangent frame x radius,
+    the linear normal fields: curved splats) against the mesh's silhouette
+    (bench.sampling: 320x240, three directions). Measured: liver 0.9966 / 0.9981 /
+    0.9979, bunny 0.9928 / 0.9905 / 0.9941 (its ears are about a spacing thick); drawn
+    as flat disks, which reach past a curved outline by their sag, the bunny's lowest
+    was 0.9875 (0.9881 before the pinhole rule filled notch feet, some of them in
+    that overhang)."""
     from taichi_splat import runtime
     from taichi_splat.bench import sampling
     runtime.ensure_init()
     mesh, _ = g.load_mesh(SHARED[name])
     s = g.sample_splats(mesh, count=8000, seed=0)
-    scores = sampling.splat_ious(s, sampling.silhouettes(name, mesh))
-    assert np.mean(scores) >= 0.99 and min(scores) >= 0.988, scores
+    scores = sampling.splat_ious(s, sampling.silhouettes(name, mesh), curved=True)
+    assert np.mean(scores) >= 0.992 and min(scores) >= 0.99, scores
 
 
 # --------------------------------------------------------------------------- meshes

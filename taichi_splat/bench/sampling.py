@@ -109,16 +109,21 @@ def silhouettes(name: str, mesh):
     return _SIL_CACHE[name]
 
 
-def splat_ious(splats, sils, renderer=None) -> list[float]:
-    from taichi_splat.render import SplatRenderer, iou
+def splat_ious(splats, sils, renderer=None, curved: bool = False) -> list[float]:
+    """Silhouette IoU per (camera, silhouette). Flat disks (the sampler's own
+    measure, as `measure` reports it), or `curved`: with the splats' linear normal
+    fields, as a simulation draws them (Phong shading, curved splats)."""
+    from taichi_splat.render import SplatRenderer, iou, normal_gradients
     r = splats.radii.astype(np.float32)[:, None]
     au, av = splats.tangent_u * r, splats.tangent_v * r
     col = np.tile(np.float32([0.85, 0.45, 0.40]), (len(splats), 1))
     if renderer is None or renderer.capacity < len(splats):
         renderer = SplatRenderer(WIDTH, HEIGHT, max(len(splats), 1))
+    gradients = normal_gradients(splats.positions, au, av, splats.normals) if curved else None
     out = []
     for cam, sil in sils:
-        renderer.render(cam, splats.positions, au, av, splats.normals, col, n=len(splats), clips=splats.disk_clips())
+        renderer.render(cam, splats.positions, au, av, splats.normals, col, n=len(splats), clips=splats.disk_clips(),
+                        normal_gradients=gradients)
         out.append(iou(renderer.mask(), sil))
     return out
 
