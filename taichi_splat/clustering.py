@@ -19,99 +19,127 @@ from .errors import InputError
 NEIGHBOUR_LIST = 24  # L: centres searched for a point that stays near its centre
 
 
-@ti.data_oriented
-class KMeansKernels:
-    """Taichi fields and kernels for one K-means problem of N points and K centres."""
+vec3_array = ti.types.ndarray(dtype=ti.math.vec3, ndim=1)
+i32_array = ti.types.ndarray(dtype=ti.i32, ndim=1)
+f32_array = ti.types.ndarray(dtype=ti.f32, ndim=1)
+
+
+class KMeansArrays:
+    """The device arrays of one K-means problem of N points and K centres. Taichi
+    ndarrays, not fields: the kernels below take them as arguments, so they are
+    compiled once per process (and found in the offline cache by the next one),
+    whatever N and K, instead of once per simulation built."""
 
     def __init__(self, points: np.ndarray, k: int):
         runtime.ensure_init()
         self.n, self.k = len(points), k
         self.lists = min(NEIGHBOUR_LIST, max(k - 1, 1))
-        self.points = ti.Vector.field(3, ti.f32, self.n)
-        self.centres = ti.Vector.field(3, ti.f32, k)
-        self.assign = ti.field(ti.i32, self.n)
-        self.dist2 = ti.field(ti.f32, self.n)
-        self.neighbours = ti.field(ti.i32, (k, self.lists))
-        self.prune_radius = ti.field(ti.f32, k)
-        self.changed = ti.field(ti.i32, ())
-        self._load_points(points.astype(np.float32))
+        self.points = ti.ndarray(ti.math.vec3, self.n)
+        self.centres = ti.ndarray(ti.math.vec3, k)
+        self.assign = ti.ndarray(ti.i32, self.n)
+        self.dist2 = ti.ndarray(ti.f32, self.n)
+        self.neighbours = ti.ndarray(ti.i32, (k, self.lists))
+        self.prune_radius = ti.ndarray(ti.f32, k)
+        self.changed = ti.ndarray(ti.i32, 1)
+        self.points.from_numpy(points.astype(np.float32))
+        _reset_points(self.assign, self.dist2)
 
-    @ti.kernel
-    def _load_points(self, points: ti.types.ndarray(dtype=ti.math.vec3, ndim=1)):
-        """The points, no assignment yet, no centre chosen (one kernel: each from_numpy
-        or fill would compile one of its own)."""
-        for i in range(self.n):
-            self.points[i] = points[i]
-            self.assign[i] = -1
-            self.dist2[i] = 3.0e38
+    def update_min_dist(self, centre) -> float:
+        return _update_min_dist(self.points, self.dist2, centre)
 
-    @ti.kernel
-    def update_min_dist(self, centre: ti.types.vector(3, ti.f32)) -> ti.f64:
-        """k-means++: distance of every point to its nearest chosen centre; returns the sum."""
-        total = ti.f64(0.0)
-        for i in self.points:
-            d = (self.points[i] - centre).norm_sqr()
-            if d < self.dist2[i]:
-                self.dist2[i] = d
-            total += ti.f64(self.dist2[i])
-        return total
+    def build_neighbour_lists(self) -> None:
+        _build_neighbour_lists(self.centres, self.neighbours, self.prune_radius, self.lists)
 
-    @ti.kernel
-    def build_neighbour_lists(self):
-        """For each centre, its L nearest centres and half the distance to the next one."""
-        for a in range(self.k):
-            best_d = ti.Vector([3.0e38] * NEIGHBOUR_LIST, ti.f32)
-            best_i = ti.Vector([-1] * NEIGHBOUR_LIST, ti.i32)
-            outside = ti.f32(3.0e38)  # nearest distance not kept in the list
-            for b in range(self.k):
-                if b != a:
-                    d = (self.centres[a] - self.centres[b]).norm_sqr()
-                    if d < best_d[self.lists - 1]:
-                        outside = ti.min(outside, best_d[self.lists - 1])
-                        j = self.lists - 1
-                        while j > 0 and best_d[j - 1] > d:
-                            best_d[j] = best_d[j - 1]
-                            best_i[j] = best_i[j - 1]
-                            j -= 1
-                        best_d[j] = d
-                        best_i[j] = b
-                    else:
-                        outside = ti.min(outside, d)
-            for j in range(self.lists):
-                self.neighbours[a, j] = best_i[j]
-            self.prune_radius[a] = 0.5 * ti.sqrt(outside)
+    def assign_points(self, full: bool) -> int:
+        """Assign every point; returns how many assignments changed."""
+        _assign_points(self.points, self.centres, self.neighbours, self.prune_radius, self.assign, self.dist2,
+                       self.changed, self.lists, 1 if full else 0)
+        return int(self.changed.to_numpy()[0])
 
-    @ti.kernel
-    def assign_points(self, full: ti.i32):
-        """Nearest centre of every point; counts how many assignments changed.
 
-        `full` skips the pruning (needed when centres jumped, e.g. after re-seeding)."""
-        for i in self.points:
-            x = self.points[i]
-            old = self.assign[i]
-            best = -1
-            best_d = ti.f32(3.0e38)
-            searched = False
-            if old >= 0 and full == 0:
-                d_old = (x - self.centres[old]).norm_sqr()
-                if ti.sqrt(d_old) <= self.prune_radius[old]:
-                    best, best_d = old, d_old
-                    for j in range(self.lists):
-                        c = self.neighbours[old, j]
-                        if c >= 0:
-                            d = (x - self.centres[c]).norm_sqr()
-                            if d < best_d or (d == best_d and c < best):
-                                best, best_d = c, d
-                    searched = True
-            if not searched:
-                for c in range(self.k):
-                    d = (x - self.centres[c]).norm_sqr()
-                    if d < best_d:
-                        best, best_d = c, d
-            self.dist2[i] = best_d
-            if best != old:
-                self.changed[None] += 1
-            self.assign[i] = best
+@ti.kernel
+def _reset_points(assign: i32_array, dist2: f32_array):
+    """No assignment yet, no centre chosen."""
+    for i in range(assign.shape[0]):
+        assign[i] = -1
+        dist2[i] = 3.0e38
+
+
+@ti.kernel
+def _update_min_dist(points: vec3_array, dist2: f32_array, centre: ti.types.vector(3, ti.f32)) -> ti.f64:
+    """k-means++: distance of every point to its nearest chosen centre; returns the sum."""
+    total = ti.f64(0.0)
+    for i in range(points.shape[0]):
+        d = (points[i] - centre).norm_sqr()
+        if d < dist2[i]:
+            dist2[i] = d
+        total += ti.f64(dist2[i])
+    return total
+
+
+@ti.kernel
+def _build_neighbour_lists(centres: vec3_array, neighbours: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                           prune_radius: f32_array, lists: ti.i32):
+    """For each centre, its `lists` (L) nearest centres and half the distance to the next one."""
+    k = centres.shape[0]
+    for a in range(k):
+        best_d = ti.Vector([3.0e38] * NEIGHBOUR_LIST, ti.f32)
+        best_i = ti.Vector([-1] * NEIGHBOUR_LIST, ti.i32)
+        outside = ti.f32(3.0e38)  # nearest distance not kept in the list
+        for b in range(k):
+            if b != a:
+                d = (centres[a] - centres[b]).norm_sqr()
+                if d < best_d[lists - 1]:
+                    outside = ti.min(outside, best_d[lists - 1])
+                    j = lists - 1
+                    while j > 0 and best_d[j - 1] > d:
+                        best_d[j] = best_d[j - 1]
+                        best_i[j] = best_i[j - 1]
+                        j -= 1
+                    best_d[j] = d
+                    best_i[j] = b
+                else:
+                    outside = ti.min(outside, d)
+        for j in range(lists):
+            neighbours[a, j] = best_i[j]
+        prune_radius[a] = 0.5 * ti.sqrt(outside)
+
+
+@ti.kernel
+def _assign_points(points: vec3_array, centres: vec3_array, neighbours: ti.types.ndarray(dtype=ti.i32, ndim=2),
+                   prune_radius: f32_array, assign: i32_array, dist2: f32_array, changed: i32_array, lists: ti.i32,
+                   full: ti.i32):
+    """Nearest centre of every point; counts how many assignments changed.
+
+    `full` skips the pruning (needed when centres jumped, e.g. after re-seeding)."""
+    changed[0] = 0
+    k = centres.shape[0]
+    for i in range(points.shape[0]):
+        x = points[i]
+        old = assign[i]
+        best = -1
+        best_d = ti.f32(3.0e38)
+        searched = False
+        if old >= 0 and full == 0:
+            d_old = (x - centres[old]).norm_sqr()
+            if ti.sqrt(d_old) <= prune_radius[old]:
+                best, best_d = old, d_old
+                for j in range(lists):
+                    c = neighbours[old, j]
+                    if c >= 0:
+                        d = (x - centres[c]).norm_sqr()
+                        if d < best_d or (d == best_d and c < best):
+                            best, best_d = c, d
+                searched = True
+        if not searched:
+            for c in range(k):
+                d = (x - centres[c]).norm_sqr()
+                if d < best_d:
+                    best, best_d = c, d
+        dist2[i] = best_d
+        if best != old:
+            changed[0] += 1
+        assign[i] = best
 
 
 @dataclasses.dataclass
@@ -173,7 +201,7 @@ def kmeans(points: np.ndarray, k: int, *, seed: int = 0, max_iterations: int = 1
     if not (isinstance(max_iterations, (int, np.integer)) and max_iterations >= 1):
         raise InputError(f"clusters: max_iterations must be an integer >= 1, got {max_iterations!r}")
     k = int(k)
-    kern = KMeansKernels(points, k)
+    kern = KMeansArrays(points, k)
     p64 = points.astype(np.float64)
     centres = np.empty((k, 3), np.float32)
     rng = np.random.default_rng(seed)
@@ -192,11 +220,10 @@ def kmeans(points: np.ndarray, k: int, *, seed: int = 0, max_iterations: int = 1
         kern.centres.from_numpy(centres)
         if not full:
             kern.build_neighbour_lists()
-        kern.changed[None] = 0
-        kern.assign_points(1 if full else 0)
+        changed = kern.assign_points(full)
         assign = kern.assign.to_numpy()
         counts = np.bincount(assign, minlength=k)
-        return assign, counts, int(kern.changed[None])
+        return assign, counts, changed
 
     iterations = 0
     assign = None
