@@ -22,6 +22,7 @@ NEIGHBOUR_LIST = 24  # L: centres searched for a point that stays near its centr
 vec3_array = ti.types.ndarray(dtype=ti.math.vec3, ndim=1)
 i32_array = ti.types.ndarray(dtype=ti.i32, ndim=1)
 f32_array = ti.types.ndarray(dtype=ti.f32, ndim=1)
+i32_grid = ti.types.ndarray(dtype=ti.i32, ndim=2)
 
 
 class KMeansArrays:
@@ -32,13 +33,12 @@ class KMeansArrays:
 
     def __init__(self, points: np.ndarray, k: int):
         runtime.ensure_init()
-        self.n, self.k = len(points), k
-        self.lists = min(NEIGHBOUR_LIST, max(k - 1, 1))
-        self.points = ti.ndarray(ti.math.vec3, self.n)
+        n = len(points)
+        self.points = ti.ndarray(ti.math.vec3, n)
         self.centres = ti.ndarray(ti.math.vec3, k)
-        self.assign = ti.ndarray(ti.i32, self.n)
-        self.dist2 = ti.ndarray(ti.f32, self.n)
-        self.neighbours = ti.ndarray(ti.i32, (k, self.lists))
+        self.assign = ti.ndarray(ti.i32, n)
+        self.dist2 = ti.ndarray(ti.f32, n)
+        self.neighbours = ti.ndarray(ti.i32, (k, min(NEIGHBOUR_LIST, max(k - 1, 1))))  # L per centre
         self.prune_radius = ti.ndarray(ti.f32, k)
         self.changed = ti.ndarray(ti.i32, 1)
         self.points.from_numpy(points.astype(np.float32))
@@ -48,12 +48,12 @@ class KMeansArrays:
         return _update_min_dist(self.points, self.dist2, centre)
 
     def build_neighbour_lists(self) -> None:
-        _build_neighbour_lists(self.centres, self.neighbours, self.prune_radius, self.lists)
+        _build_neighbour_lists(self.centres, self.neighbours, self.prune_radius)
 
     def assign_points(self, full: bool) -> int:
         """Assign every point; returns how many assignments changed."""
         _assign_points(self.points, self.centres, self.neighbours, self.prune_radius, self.assign, self.dist2,
-                       self.changed, self.lists, 1 if full else 0)
+                       self.changed, 1 if full else 0)
         return int(self.changed.to_numpy()[0])
 
 
@@ -78,10 +78,9 @@ def _update_min_dist(points: vec3_array, dist2: f32_array, centre: ti.types.vect
 
 
 @ti.kernel
-def _build_neighbour_lists(centres: vec3_array, neighbours: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                           prune_radius: f32_array, lists: ti.i32):
-    """For each centre, its `lists` (L) nearest centres and half the distance to the next one."""
-    k = centres.shape[0]
+def _build_neighbour_lists(centres: vec3_array, neighbours: i32_grid, prune_radius: f32_array):
+    """For each centre, its L nearest centres (L: the lists' length) and half the distance to the next one."""
+    k, lists = centres.shape[0], neighbours.shape[1]
     for a in range(k):
         best_d = ti.Vector([3.0e38] * NEIGHBOUR_LIST, ti.f32)
         best_i = ti.Vector([-1] * NEIGHBOUR_LIST, ti.i32)
@@ -106,14 +105,13 @@ def _build_neighbour_lists(centres: vec3_array, neighbours: ti.types.ndarray(dty
 
 
 @ti.kernel
-def _assign_points(points: vec3_array, centres: vec3_array, neighbours: ti.types.ndarray(dtype=ti.i32, ndim=2),
-                   prune_radius: f32_array, assign: i32_array, dist2: f32_array, changed: i32_array, lists: ti.i32,
-                   full: ti.i32):
+def _assign_points(points: vec3_array, centres: vec3_array, neighbours: i32_grid, prune_radius: f32_array,
+                   assign: i32_array, dist2: f32_array, changed: i32_array, full: ti.i32):
     """Nearest centre of every point; counts how many assignments changed.
 
     `full` skips the pruning (needed when centres jumped, e.g. after re-seeding)."""
     changed[0] = 0
-    k = centres.shape[0]
+    k, lists = centres.shape[0], neighbours.shape[1]
     for i in range(points.shape[0]):
         x = points[i]
         old = assign[i]

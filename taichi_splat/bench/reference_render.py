@@ -6,9 +6,8 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from collections import namedtuple
-
 import warnings
+from collections import namedtuple
 
 import numpy as np
 
