@@ -30,6 +30,7 @@ from scipy.spatial import cKDTree
 
 from .clustering import cluster_splats
 from .errors import InputError
+from .field_io import load_fields
 from .geometry import elastic_cluster_count
 from .model import _field_bytes, group_sums, stable_inverse
 from .elastic_step import ElasticStep
@@ -239,46 +240,39 @@ class Elastic(ElasticStep):
         if not self.active:
             return
         n = self.n_samples
-        self.sample_splat.from_numpy(self.host_sample_splat.astype(np.int32))
-        self.sample_object.from_numpy(self.host_sample_object.astype(np.int32))
-        self.sample_mass.from_numpy(self.host_sample_mass.astype(self.numpy_real))
-        rest = np.zeros((n, 3), np.float32)
+        rest = np.zeros((n, 3))
         rest[self.n_surface:] = self.host_interior_rest
-        self.interior_rest.from_numpy(rest)
         pinned = np.zeros(n, np.int32)
         pinned[self.n_surface:] = self.host_interior_pinned
-        self.interior_pinned.from_numpy(pinned)
         anchor = self.host_sample_splat.copy()
         if self.n_interior:
             surface = self.model.host_rest_position[self.host_sample_splat[:self.n_surface]]
             near = cKDTree(surface).query(self.host_interior_rest, k=1)[1]
             anchor[self.n_surface:] = self.host_sample_splat[near]
-        self.sample_anchor.from_numpy(anchor.astype(np.int32))
-        self.cluster_object.from_numpy(self.host_cluster_object.astype(np.int32))
-        self.cluster_share.from_numpy(self.host_share.astype(np.float32))
-        self.block.from_numpy(self.host_block.astype(np.int32))
-        self.row_offset.from_numpy(self.host_row_offset.astype(np.int32))
-        self.upload_memberships()
+        load_fields([(self.sample_splat, self.host_sample_splat), (self.sample_object, self.host_sample_object),
+                     (self.sample_mass, self.host_sample_mass), (self.interior_rest, rest),
+                     (self.interior_pinned, pinned), (self.sample_anchor, anchor),
+                     (self.cluster_object, self.host_cluster_object), (self.cluster_share, self.host_share),
+                     (self.block, self.host_block), (self.row_offset, self.host_row_offset),
+                     *self._membership_arrays()])
+        self._factored_for = None
         self.reset()
 
     def upload_memberships(self):
-        """Memberships and the cluster rest data of them (at start, and after cuts)."""
-        cap, m = self.capacity, len(self.host_mem_sample)
-        pad = lambda a, dt, shape=(): np.concatenate([np.asarray(a, dt).reshape((m,) + shape),  # noqa: E731
-                                                      np.zeros((cap - m,) + shape, dt)])
-        self.mem_sample.from_numpy(pad(self.host_mem_sample, np.int32))
-        self.mem_weight.from_numpy(pad(self.host_a, self.numpy_real))
-        self.mem_rest.from_numpy(pad(self.host_q, np.float32, (3,)))
-        order = self.host_sample_order
-        self.smem_cluster.from_numpy(pad(self.host_mem_cluster[order], np.int32))
-        self.smem_weight.from_numpy(pad(self.host_a[order], self.numpy_real))
-        self.smem_rest.from_numpy(pad(self.host_q[order], np.float32, (3,)))
-        self.cluster_offset.from_numpy(self.host_cluster_offset.astype(np.int32))
-        self.sample_offset.from_numpy(self.host_sample_offset.astype(np.int32))
-        self.cluster_k.from_numpy(self.host_k.astype(self.numpy_real))
-        self.cluster_mass.from_numpy(self.host_amass.astype(self.numpy_real))
-        self.aqq_inv.from_numpy(self.host_aqq_inv.astype(np.float32))
+        """Memberships and the cluster rest data of them (after cuts; _upload loads the first)."""
+        load_fields(self._membership_arrays())
         self._factored_for = None
+
+    def _membership_arrays(self) -> list:
+        cap, m = self.capacity, len(self.host_mem_sample)
+        pad = lambda a, shape=(): np.concatenate([np.asarray(a).reshape((m,) + shape),  # noqa: E731
+                                                  np.zeros((cap - m,) + shape)])
+        order = self.host_sample_order
+        return [(self.mem_sample, pad(self.host_mem_sample)), (self.mem_weight, pad(self.host_a)),
+                (self.mem_rest, pad(self.host_q, (3,))), (self.smem_cluster, pad(self.host_mem_cluster[order])),
+                (self.smem_weight, pad(self.host_a[order])), (self.smem_rest, pad(self.host_q[order], (3,))),
+                (self.cluster_offset, self.host_cluster_offset), (self.sample_offset, self.host_sample_offset),
+                (self.cluster_k, self.host_k), (self.cluster_mass, self.host_amass), (self.aqq_inv, self.host_aqq_inv)]
 
     def reset(self):
         if not self.active:
@@ -315,8 +309,7 @@ class Elastic(ElasticStep):
             inv = np.linalg.inv(block)
             r0 = self.host_row_offset[s]
             inverse[r0:r0 + (e - s) ** 2] = inv.reshape(-1)
-        self.inverse.from_numpy(inverse.astype(self.numpy_real))
-        self.inv_diagonal.from_numpy(inv_d.astype(self.numpy_real))
+        load_fields([(self.inverse, inverse), (self.inv_diagonal, inv_d)])
         self._factored_for = key
 
     def _held_now(self) -> np.ndarray:

@@ -14,6 +14,7 @@ import taichi as ti
 from . import runtime
 from .clustering import Clustering, cluster_splats
 from .errors import InputError
+from .field_io import load_fields
 from .geometry import Splats, shading_neighbours
 from .geometry.clips import CLIP_LINES
 
@@ -489,57 +490,31 @@ class Model:
         self.obj_plastic[obj] = int(plastic_flows(mode, plastic))
 
     def _upload(self) -> None:
-        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-        i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
-        self._load_splats(f32(self.host_rest_position), f32(self.host_normal), f32(self.host_tangent_u),
-                          f32(self.host_tangent_v), f32(self.host_radius), f32(self.host_mass), f32(self.host_moment),
-                          i32(self.host_object), f32(self.host_color), f32(self.host_clip), i32(self.host_cluster_object))
-        self.shading_neighbours.from_numpy(i32(self.host_shading_neighbours))
+        """Rest data and materials into their fields, in one kernel (field_io.load_fields);
+        again after a material changed (bench.peer)."""
         mats = [b.material for b in self.bodies]
-        ints = [[MODES[m.mode] for m in mats], [PRIMITIVES[b.primitive] for b in self.bodies],
-                [int(m.flows()) for m in mats],
-                self.object_moments,
-                [int(m.volume_preserve) for m in mats], [int(m.physical()) for m in mats]]
-        floats = [[m.alpha for m in mats], [m.beta for m in mats], [m.damping for m in mats], [m.yield_strain() for m in mats],
-                  [m.creep for m in mats], [m.max_plastic for m in mats], [m.fracture for m in mats],
-                  [m.friction for m in mats], [m.restitution for m in mats], [m.solid_share() for m in mats]]
-        self._load_materials(i32(np.array(ints).T), f32(np.array(floats).T), f32([b.interior_color for b in self.bodies]))
-
-    # One kernel per group instead of a from_numpy per field (each compiles its own kernel).
-    @ti.kernel
-    def _load_splats(self, position: ti.types.ndarray(dtype=vec3, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
-                     tangent_u: ti.types.ndarray(dtype=vec3, ndim=1), tangent_v: ti.types.ndarray(dtype=vec3, ndim=1),
-                     radius: ti.types.ndarray(dtype=ti.f32, ndim=1), mass: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                     moment: ti.types.ndarray(dtype=mat3, ndim=1), object_id: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     color: ti.types.ndarray(dtype=vec3, ndim=1),
-                     clip: ti.types.ndarray(dtype=ti.types.matrix(CLIP_LINES, 3, ti.f32), ndim=1),
-                     cluster_object: ti.types.ndarray(dtype=ti.i32, ndim=1)):
-        for i in range(self.n):
-            self.rest_position[i] = position[i]
-            self.rest_normal[i] = normal[i]
-            self.rest_tangent_u[i] = tangent_u[i]
-            self.rest_tangent_v[i] = tangent_v[i]
-            self.radius[i] = radius[i]
-            self.mass[i] = mass[i]
-            self.moment[i] = moment[i]
-            self.object_id[i] = object_id[i]
-            self.color[i] = color[i]
-            self.clip[i] = clip[i]
-        for c in range(self.k):
-            self.cluster_object[c] = cluster_object[c]
-
-    @ti.kernel
-    def _load_materials(self, ints: ti.types.ndarray(dtype=ti.i32, ndim=2), floats: ti.types.ndarray(dtype=ti.f32, ndim=2),
-                        interior: ti.types.ndarray(dtype=vec3, ndim=1)):
-        """Columns in the order of _upload's lists."""
-        for o in range(self.n_objects):
-            self.obj_mode[o], self.obj_points[o], self.obj_plastic[o] = ints[o, 0], ints[o, 1], ints[o, 2]
-            self.obj_moments[o], self.obj_volume[o], self.obj_physical[o] = ints[o, 3], ints[o, 4], ints[o, 5]
-            self.obj_alpha[o], self.obj_beta[o], self.obj_damping[o] = floats[o, 0], floats[o, 1], floats[o, 2]
-            self.obj_yield[o], self.obj_creep[o], self.obj_max_plastic[o] = floats[o, 3], floats[o, 4], floats[o, 5]
-            self.obj_fracture[o], self.obj_friction[o], self.obj_restitution[o] = floats[o, 6], floats[o, 7], floats[o, 8]
-            self.obj_interior[o] = interior[o]
-            self.obj_solid[o] = floats[o, 9]
+        load_fields([
+            (self.rest_position, self.host_rest_position), (self.rest_normal, self.host_normal),
+            (self.rest_tangent_u, self.host_tangent_u), (self.rest_tangent_v, self.host_tangent_v),
+            (self.radius, self.host_radius), (self.mass, self.host_mass), (self.moment, self.host_moment),
+            (self.object_id, self.host_object), (self.color, self.host_color), (self.clip, self.host_clip),
+            (self.shading_neighbours, self.host_shading_neighbours), (self.cluster_object, self.host_cluster_object),
+            (self.obj_mode, [MODES[m.mode] for m in mats]),
+            (self.obj_points, [PRIMITIVES[b.primitive] for b in self.bodies]),
+            (self.obj_plastic, [int(m.flows()) for m in mats]),
+            (self.obj_moments, self.object_moments),
+            (self.obj_volume, [int(m.volume_preserve) for m in mats]),
+            (self.obj_physical, [int(m.physical()) for m in mats]),
+            (self.obj_alpha, [m.alpha for m in mats]), (self.obj_beta, [m.beta for m in mats]),
+            (self.obj_damping, [m.damping for m in mats]),
+            (self.obj_yield, [m.yield_strain() for m in mats]),
+            (self.obj_creep, [m.creep for m in mats]),
+            (self.obj_max_plastic, [m.max_plastic for m in mats]),
+            (self.obj_fracture, [m.fracture for m in mats]),
+            (self.obj_friction, [m.friction for m in mats]),
+            (self.obj_restitution, [m.restitution for m in mats]),
+            (self.obj_interior, [b.interior_color for b in self.bodies]),
+            (self.obj_solid, [m.solid_share() for m in mats])])
 
     def set_substep(self, h: float) -> None:
         """Per-substep stiffness and damping factors for substeps of length h."""

@@ -10,7 +10,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .model import Model, _field_bytes
-from .state_upload import StateUploads
+from .field_io import load_fields
+from .state_upload import IDENTITY_QUATERNION, StateUploads
 
 PIECE_BLOCK = 64   # splats per partial sum of a piece's fit (Solver.sum_piece_block)
 
@@ -131,49 +132,38 @@ class State(StateUploads):
 
     # ------------------------------------------------------------------ set-up
     def reset(self) -> None:
-        """Back to the model's rest state, intact memberships, no plastic flow."""
+        """Back to the model's rest state, intact memberships, no plastic flow: every
+        field in one kernel (field_io.load_fields)."""
         m = self.model
-        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-        self._load_splats(f32(m.host_rest_position), f32(m.host_velocity),
-                          f32(m.host_tangent_u * m.host_radius[:, None]), f32(m.host_tangent_v * m.host_radius[:, None]),
-                          f32(m.host_normal), f32(np.asarray([b.interior_color for b in m.bodies])[m.host_object]),
-                          np.ascontiguousarray(m.host_pinned, np.int32))
         self.host_mem_splat = m.host_mem_splat.copy()
         self.host_mem_cluster = m.host_mem_cluster.copy()
         self.host_open_surface = m.host_open_surface.copy()
-        self.open_surface.from_numpy(self.host_open_surface.astype(np.int32))
-        self.upload_memberships(self.host_mem_splat, self.host_mem_cluster, plastic_rest=m.host_rest_position)
-        self._reset_clusters()
-        if m.splat_moments:
-            self._reset_splat_moments()
+        # The positions as the field will hold them (float32), for the pieces' centres.
+        at_rest = m.host_rest_position.astype(np.float32).astype(np.float64)
+        self.upload_memberships(self.host_mem_splat, self.host_mem_cluster, plastic_rest=m.host_rest_position,
+                                reset_positions=at_rest)
 
-    def upload_memberships(self, mem_splat: np.ndarray, mem_cluster: np.ndarray, plastic_rest=None) -> None:
+    def upload_memberships(self, mem_splat: np.ndarray, mem_cluster: np.ndarray, plastic_rest=None,
+                           reset_positions=None) -> None:
         """Sort memberships by cluster, build both CSR indexes, recompute rest data
         (of the clusters and of the pieces; `plastic_rest`: the rest positions the
-        pieces' plastic flow has reached, default: read back from the state)."""
+        pieces' plastic flow has reached, default: read back from the state).
+        `reset_positions`: reset everything else too (reset()), the splats being there."""
         m = self.model
         order = np.lexsort((mem_splat, mem_cluster))
         mem_splat, mem_cluster = mem_splat[order], mem_cluster[order]
-        count = len(mem_splat)
         rest = m.rest_data(mem_splat, mem_cluster)
-        i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
-        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-        by_splat = np.argsort(mem_splat, kind="stable")
-        # Arrays of at least one row: a zero-length ndarray argument is refused.
-        nonempty = lambda a: a if len(a) else np.zeros((1,) + a.shape[1:], a.dtype)  # noqa: E731
-        self._load_memberships(count, nonempty(i32(mem_splat)), nonempty(i32(mem_cluster)), nonempty(f32(rest["weight"])),
-                               nonempty(f32(rest["q"])), nonempty(f32(rest["mass_weight"])),
-                               nonempty(i32(by_splat)))
-        self._load_cluster_rest(i32(np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))])),
-                                i32(np.concatenate([[0], np.cumsum(np.bincount(mem_splat, minlength=m.n))])),
-                                f32(rest["cm"]), f32(rest["aqq_inv"]), f32(rest["aqq9_inv"]), f32(rest["quad_mean"]),
-                                f32(rest["lift_sum"]), f32(rest["proxy_radius"]), f32(rest["moment"]))
+        pairs = self._membership_arrays(mem_splat, mem_cluster, rest)
         self.host_mem_splat, self.host_mem_cluster = mem_splat, mem_cluster
         self.cluster_mass = rest["mass"]
         self.host_mem_mass_weight = rest["mass_weight"]
-        self._label_pieces()
-        self._upload_pieces(self.plastic_rest_positions() if plastic_rest is None else plastic_rest)
-        self.topology_dirty[None] = 0
+        pairs.append(self._label_pieces())
+        if plastic_rest is None:
+            plastic_rest = self.plastic_rest_positions()
+        pairs += self._upload_pieces(plastic_rest, reset_positions)
+        if reset_positions is not None:
+            pairs += self._splat_arrays() + self._cluster_reset_arrays(rest["cm"])
+        load_fields(pairs)
 
     def recentre(self) -> None:
         """Cluster centres from the current positions, in float64: the next matching
@@ -189,18 +179,19 @@ class State(StateUploads):
         self.piece_ref.from_numpy(self._piece_centres().astype(np.float32))
         self.piece_shift.fill(0.0)
 
-    def _piece_centres(self) -> np.ndarray:
-        """Current centre of mass of every piece slot (float64)."""
+    def _piece_centres(self, positions=None) -> np.ndarray:
+        """Current centre of mass of every piece slot (float64), of `positions` (default: read back)."""
         m, cap = self.model, self.piece_capacity
         piece = self.host_splat_piece_slot
         live = piece >= 0
-        x = self.position.to_numpy().astype(np.float64)
+        x = self.position.to_numpy().astype(np.float64) if positions is None else positions
         mass, idx = np.where(live, m.host_mass, 0.0), np.where(live, piece, 0)
         total = np.maximum(np.bincount(idx, mass, cap), 1e-300)
         return np.stack([np.bincount(idx, mass * x[:, d], cap) for d in range(3)], 1) / total[:, None]
 
-    def _label_pieces(self) -> None:
-        """Connected components of the cluster graph (clusters sharing a splat)."""
+    def _label_pieces(self):
+        """Connected components of the cluster graph (clusters sharing a splat):
+        the field of every cluster's piece label and its values."""
         m = self.model
         n_mem = len(self.host_mem_splat)
         # Bipartite splat-cluster graph: its components are the pieces.
@@ -210,9 +201,9 @@ class State(StateUploads):
         cluster_labels = labels[m.n:]
         used = cluster_labels[np.bincount(self.host_mem_cluster, minlength=m.k) > 0]
         self.n_pieces = int(len(np.unique(used)))
-        self.piece.from_numpy(cluster_labels.astype(np.int32))
         self.host_cluster_piece = cluster_labels
         self.host_splat_piece = labels[: m.n]
+        return self.piece, cluster_labels
 
     def plastic_rest_positions(self) -> np.ndarray:
         """Rest positions as the pieces' plastic flow has moved them (float64)."""
@@ -223,8 +214,10 @@ class State(StateUploads):
         out[live] = q[live] + self.host_piece_rest_cm[piece[live]]
         return out
 
-    def _upload_pieces(self, plastic_rest: np.ndarray) -> None:
-        """The top level of the hierarchy: a cluster per piece, over all its splats."""
+    def _upload_pieces(self, plastic_rest: np.ndarray, reset_positions=None) -> list:
+        """The top level of the hierarchy: a cluster per piece, over all its splats
+        (its fields' arrays). `reset_positions`: where the splats are, at reset (else
+        read back, and a piece keeps the rotation of the piece its first splat was in)."""
         m = self.model
         has_cluster = np.bincount(self.host_mem_splat, minlength=m.n) > 0
         labels = np.where(has_cluster, self.host_splat_piece, -1)
@@ -243,24 +236,20 @@ class State(StateUploads):
         plastic = np.array([b.material.flows() for b in m.bodies])[obj]
         # A piece keeps the rotation of the piece its first splat was in (warm start
         # after a split) and starts from its current centre (the reference of its sums).
-        old_piece, old_rot = self.splat_piece.to_numpy(), self.piece_rotation.to_numpy()
-        rot = np.tile([1.0, 0.0, 0.0, 0.0], (cap, 1))
-        was = old_piece[first]
-        inherit = (offset[1:] > offset[:-1]) & (was >= 0)
-        rot[inherit] = old_rot[was[inherit]]
-        rot[np.linalg.norm(rot, axis=1) < 0.5] = [1.0, 0.0, 0.0, 0.0]
+        rot = np.tile(IDENTITY_QUATERNION, (cap, 1))
+        if reset_positions is None:
+            old_piece, old_rot = self.splat_piece.to_numpy(), self.piece_rotation.to_numpy()
+            was = old_piece[first]
+            inherit = (offset[1:] > offset[:-1]) & (was >= 0)
+            rot[inherit] = old_rot[was[inherit]]
+            rot[np.linalg.norm(rot, axis=1) < 0.5] = IDENTITY_QUATERNION
         self.host_splat_piece_slot = splat_piece
-        cm = self._piece_centres()
-        i32 = lambda a: np.ascontiguousarray(a, np.int32)  # noqa: E731
-        f32 = lambda a: np.ascontiguousarray(a, np.float32)  # noqa: E731
-        block_start, block_end, block_piece, block_offset = piece_blocks(offset, self.piece_block_capacity)
-        self.n_piece_blocks = int(block_offset[-1])
-        self._load_pieces(i32(splat_piece), f32(rest["q"]), i32(order), i32(obj), i32(plastic),
-                          f32(rest["moment"]), f32(rest["radius"]), f32(rot), f32(cm),
-                          f32(rest["cm"]))
-        self._load_piece_blocks(i32(block_start), i32(block_end), i32(block_piece), i32(block_offset))
-        self.host_splat_piece_slot = splat_piece
+        cm = self._piece_centres(reset_positions)
+        blocks = piece_blocks(offset, self.piece_block_capacity)
+        self.n_piece_blocks = int(blocks[3][-1])
         self.n_piece_slots = p_count
+        return self._piece_arrays(splat_piece, rest, order, obj, plastic, rot, cm, blocks)
+
 
     @ti.func
     def piece_centre(self, p):

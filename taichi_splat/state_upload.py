@@ -1,121 +1,70 @@
-"""Kernels that load host-built data into the state's fields (splats, memberships, cluster rest data, pieces and
-their blocks) and reset them; called by State's host methods on set-up, reset and topology changes.
+"""What the state's fields are set to on set-up, reset and topology changes: (field, array) pairs built on the host,
+written by `field_io.load_fields` in one kernel per occasion (a reset, a change of memberships).
 
 A mixin of `State` (state.py): its methods use the fields `State` allocates."""
-import taichi as ti
+import numpy as np
 
 from .contact import HELD_BY_ATTACHMENT
-from .model import mat3, mat9, vec3, vec6, vec9
+
+IDENTITY_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+
+
+def _padded(a: np.ndarray, rows: int) -> np.ndarray:
+    """`a` with zero rows after it up to `rows` (memberships below their capacity)."""
+    a = np.asarray(a)
+    return np.concatenate([a, np.zeros((rows - len(a),) + a.shape[1:], a.dtype)])
 
 
 class StateUploads:
-    # One kernel per group instead of a from_numpy per field: each from_numpy
-    # compiles its own small kernel (~30 ms), which made setting up a
-    # simulation take seconds.
-    @ti.kernel
-    def _load_splats(self, position: ti.types.ndarray(dtype=vec3, ndim=1), velocity: ti.types.ndarray(dtype=vec3, ndim=1),
-                     axis_u: ti.types.ndarray(dtype=vec3, ndim=1),
-                     axis_v: ti.types.ndarray(dtype=vec3, ndim=1), normal: ti.types.ndarray(dtype=vec3, ndim=1),
-                     interior: ti.types.ndarray(dtype=vec3, ndim=1), pinned: ti.types.ndarray(dtype=ti.i32, ndim=1)):
-        for i in range(self.model.n):
-            self.position[i] = position[i]
-            self.pin_target[i] = position[i]
-            self.velocity[i] = velocity[i]
-            self.rotation[i] = ti.Vector([1.0, 0.0, 0.0, 0.0])
-            self.axis_u[i] = axis_u[i]
-            self.axis_v[i] = axis_v[i]
-            self.normal[i] = normal[i]
-            self.interior_color[i] = interior[i]
-            self.pinned[i] = pinned[i]
-            self.contact[i] = HELD_BY_ATTACHMENT * pinned[i]
+    def _splat_arrays(self) -> list:
+        """Splats at rest: the model's rest positions and frames, its initial velocities."""
+        m = self.model
+        pinned = np.asarray(m.host_pinned, np.int32)
+        pairs = [(self.position, m.host_rest_position), (self.pin_target, m.host_rest_position),
+                 (self.velocity, m.host_velocity), (self.rotation, np.tile(IDENTITY_QUATERNION, (m.n, 1))),
+                 (self.axis_u, m.host_tangent_u * m.host_radius[:, None]),
+                 (self.axis_v, m.host_tangent_v * m.host_radius[:, None]), (self.normal, m.host_normal),
+                 (self.interior_color, np.asarray([b.interior_color for b in m.bodies])[m.host_object]),
+                 (self.pinned, pinned), (self.contact, HELD_BY_ATTACHMENT * pinned),
+                 (self.open_surface, self.host_open_surface)]
+        if m.splat_moments:  # frames at rest (identity rotations): each splat's moment is its rest moment
+            pairs.append((self.splat_moment, m.host_moment))
+        return pairs
 
-    @ti.kernel
-    def _reset_splat_moments(self):
-        """Frames at rest (identity rotations): each splat's moment is its rest moment."""
-        for i in range(self.model.n):
-            self.splat_moment[i] = self.model.moment[i]
+    def _cluster_reset_arrays(self, rest_cm: np.ndarray) -> list:
+        """Clusters unturned, unflowed and at their rest centres; pieces at rest (their rotations: _piece_arrays)."""
+        k = self.model.k
+        zeros = np.zeros((k, 3))
+        identity = np.tile(IDENTITY_QUATERNION, (k, 1))
+        return [(self.cluster_rotation, identity), (self.plastic, np.tile(np.eye(3), (k, 1, 1))),
+                (self.cluster_push, zeros), (self.cm, rest_cm), (self.cm_ref, rest_cm), (self.goal_offset, zeros),
+                (self.piece_velocity, zeros), (self.piece_omega, zeros)]
 
-    @ti.kernel
-    def _reset_clusters(self):
-        for c in range(self.model.k):
-            self.cluster_rotation[c] = ti.Vector([1.0, 0.0, 0.0, 0.0])
-            self.plastic[c] = ti.Matrix.identity(ti.f32, 3)
-            self.cluster_push[c] = ti.Vector([0.0, 0.0, 0.0])
-            self.cm[c] = self.rest_cm[c]
-            self.cm_ref[c] = self.rest_cm[c]
-            self.goal_offset[c] = ti.Vector([0.0, 0.0, 0.0])
-            self.piece_rotation[c] = ti.Vector([1.0, 0.0, 0.0, 0.0])
-            self.piece_velocity[c] = ti.Vector([0.0, 0.0, 0.0])
-            self.piece_omega[c] = ti.Vector([0.0, 0.0, 0.0])
+    def _membership_arrays(self, mem_splat, mem_cluster, rest: dict) -> list:
+        """Memberships sorted by cluster, the same in splat order (splat_mem: their
+        cluster-order index), and the cluster rest data and CSR offsets of them."""
+        m, cap, count = self.model, self.model.membership_capacity, len(mem_splat)
+        by_splat = np.argsort(mem_splat, kind="stable")
+        pad = lambda a: _padded(a, cap)  # noqa: E731
+        return [(self.mem_splat, pad(mem_splat)), (self.mem_cluster, pad(mem_cluster)),
+                (self.mem_weight, pad(rest["weight"])), (self.mem_rest, pad(rest["q"])),
+                (self.mem_mass_weight, pad(rest["mass_weight"])), (self.mem_active, pad(np.ones(count, np.int32))),
+                (self.splat_mem, pad(by_splat)), (self.smem_cluster, pad(mem_cluster[by_splat])),
+                (self.smem_weight, pad(rest["weight"][by_splat])), (self.smem_rest, pad(rest["q"][by_splat])),
+                (self.cluster_offset, np.concatenate([[0], np.cumsum(np.bincount(mem_cluster, minlength=m.k))])),
+                (self.splat_mem_offset, np.concatenate([[0], np.cumsum(np.bincount(mem_splat, minlength=m.n))])),
+                (self.rest_cm, rest["cm"]), (self.aqq_inv, rest["aqq_inv"]), (self.aqq9_inv, rest["aqq9_inv"]),
+                (self.quad_mean, rest["quad_mean"]), (self.rest_lift_sum, rest["lift_sum"]),
+                (self.proxy_radius, rest["proxy_radius"]), (self.rest_moment, rest["moment"]),
+                (self.topology_dirty, 0)]
 
-    @ti.kernel
-    def _load_memberships(self, count: ti.i32, splat: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                          cluster: ti.types.ndarray(dtype=ti.i32, ndim=1), weight: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                          rest: ti.types.ndarray(dtype=vec3, ndim=1), mass_weight: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                          splat_mem: ti.types.ndarray(dtype=ti.i32, ndim=1)):
-        """Memberships 0..count-1 sorted by cluster; splat_mem: their indices in splat order."""
-        for j in range(self.model.membership_capacity):
-            live = j < count
-            self.mem_splat[j] = splat[j] if live else 0
-            self.mem_cluster[j] = cluster[j] if live else 0
-            self.mem_weight[j] = weight[j] if live else 0.0
-            self.mem_rest[j] = rest[j] if live else ti.Vector([0.0, 0.0, 0.0])
-            self.mem_mass_weight[j] = mass_weight[j] if live else 0.0
-            self.mem_active[j] = 1 if live else 0
-            jj = splat_mem[j] if live else 0
-            self.splat_mem[j] = jj
-            self.smem_cluster[j] = cluster[jj] if live else 0
-            self.smem_weight[j] = weight[jj] if live else 0.0
-            self.smem_rest[j] = rest[jj] if live else ti.Vector([0.0, 0.0, 0.0])
-
-    @ti.kernel
-    def _load_cluster_rest(self, cluster_offset: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                           splat_offset: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                           rest_cm: ti.types.ndarray(dtype=vec3, ndim=1), aqq_inv: ti.types.ndarray(dtype=mat3, ndim=1),
-                           aqq9_inv: ti.types.ndarray(dtype=mat9, ndim=1), quad_mean: ti.types.ndarray(dtype=vec6, ndim=1),
-                           lift_sum: ti.types.ndarray(dtype=vec9, ndim=1), proxy: ti.types.ndarray(dtype=ti.f32, ndim=1),
-                           moment: ti.types.ndarray(dtype=mat3, ndim=1)):
-        for c in range(self.model.k + 1):
-            self.cluster_offset[c] = cluster_offset[c]
-            if c < self.model.k:
-                self.rest_cm[c] = rest_cm[c]
-                self.aqq_inv[c] = aqq_inv[c]
-                self.aqq9_inv[c] = aqq9_inv[c]
-                self.quad_mean[c] = quad_mean[c]
-                self.rest_lift_sum[c] = lift_sum[c]
-                self.proxy_radius[c] = proxy[c]
-                self.rest_moment[c] = moment[c]
-        for i in range(self.model.n + 1):
-            self.splat_mem_offset[i] = splat_offset[i]
-
-    @ti.kernel
-    def _load_pieces(self, splat_piece: ti.types.ndarray(dtype=ti.i32, ndim=1), rest: ti.types.ndarray(dtype=vec3, ndim=1),
-                     order: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     obj: ti.types.ndarray(dtype=ti.i32, ndim=1), plastic: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     moment: ti.types.ndarray(dtype=mat3, ndim=1),
-                     radius: ti.types.ndarray(dtype=ti.f32, ndim=1), rotation: ti.types.ndarray(dtype=ti.types.vector(4, ti.f32), ndim=1),
-                     cm: ti.types.ndarray(dtype=vec3, ndim=1), rest_cm: ti.types.ndarray(dtype=vec3, ndim=1)):
-        for i in range(self.model.n):
-            self.splat_piece[i] = splat_piece[i]
-            self.piece_rest[i] = rest[i]
-            self.piece_order[i] = order[i]
-        for p in range(self.piece_capacity):
-            self.piece_object[p] = obj[p]
-            self.piece_plastic[p] = plastic[p]
-            self.piece_moment[p] = moment[p]
-            self.piece_radius[p] = radius[p]
-            self.piece_qbar[p] = ti.Vector([0.0, 0.0, 0.0])
-            self.piece_rotation[p] = rotation[p]
-            self.piece_ref[p] = cm[p]
-            self.piece_shift[p] = ti.Vector([0.0, 0.0, 0.0])
-            self.piece_rest_cm[p] = rest_cm[p]
-
-    @ti.kernel
-    def _load_piece_blocks(self, start: ti.types.ndarray(dtype=ti.i32, ndim=1), end: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                           piece: ti.types.ndarray(dtype=ti.i32, ndim=1), offset: ti.types.ndarray(dtype=ti.i32, ndim=1)):
-        for b in range(self.piece_block_capacity):
-            self.block_start[b] = start[b]
-            self.block_end[b] = end[b]
-            self.block_piece[b] = piece[b]
-        for p in range(self.piece_capacity + 1):
-            self.piece_block_offset[p] = offset[p]
+    def _piece_arrays(self, splat_piece, rest: dict, order, obj, plastic, rot, cm, blocks) -> list:
+        """The pieces (the top level of the hierarchy) and their blocks of splats."""
+        block_start, block_end, block_piece, block_offset = blocks
+        zeros = np.zeros((self.piece_capacity, 3))
+        return [(self.splat_piece, splat_piece), (self.piece_rest, rest["q"]), (self.piece_order, order),
+                (self.piece_object, obj), (self.piece_plastic, plastic), (self.piece_moment, rest["moment"]),
+                (self.piece_radius, rest["radius"]), (self.piece_qbar, zeros), (self.piece_rotation, rot),
+                (self.piece_ref, cm), (self.piece_shift, zeros), (self.piece_rest_cm, rest["cm"]),
+                (self.block_start, block_start), (self.block_end, block_end), (self.block_piece, block_piece),
+                (self.piece_block_offset, block_offset)]
