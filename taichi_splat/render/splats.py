@@ -112,7 +112,6 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         self._gradients_zero = True
         self._open_input = ti.field(ti.i32, shape=self.capacity)
         self._open_sent = None
-        self._params_sent = None
         self._clip_input = ti.Matrix.field(CLIP_LINES, 3, ti.f32, shape=self.capacity)
         self._clips_sent = True  # unknown: the first frame without clips fills in NO_CLIP
         # per-splat frame, computed once per frame and shared by both passes
@@ -233,11 +232,7 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         du, dv = self._gradient_fields(normal_gradients, n)
         opened = self._open_field(open_splats, n)
         clip = self._clip_field(clips, n)
-        self._upload_uniforms(camera, lights)
-        params = (self.depth_epsilon, self.prefilter_px * self.ss)
-        if params != self._params_sent:
-            self.params.from_numpy(np.array(params, np.float32))
-            self._params_sent = params
+        self._upload_uniforms(camera, lights, [(self.params, (self.depth_epsilon, self.prefilter_px * self.ss))])
         self._setup(c, u, v, nr, col, icol, du, dv, opened, clip, n)
         total = int(self._prefix())
         if total > self._list_cap:

@@ -6,6 +6,7 @@ import numpy as np
 import taichi as ti
 
 from .. import runtime
+from ..field_io import load_fields
 from .camera import Camera, _normalize, _vec3
 from .constants import MAX_LIGHTS, NO_ID, NO_KEY
 from .floor import Floor
@@ -55,11 +56,13 @@ class RasterTarget(BlinnPhong, Overlays, Floor):
         self.ids = ti.field(ti.i32, shape=(self.width, self.height))
         self.depth_out = ti.field(ti.f32, shape=(self.width, self.height))
         self.camera: Camera | None = None
-        self._uploaded: dict = {}  # uniforms as last sent to the fields
+        self._uploaded: list = []  # uniforms as last sent to the fields
         self._init_overlays()
 
     # -- uniforms --------------------------------------------------------------
-    def _upload_uniforms(self, camera: Camera, lights) -> None:
+    def _upload_uniforms(self, camera: Camera, lights, extra=()) -> None:
+        """Camera, lights and shading (and a rasteriser's `extra` (field, array) pairs)
+        into their fields: all in one kernel launch when any changed (field_io)."""
         f, r, u = camera.basis()
         self.camera = camera.copy()
         vec = np.stack([camera.position, r, u, f]).astype(np.float32)
@@ -88,16 +91,13 @@ class RasterTarget(BlinnPhong, Overlays, Floor):
             np.float32,
         )
         scol = np.stack([_vec3(sh.background), _vec3(sh.ground_colors[0]), _vec3(sh.ground_colors[1]), _vec3(sh.default_interior)]).astype(np.float32)
-        # each upload is a kernel launch: only send what changed since the last frame
-        new = {"cam_vec": vec, "cam_par": par, "light_dir": ld, "light_col": lc, "shade_par": spar, "shade_col": scol}
+        pairs = [(self.cam_vec, vec), (self.cam_par, par), (self.light_dir, ld), (self.light_col, lc),
+                 (self.shade_par, spar), (self.shade_col, scol), (self.n_lights, len(lights)), *extra]
+        values = [np.asarray(a, np.float64) for _, a in pairs]
         last = self._uploaded
-        for name, arr in new.items():
-            if name not in last or not np.array_equal(last[name], arr):
-                getattr(self, name).from_numpy(arr)
-                last[name] = arr
-        if last.get("n_lights") != len(lights):
-            self.n_lights[None] = len(lights)
-            last["n_lights"] = len(lights)
+        if len(last) != len(values) or not all(np.array_equal(a, b) for a, b in zip(last, values)):
+            load_fields(pairs)
+            self._uploaded = values
         self._upload_tools(camera)
 
     # -- Taichi helpers -----------------------------------------------------------
