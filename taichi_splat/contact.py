@@ -7,6 +7,7 @@ import taichi as ti
 
 from . import runtime
 from .errors import InputError
+from .field_io import load_fields
 
 MAX_OBSTACLES = 32
 MAX_PROBES = 8
@@ -144,9 +145,9 @@ class Environment:
         self._scripted_grab = None
         self._snap_handle = False  # scripted grabbers give the handle per substep
         self.grab_started = False
-        self._upload_obstacles()
+        self._obstacles = self._obstacle_arrays()  # checked now, loaded with the tools (reset)
 
-    def _upload_obstacles(self):
+    def _obstacle_arrays(self) -> list:
         pp = np.zeros((MAX_OBSTACLES, 3), np.float32)
         pn = np.zeros((MAX_OBSTACLES, 3), np.float32)
         for i, p in enumerate(self.planes):
@@ -161,29 +162,8 @@ class Environment:
         bh = np.zeros((MAX_OBSTACLES, 3), np.float32)
         for i, b in enumerate(self.boxes):
             bc[i], bh[i] = b.centre, b.half_extents
-        self._load_obstacles(pp, pn, sd, bc, bh)
-
-    # One kernel for the group instead of a from_numpy per field (each compiles a kernel of its own).
-    @ti.kernel
-    def _load_obstacles(self, pp: ti.types.ndarray(dtype=ti.math.vec3, ndim=1),
-                        pn: ti.types.ndarray(dtype=ti.math.vec3, ndim=1),
-                        sd: ti.types.ndarray(dtype=ti.math.vec4, ndim=1),
-                        bc: ti.types.ndarray(dtype=ti.math.vec3, ndim=1),
-                        bh: ti.types.ndarray(dtype=ti.math.vec3, ndim=1)):
-        for i in range(MAX_OBSTACLES):
-            self.plane_point[i], self.plane_normal[i], self.sphere_data[i] = pp[i], pn[i], sd[i]
-            self.box_centre[i], self.box_half[i] = bc[i], bh[i]
-
-    @ti.kernel
-    def _reset_tools(self, counts: ti.types.ndarray(dtype=ti.i32, ndim=1),
-                     probe_radius: ti.types.ndarray(dtype=ti.f32, ndim=1)):
-        for i in range(self.model.n):
-            self.grabbed[i], self.dropped[i] = 0, 0
-        for i in range(4):
-            self.counts[i] = counts[i]
-        for i in range(MAX_PROBES):
-            self.probe_radius[i] = probe_radius[i]
-        self.grab_count[None] = 0
+        return [(self.plane_point, pp), (self.plane_normal, pn), (self.sphere_data, sd), (self.box_centre, bc),
+                (self.box_half, bh)]
 
     def attach(self, model, state):
         """Bind to a model/state (called by Simulation) and allocate per-splat tool data."""
@@ -198,8 +178,11 @@ class Environment:
         self._grab_active = False
         self._scripted_grab = None
         self._snap_handle = False
-        self._reset_tools(np.array([self.n_planes, self.n_spheres, self.n_boxes, len(self.probes)], np.int32),
-                          np.array([p.radius for p in self.probes] + [0.0] * (MAX_PROBES - len(self.probes)), np.float32))
+        n = self.model.n
+        load_fields([(self.grabbed, np.zeros(n, np.int32)), (self.dropped, np.zeros(n, np.int32)),
+                     (self.counts, [self.n_planes, self.n_spheres, self.n_boxes, len(self.probes)]),
+                     (self.probe_radius, [p.radius for p in self.probes] + [0.0] * (MAX_PROBES - len(self.probes))),
+                     (self.grab_count, 0), *self._obstacles])
         self._probe_prev = [p.position(0.0) for p in self.probes]
 
     def field_bytes(self):
@@ -215,8 +198,7 @@ class Environment:
             for i, p in enumerate(self.probes):
                 pos[i] = p.position(t + h)
                 vel[i] = (pos[i] - p.position(t)) / h
-            self.probe_pos.from_numpy(pos)
-            self.probe_vel.from_numpy(vel)
+            load_fields([(self.probe_pos, pos), (self.probe_vel, vel)])
         for g in self.grabbers:
             if g.start <= t < g.end and self._scripted_grab is not g:
                 self.grab(np.asarray(g.point, np.float32), g.radius, -1)

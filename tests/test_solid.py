@@ -19,7 +19,7 @@ ALL = ["sphere", "capsule", "blob", "torus",
 
 @functools.lru_cache(maxsize=None)
 def sim_of(name, count, preset=None):
-    runtime.ensure_init()
+    fresh_taichi()  # the rigid preset and the default on the same shape and count: same kernels, loaded the second time
     return build_object(name, count, {"preset": preset} if preset else None)
 
 
@@ -88,9 +88,11 @@ def test_same_material_at_any_resolution_and_step(name):
     (it depends on the substep: docs/limits.md), nor the liver's wobble: it rolls onto
     another face in its first second, a slow swing of its sag that no damped cosine fits."""
     base = errors(name, 4000)
-    others = [errors(name, 16000), errors(name, 4000, substeps=16), errors(name, 4000, fps=24.0),
-              errors(name, 4000, fps=60.0)]
-    fps = [30.0, 30.0, 24.0, 60.0]
+    # The 4000-splat variants first: they share the 4000-splat simulation (a restart before the
+    # 16000-splat build would free it).
+    others = [errors(name, 4000, substeps=16), errors(name, 4000, fps=24.0), errors(name, 4000, fps=60.0),
+              errors(name, 16000)]
+    fps = [30.0, 24.0, 60.0, 30.0]
     for other in others:
         for case in ("rest", "drop"):
             o, b = other[case], base[case]
