@@ -5,6 +5,7 @@ import numpy as np
 
 from . import geometry
 from .errors import InputError
+from .field_io import read_fields
 from .geometry.clips import world_clips
 from .health import HealthGuard
 from .scene import BuiltScene
@@ -90,9 +91,7 @@ class SceneRenderer:
         if self.points is None:
             return image
         ids = self.point_ids
-        x = self.sim.state.position.to_numpy()[ids]
-        n = self.sim.state.normal.to_numpy()[ids]
-        col = self.sim.model.color.to_numpy()[ids]
+        x, n, col = (a[ids] for a in read_fields((self.sim.state.position, self.sim.state.normal, self.sim.model.color)))
         self.points.set_tools(tools)  # both draw them: each image is right where its objects are nearer
         self.points.render(self.camera, x, n, col)
         pimg = self.points.to_numpy()
@@ -249,9 +248,10 @@ def export_state_ply(sim, path) -> None:
     u, v, n = frames["axis_u"], frames["axis_v"], frames["normal"]
     radius = np.linalg.norm(u, axis=1)
     clip_normals, clip_offsets = world_clips(u, v, m.host_clip)  # the disks' clips, as deformed
-    splats = geometry.Splats(s.position.to_numpy(), n, u / np.maximum(radius, 1e-30)[:, None],
+    x, colors = read_fields((s.position, m.color))
+    splats = geometry.Splats(x, n, u / np.maximum(radius, 1e-30)[:, None],
                              v / np.maximum(np.linalg.norm(v, axis=1), 1e-30)[:, None], radius,
-                             colors=m.color.to_numpy(), cluster_ids=own_clusters(sim),
+                             colors=colors, cluster_ids=own_clusters(sim),
                              clip_normals=clip_normals, clip_offsets=clip_offsets)
     geometry.write_splats_ply(path, splats, extra={"object": m.host_object.astype(np.int32),
                                                    "piece": np.asarray(s.splat_pieces(), np.int32)})

@@ -10,7 +10,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 from .model import Model, _field_bytes
-from .field_io import load_fields
+from .field_io import load_fields, read_fields
 from .state_upload import IDENTITY_QUATERNION, StateUploads
 
 PIECE_BLOCK = 64   # splats per partial sum of a piece's fit (Solver.sum_piece_block)
@@ -267,8 +267,8 @@ class State(StateUploads):
         return self.velocity.to_numpy()
 
     def frames(self) -> dict[str, np.ndarray]:
-        return {"axis_u": self.axis_u.to_numpy(), "axis_v": self.axis_v.to_numpy(),
-                "normal": self.normal.to_numpy()}
+        u, v, n = read_fields((self.axis_u, self.axis_v, self.normal))
+        return {"axis_u": u, "axis_v": v, "normal": n}
 
     def open_objects(self, objects) -> None:
         """Objects cut or torn: their inside shows from now on (until reset)."""

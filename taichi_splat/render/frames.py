@@ -5,6 +5,7 @@ import numpy as np
 import taichi as ti
 
 from .. import runtime
+from ..field_io import load_fields
 from ..geometry import shading_neighbours
 
 __all__ = ["tangent_frame", "splat_axes_from_deformation", "shading_neighbours", "fit_normal_gradients", "normal_gradients"]
@@ -137,9 +138,8 @@ def normal_gradients(centers, axes_u, axes_v, normals, neighbours=None) -> tuple
         neighbours = shading_neighbours(centers)
     fields, nb = _scratch_fields(n, neighbours.shape[1])
     pad = lambda a, dtype: np.pad(np.ascontiguousarray(a, dtype), [(0, nb.shape[0] - n)] + [(0, 0)] * (np.ndim(a) - 1))  # noqa: E731
-    for f, a in zip(fields[:4], (centers, axes_u, axes_v, normals)):
-        f.from_numpy(pad(a, np.float32))
-    nb.from_numpy(pad(neighbours, np.int32))
+    load_fields([*((f, pad(a, np.float32)) for f, a in zip(fields[:4], (centers, axes_u, axes_v, normals))),
+                 (nb, pad(neighbours, np.int32))])
     fit_normal_gradients(*fields[:4], nb, fields[4], fields[5], n)
     return fields[4].to_numpy()[:n], fields[5].to_numpy()[:n]
 

@@ -30,6 +30,7 @@ Gaussian behind that depth, so captures and opaque objects hide each other.
 import numpy as np
 import taichi as ti
 
+from ..field_io import load_fields
 from .camera import Camera
 from .constants import TILE
 from .target import RasterTarget
@@ -122,29 +123,26 @@ class GaussianRenderer(RasterTarget):
             raise ValueError(f"SH of {k} coefficients: at most degree 3 ({SH_MAX})")
         pad = lambda a, shape: np.concatenate([np.asarray(a, np.float32), np.zeros((self.capacity - n,) + shape,  # noqa: E731
                                                                                    np.float32)])
-        for field, value in ((self.rest_t1, rest_t1), (self.rest_t2, rest_t2), (self.rest_n, rest_n),
-                             (self.rel, rel_scales)):
-            field.from_numpy(pad(value, (3,)))
-        self.radius.from_numpy(pad(radius, ()))
-        self.opacity.from_numpy(pad(opacity, ()))
         full = np.zeros((self.capacity, SH_MAX, 3), np.float32)
         full[:n, :k] = sh
-        self.sh.from_numpy(full)
-        self.drawn.from_numpy(np.concatenate([np.asarray(drawn, np.int32), np.zeros(self.capacity - n, np.int32)]))
-        self.degree[None] = int(round(np.sqrt(k))) - 1
+        load_fields([*((field, pad(value, (3,))) for field, value in ((self.rest_t1, rest_t1), (self.rest_t2, rest_t2),
+                                                                       (self.rest_n, rest_n), (self.rel, rel_scales))),
+                     (self.radius, pad(radius, ())), (self.opacity, pad(opacity, ())), (self.sh, full),
+                     (self.drawn, np.concatenate([np.asarray(drawn, np.int32), np.zeros(self.capacity - n, np.int32)])),
+                     (self.degree, int(round(np.sqrt(k))) - 1)])
         self.n_drawn = n
 
     def _as_fields(self, arrays, n):
         if all(isinstance(a, ti.Field) for a in arrays):
             return arrays
-        out = []
+        pairs = []
         for a, f in zip(arrays, self._inputs):
             a = a.to_numpy() if isinstance(a, ti.Field) else np.asarray(a, np.float32)
             buf = np.zeros((self.capacity, 3), np.float32)
             buf[:n] = a[:n]
-            f.from_numpy(buf)
-            out.append(f)
-        return tuple(out)
+            pairs.append((f, buf))
+        load_fields(pairs)  # one kernel for the four
+        return tuple(f for _, f in zip(arrays, self._inputs))
 
     def render(self, camera: Camera, centers, axes_u, axes_v, normals, background=None, background_depth=None):
         """Draw the Gaussians over `background` ((H, W, 3) uint8 or float in [0, 1],
@@ -174,9 +172,9 @@ class GaussianRenderer(RasterTarget):
             background = np.broadcast_to(np.asarray(self.shading.background, np.float32), (self.height, self.width, 3))
         bg = np.asarray(background)
         bg = bg.astype(np.float32) / 255.0 if bg.dtype == np.uint8 else bg.astype(np.float32)
-        self.bg_color.from_numpy(np.ascontiguousarray(bg[::-1].transpose(1, 0, 2)))
         d = np.full((self.height, self.width), np.inf, np.float32) if depth is None else np.asarray(depth, np.float32)
-        self.bg_depth.from_numpy(np.ascontiguousarray(np.minimum(d, np.finfo(np.float32).max)[::-1].T))
+        load_fields([(self.bg_color, bg[::-1].transpose(1, 0, 2)),
+                     (self.bg_depth, np.minimum(d, np.finfo(np.float32).max)[::-1].T)])
 
     # -- Taichi -------------------------------------------------------------------
     @ti.kernel

@@ -3,6 +3,7 @@
 import numpy as np
 import taichi as ti
 
+from ..field_io import load_fields
 from .camera import Camera
 from .constants import NO_ID
 from .shading import Shading
@@ -51,8 +52,8 @@ class PointRenderer(RasterTarget):
         if all(isinstance(a, ti.Field) for a in arrays):
             fields = arrays
         else:
-            fields = []
-            for a, f in zip(arrays, self._input_fields()):
+            fields, pairs = self._input_fields(), []
+            for a, f in zip(arrays, fields):
                 if isinstance(a, ti.Field):
                     a = a.to_numpy()[:n]
                 a = np.asarray(a, np.float32)
@@ -60,8 +61,8 @@ class PointRenderer(RasterTarget):
                     a = np.broadcast_to(a, (n, 3))
                 buf = np.zeros((self.capacity, 3), np.float32)
                 buf[:n] = a[:n]
-                f.from_numpy(buf)
-                fields.append(f)
+                pairs.append((f, buf))
+            load_fields(pairs)  # one kernel for the four
         self._upload_uniforms(camera, lights)
         self._clear_common()
         if n > 0:

@@ -32,6 +32,7 @@ import math
 import numpy as np
 import taichi as ti
 
+from ..field_io import load_fields
 from .camera import Camera
 from .constants import DEPTH_FAR_BITS, FIXED, NO_ID, NO_KEY, TILE
 from .pinholes import PinholeFill
@@ -160,7 +161,7 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
         if n > self.capacity:
             raise ValueError(f"n={n} exceeds the renderer capacity {self.capacity}")
         fields = self._input_fields()
-        out = []
+        pairs = []
         for a, f in zip(arrays, fields):
             if isinstance(a, ti.Field):
                 a = a.to_numpy()[:n]
@@ -171,9 +172,9 @@ class SplatRenderer(SplatBinning, PinholeFill, RasterTarget):
                 raise ValueError(f"expected an array of shape ({n}, 3), got {a.shape}")
             buf = np.zeros((self.capacity, 3), np.float32)
             buf[:n] = a[:n]
-            f.from_numpy(buf)
-            out.append(f)
-        return tuple(out)
+            pairs.append((f, buf))
+        load_fields(pairs)  # one kernel for the six
+        return fields
 
     def _gradient_fields(self, gradients, n):
         """(du, dv) as fields: the caller's fields, numpy arrays copied in, or zeros."""
