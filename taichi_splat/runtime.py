@@ -2,10 +2,8 @@
 from __future__ import annotations
 
 import contextlib
-import functools
 import io
 import os
-import types
 
 import taichi as ti
 
@@ -136,29 +134,8 @@ def _remember_sources() -> None:
     kernel_impl.getsourcefile, kernel_impl.getsourcelines = getsourcefile, getsourcelines
 
 
-# And before parsing a function's source it passes every line through textwrap.fill
-# (tabs to spaces) and the whole through textwrap.dedent, each time: pure functions of
-# the text, so their results are kept (kernel_impl's own module, the rest of Python's
-# textwrap untouched).
-def _remember_wrapped_lines() -> None:
-    try:
-        from taichi.lang import kernel_impl
-    except ImportError:
-        return
-    wrap = getattr(kernel_impl, "textwrap", None)
-    if wrap is None or getattr(wrap, "_taichi_splat_memo", False) or not hasattr(wrap, "fill"):
-        return
-    shim = types.ModuleType(wrap.__name__)
-    shim.__dict__.update(vars(wrap))
-    shim.fill = functools.lru_cache(maxsize=None)(wrap.fill)
-    shim.dedent = functools.lru_cache(maxsize=4096)(wrap.dedent)
-    shim._taichi_splat_memo = True
-    kernel_impl.textwrap = shim
-
-
 _remember_source_excerpts()
 _remember_sources()
-_remember_wrapped_lines()
 
 
 def init(arch: str | None = None, *, debug: bool = False) -> str:
