@@ -108,7 +108,6 @@ def _interrupt_render(tmp_path, trigger, delay):
     import os
     import signal
     import subprocess
-    import sys
     import time
 
     from conftest import CLI_WITH_CTRL_C, ROOT

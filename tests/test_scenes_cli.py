@@ -31,7 +31,7 @@ def test_every_shipped_scene_validates(path):
 
 
 def test_scenes_build_and_step_finite():
-    """All shipped scenes in one process (kernels compile once per model size)."""
+    """All shipped scenes in one process, small versions: each builds and takes three finite steps."""
     for path in scene.shipped_scenes():
         cfg = scene.load_scene_dict(path)
         for obj in cfg["objects"]:  # small versions: this is a smoke test of the set-up

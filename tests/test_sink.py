@@ -107,7 +107,7 @@ def test_mp4_ffmpeg_failure_is_one_line_and_leaves_no_file(tmp_path):
             for f in _frames(3, 32, 32):
                 s.write(f)
     message = str(exc.value)
-    assert message.startswith(f"ffmpeg failed") and str(path) in message and "\n" not in message
+    assert message.startswith("ffmpeg failed") and str(path) in message and "\n" not in message
     assert "Encoder not found" in message  # ffmpeg's own reason, its last line
     assert list(tmp_path.iterdir()) == []
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from taichi_splat import runtime, scene
-from taichi_splat.bench.solid import DROP, OBJECTS, build_object, run
-from taichi_splat.metrics import angular_momentum, shape_error
+from taichi_splat.bench.solid import DROP, build_object, run
+from taichi_splat.metrics import angular_momentum
 
 MESHES = Path(__file__).resolve().parent.parent.parent / "shared" / "meshes"
 needs_meshes = pytest.mark.skipif(not (MESHES / "sofa_liver2.obj").exists(), reason="../shared/meshes not present")

@@ -322,7 +322,7 @@ def _fmt_bytes(b: float) -> str:
 def compare_markdown(res: dict) -> str:
     modes = res["modes"]
     m = res["machine"]
-    lines = [f"# Splats vs points at equal visual quality", "",
+    lines = ["# Splats vs points at equal visual quality", "",
              f"Date: {res['date']}  ",
              f"Machine: {m['platform']}, {m['processor']}, {m['cpu_count']} CPUs, Taichi arch={m['arch']}, Python {m['python']}  ",
              f"Image {res['image'][0]}x{res['image'][1]}; equal quality means hole fraction < {res['hole_limit']} "
