@@ -187,10 +187,6 @@ class Elastic(ElasticStep):
         self.inverse_size = max(total, 1)
 
     # ------------------------------------------------------------------ fields
-    @property
-    def numpy_real(self):
-        return np.float64 if self.real == ti.f64 else np.float32
-
     def _allocate(self):
         n, k = max(self.n_samples, 1), max(self.k, 1)
         cap = max(len(self.host_mem_sample), 1)
@@ -255,7 +251,6 @@ class Elastic(ElasticStep):
                      (self.cluster_object, self.host_cluster_object), (self.cluster_share, self.host_share),
                      (self.block, self.host_block), (self.row_offset, self.host_row_offset),
                      *self._membership_arrays()])
-        self._factored_for = None
         self.reset()
 
     def upload_memberships(self):

@@ -21,9 +21,7 @@ from .geometry.clips import CLIP_LINES
 # Taichi element types of the simulation's fields, shared by model, state and solver.
 vec3 = ti.types.vector(3, ti.f32)
 vec6 = ti.types.vector(6, ti.f32)
-vec9 = ti.types.vector(9, ti.f32)
 mat3 = ti.types.matrix(3, 3, ti.f32)
-mat9 = ti.types.matrix(9, 9, ti.f32)
 
 MODES = {"rigid": 0, "linear": 1, "quadratic": 2}
 PRIMITIVES = {"splats": 0, "points": 1}

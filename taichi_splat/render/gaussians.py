@@ -142,7 +142,7 @@ class GaussianRenderer(RasterTarget):
             buf[:n] = a[:n]
             pairs.append((f, buf))
         load_fields(pairs)  # one kernel for the four
-        return tuple(f for _, f in zip(arrays, self._inputs))
+        return self._inputs
 
     def render(self, camera: Camera, centers, axes_u, axes_v, normals, background=None, background_depth=None):
         """Draw the Gaussians over `background` ((H, W, 3) uint8 or float in [0, 1],
